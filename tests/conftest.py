@@ -1,0 +1,35 @@
+"""Shared test set-up: headless MuJoCo, small synthetic episodes."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from vlcdata.episode import Episode, make_key  # noqa: E402
+
+
+def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num_frames: int = 8,
+                      size: int = 32, task: str = "reach-v3", caption: str | None = "Reach a goal") -> Episode:
+    """An episode whose frames encode (episode, frame) in their colour: checkable after a round trip."""
+    rng = np.random.default_rng(i)
+    base = rng.integers(30, 200, size=3)
+    frames = np.zeros((num_frames, size, size, 3), dtype=np.uint8)
+    for t in range(num_frames):
+        frames[t] = np.clip(base + 5 * t, 0, 255)
+    return Episode(
+        key=make_key("synthetic", "toy", split, i), source="synthetic", dataset="toy", split=split,
+        caption=caption if success else None, success=success, task=task, frames=frames,
+        frame_steps=list(range(0, 2 * num_frames, 2)), num_steps=2 * num_frames, fps=10.0,
+        embodiment="none", camera="corner",
+    )
+
+
+@pytest.fixture
+def make_episode():
+    return synthetic_episode

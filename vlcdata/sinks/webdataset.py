@@ -1,0 +1,109 @@
+"""WebDataset sink: `{split}-{unit:06d}.tar`, one sample per episode (KEY.json + KEY.fNNN.jpg).
+
+Tars are byte-reproducible: fixed member order, mtime 0, no user names, deterministic JPEG encoding.
+Each tar is written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tarfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from vlcdata.episode import Episode
+from vlcdata.fsutil import sha256_file, tmp_path_for
+
+JPEG_QUALITY = 95
+
+
+def frame_member(key: str, i: int) -> str:
+    return f"{key}.f{i:03d}.jpg"
+
+
+def encode_jpeg(frame: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="JPEG", quality=quality, subsampling=0, optimize=False)
+    return buf.getvalue()
+
+
+def _add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
+    info = tarfile.TarInfo(name)
+    info.size = len(data)
+    info.mtime = 0
+    info.mode = 0o644
+    info.uid = info.gid = 0
+    info.uname = info.gname = ""
+    tar.addfile(info, io.BytesIO(data))
+
+
+class _SplitTar:
+    def __init__(self, final: Path) -> None:
+        self.final = final
+        self.tmp = tmp_path_for(final)
+        self.tar = tarfile.open(self.tmp, "w", format=tarfile.USTAR_FORMAT)
+        self.episodes = 0
+
+    def add(self, episode: Episode, quality: int) -> None:
+        meta = json.dumps(episode.metadata(), sort_keys=True).encode()
+        _add_member(self.tar, f"{episode.key}.json", meta)
+        for i, frame in enumerate(episode.frames):
+            _add_member(self.tar, frame_member(episode.key, i), encode_jpeg(frame, quality))
+        self.episodes += 1
+
+    def close(self) -> dict[str, Any]:
+        self.tar.close()
+        with open(self.tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(self.tmp, self.final)
+        return {
+            "file": self.final.name,
+            "sha256": sha256_file(self.final),
+            "bytes": self.final.stat().st_size,
+            "episodes": self.episodes,
+        }
+
+    def abort(self) -> None:
+        try:
+            self.tar.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+
+
+class WebDatasetUnit:
+    """Writes one work unit's episodes: one tar per split it touches."""
+
+    def __init__(self, out_dir: Path, unit_index: int, quality: int) -> None:
+        self.out_dir, self.unit_index, self.quality = out_dir, unit_index, quality
+        self.tars: dict[str, _SplitTar] = {}
+
+    def write(self, episode: Episode) -> None:
+        tar = self.tars.get(episode.split)
+        if tar is None:
+            tar = self.tars[episode.split] = _SplitTar(self.out_dir / f"{episode.split}-{self.unit_index:06d}.tar")
+        tar.add(episode, self.quality)
+
+    def commit(self) -> list[dict[str, Any]]:
+        return [{"split": split, **tar.close()} for split, tar in sorted(self.tars.items())]
+
+    def abort(self) -> None:
+        for tar in self.tars.values():
+            tar.abort()
+
+
+class WebDatasetSink:
+    name = "webdataset"
+
+    def __init__(self, jpeg_quality: int = JPEG_QUALITY) -> None:
+        self.quality = jpeg_quality
+
+    def open_unit(self, out_dir: Path, unit_index: int) -> WebDatasetUnit:
+        return WebDatasetUnit(out_dir, unit_index, self.quality)
+
+    def finalize(self, out_dir: Path, records: list[dict[str, Any]]) -> None:
+        """Nothing to merge: the manifest (written by the executor) lists the tars."""

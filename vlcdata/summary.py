@@ -1,0 +1,28 @@
+"""Plain-text summary of a dataset manifest (printed by `vlcdata stats` and after a run)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def summary_text(manifest: dict[str, Any], max_tasks: int = 60) -> str:
+    t = manifest["totals"]
+    fr = manifest.get("frames", {})
+    lines = [
+        f"{t['episodes']} episodes ({t['successes']} successes, {t['failures']} failures), "
+        f"{t['frames']} stored frames, {len(manifest['shards'])} files, storage {manifest['storage']}"
+        + (f", {fr.get('stored_frames')} frames/episode at {fr.get('height')}x{fr.get('width')}" if fr else ""),
+    ]
+    if t.get("rejected"):
+        lines.append(f"{t['rejected']} items rejected (see manifest.json 'rejected')")
+    for split, c in manifest["by_split"].items():
+        lines.append(f"  split {split:<6} {c['episodes']:>7} episodes  {c['successes']:>7} ok  {c['failures']:>7} fail")
+    tasks = manifest["by_task"]
+    width = max((len(k) for k in tasks), default=4)
+    lines.append(f"  {'task':<{width}}  successes  failures")
+    for i, (task, c) in enumerate(tasks.items()):
+        if i == max_tasks:
+            lines.append(f"  ... and {len(tasks) - max_tasks} more tasks")
+            break
+        lines.append(f"  {task:<{width}}  {c['successes']:>9}  {c['failures']:>8}")
+    return "\n".join(lines)
