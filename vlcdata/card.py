@@ -21,7 +21,7 @@ SHEET_EPISODES = 6
 def _sample_episodes(directory: Path, manifest: dict[str, Any], n: int) -> Iterator[StoredEpisode]:
     """A few episodes, successes and failures alike, from the first files of each split."""
     if manifest["storage"] == "lerobot":
-        from vlcdata.sinks.lerobot import iter_stored_lerobot
+        from vlcdata.lerobot.reader import iter_stored_lerobot
 
         yield from iter_stored_lerobot(directory, limit=n)
         return

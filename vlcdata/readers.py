@@ -1,7 +1,7 @@
 """Read stored episodes back (validate, card, scorer, evaluators), decoding only the frames asked for.
 
 `iter_stored(path)` yields `StoredEpisode`s from a WebDataset shard; the LeRobot format has its own
-reader in `vlcdata.sinks.lerobot` with the same `StoredEpisode` shape.
+reader in `vlcdata.lerobot.reader` with the same `StoredEpisode` shape.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ def validate_dataset(directory: Path, quiet: bool = False) -> list[str]:
     directory = Path(directory)
     manifest = read_manifest(directory)
     if manifest["storage"] == "lerobot":
-        from vlcdata.sinks.lerobot import validate_lerobot
+        from vlcdata.lerobot.validate import validate_lerobot
 
         return validate_lerobot(directory, manifest, quiet=quiet)
     problems: list[str] = []

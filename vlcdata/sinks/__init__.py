@@ -38,7 +38,7 @@ def make_sink(fmt: str, **options: Any) -> Sink:
 
         return WebDatasetSink(**options)
     if fmt == "lerobot":
-        from vlcdata.sinks.lerobot import LeRobotSink
+        from vlcdata.lerobot.writer import LeRobotSink
 
         return LeRobotSink(**options)
     raise ValueError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
