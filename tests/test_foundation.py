@@ -1,0 +1,191 @@
+"""The shared dataset machinery on synthetic episodes: sampling, sink, executor, manifest, validate, card."""
+
+from __future__ import annotations
+
+import json
+import tarfile
+
+import numpy as np
+import pytest
+import webdataset as wds
+from conftest import synthetic_episode
+from typer.testing import CliRunner
+
+from vlcdata import sampling
+from vlcdata.cli import app
+from vlcdata.errors import UserError
+from vlcdata.executor import DatasetJob, RunFailed, WorkUnit, write_dataset
+from vlcdata.manifest import read_manifest
+from vlcdata.readers import iter_stored
+from vlcdata.validate import validate_dataset
+
+
+def toy_unit(unit: WorkUnit, writer) -> None:
+    """Episodes i in [lo, hi): every third a failure, every fifth goes to val; `bad` ids are rejected."""
+    lo, hi = unit.payload["range"]
+    for i in range(lo, hi):
+        if i in unit.payload.get("bad", []):
+            writer.reject(f"episode {i}", "synthetic corruption")
+            continue
+        writer.add(synthetic_episode(i, split="val" if i % 5 == 0 else "train", success=i % 3 != 0))
+
+
+def toy_job(out, n_units=3, per=4, **kw) -> DatasetJob:
+    units = [WorkUnit(u, f"toy/{u}", {"range": [u * per, (u + 1) * per], **kw.pop("payload", {})})
+             for u in range(n_units)]
+    return DatasetJob(out_dir=out, units=units, unit_fn=toy_unit, fingerprint={"name": "toy", "n": n_units},
+                      command="test", frame_info={"stored_frames": 8, "height": 32, "width": 32},
+                      workers=kw.pop("workers", 0), quiet=True, **kw)
+
+
+# ---- sampling -------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n,k", [(500, 48), (48, 48), (49, 48), (13, 12), (3, 48), (1, 5)])
+def test_storage_indices_keep_first_last_and_are_sorted(n, k):
+    idx = sampling.storage_indices(n, k)
+    assert len(idx) == k and idx[0] == 0 and idx[-1] == n - 1
+    assert np.all(np.diff(idx) >= 0)
+    if n >= k:
+        assert len(set(idx.tolist())) == k  # no repeats when the episode is long enough
+
+
+def test_eval_indices_linspace_and_padding():
+    idx, mask = sampling.eval_indices(48)
+    assert idx[0] == 0 and idx[-1] == 47 and mask.all() and len(idx) == 12
+    idx, mask = sampling.eval_indices(5)
+    assert idx.tolist() == [0, 1, 2, 3, 4] + [4] * 7
+    assert mask.tolist() == [True] * 5 + [False] * 7
+
+
+def test_train_indices_one_per_interval_and_seeded():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        idx, mask = sampling.train_indices(48, rng=rng)
+        assert mask.all()
+        assert [i // 4 for i in idx] == list(range(12))  # one index inside each of 12 intervals of 4
+    a = sampling.train_indices(100, rng=np.random.default_rng(3))[0]
+    b = sampling.train_indices(100, rng=np.random.default_rng(3))[0]
+    assert a.tolist() == b.tolist()
+
+
+# ---- sink + executor ------------------------------------------------------------------------------------------
+
+def test_dataset_round_trip_through_webdataset(tmp_path):
+    out = tmp_path / "ds"
+    manifest = write_dataset(toy_job(out))
+    assert manifest["totals"]["episodes"] == 12
+    assert manifest["totals"]["failures"] == 4  # 0, 3, 6, 9
+    assert set(manifest["by_split"]) == {"train", "val"}
+    assert (out / "README.md").is_file() and (out / "contact_sheet.png").is_file()
+    assert read_manifest(out)["shards"] == manifest["shards"]
+    # every shard is a real WebDataset: the webdataset library reads it, members share one layout
+    files = sorted(str(out / s["file"]) for s in manifest["shards"])
+    samples = list(wds.WebDataset(files, shardshuffle=False, empty_check=False))
+    assert len(samples) == 12
+    assert all(len(s) == len(samples[0]) for s in samples)
+    # frames survive the round trip (JPEG: close, not equal)
+    for shard in manifest["shards"]:
+        for ep in iter_stored(out / shard["file"]):
+            i = int(ep.key.rsplit("_", 1)[1])
+            want = synthetic_episode(i, split=ep.meta["split"], success=ep.meta["success"])
+            assert ep.meta["caption"] == want.caption and ep.meta["frame_steps"] == want.frame_steps
+            assert np.abs(ep.frames().astype(int) - want.frames.astype(int)).max() <= 3
+    assert validate_dataset(out, quiet=True) == []
+
+
+def test_shards_are_byte_identical_across_runs_and_worker_counts(tmp_path):
+    a = write_dataset(toy_job(tmp_path / "a"))
+    b = write_dataset(toy_job(tmp_path / "b", workers=2))
+    assert [s["sha256"] for s in a["shards"]] == [s["sha256"] for s in b["shards"]]
+    assert (tmp_path / "a" / "manifest.json").read_text() == (tmp_path / "b" / "manifest.json").read_text()
+
+
+def test_resume_skips_completed_units_and_reproduces_the_dataset(tmp_path):
+    full = write_dataset(toy_job(tmp_path / "full"))
+    out = tmp_path / "resumed"
+    write_dataset(toy_job(out))
+    # simulate a crash: one unit's record and shards gone, a stray temporary file, no manifest
+    done = out / ".vlcdata" / "done" / "000001.json"
+    for f in json.loads(done.read_text())["files"]:
+        (out / f["file"]).unlink()
+    done.unlink()
+    (out / "manifest.json").unlink()
+    (out / ".tmp-123-train-000001.tar").write_bytes(b"partial")
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*-000000.tar")}
+    resumed = write_dataset(toy_job(out))
+    assert [s["sha256"] for s in resumed["shards"]] == [s["sha256"] for s in full["shards"]]
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*-000000.tar")} == before  # not redone
+    assert not list(out.glob(".tmp-*"))
+
+
+def test_bad_items_are_listed_and_fail_the_run_past_max_bad(tmp_path):
+    m = write_dataset(toy_job(tmp_path / "ok", payload={"bad": [1]}, max_bad=0.5))
+    assert m["rejected"] and m["rejected"][0]["reason"] == "synthetic corruption"
+    with pytest.raises(RunFailed, match="max-bad"):
+        write_dataset(toy_job(tmp_path / "fail", payload={"bad": [1, 2, 5]}, max_bad=0.05))
+    assert not (tmp_path / "fail" / "manifest.json").exists()
+
+
+def test_out_dir_with_a_different_dataset_is_refused(tmp_path):
+    out = tmp_path / "ds"
+    write_dataset(toy_job(out))
+    job = toy_job(out)
+    job.fingerprint = {"name": "other"}
+    with pytest.raises(UserError, match="different dataset"):
+        write_dataset(job)
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="not empty"):
+        write_dataset(toy_job(tmp_path / "foreign"))
+
+
+# ---- validate / card / stats CLI ------------------------------------------------------------------------------
+
+def test_validate_catches_corrupted_and_truncated_shards(tmp_path):
+    out = tmp_path / "ds"
+    m = write_dataset(toy_job(out))
+    runner = CliRunner()
+    ok = runner.invoke(app, ["validate", str(out), "--quiet"])
+    assert ok.exit_code == 0, ok.output
+    shard = out / m["shards"][0]["file"]
+    data = bytearray(shard.read_bytes())
+    data[2000] ^= 0xFF  # flip a byte inside the first JPEG
+    shard.write_bytes(bytes(data))
+    bad = runner.invoke(app, ["validate", str(out), "--quiet"])
+    assert bad.exit_code == 1 and "sha256 mismatch" in bad.output
+    shard2 = out / m["shards"][1]["file"]
+    shard2.write_bytes(shard2.read_bytes()[:3000])
+    bad = runner.invoke(app, ["validate", str(out), "--quiet"])
+    assert bad.exit_code == 1 and m["shards"][1]["file"] in bad.output
+
+
+def test_validate_on_a_non_dataset_is_a_one_line_error(tmp_path):
+    res = CliRunner().invoke(app, ["validate", str(tmp_path)])
+    assert res.exit_code == 2
+    assert res.output.strip().count("\n") == 0 and "no manifest.json" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_card_lists_tasks_splits_and_loads_as_hf_yaml(tmp_path):
+    import yaml
+
+    out = tmp_path / "ds"
+    write_dataset(toy_job(out))
+    (out / "README.md").unlink()
+    res = CliRunner().invoke(app, ["card", str(out)])
+    assert res.exit_code == 0, res.output
+    text = (out / "README.md").read_text()
+    header = yaml.safe_load(text.split("---")[1])
+    paths = {d["split"]: d["path"] for d in header["configs"][0]["data_files"]}
+    assert paths == {"train": "train-*.tar", "val": "val-*.tar"}
+    assert "| reach-v3 |" in text and "contact_sheet.png" in text
+    res = CliRunner().invoke(app, ["stats", str(out)])
+    assert res.exit_code == 0 and "12 episodes" in res.output
+
+
+def test_tar_members_have_fixed_metadata(tmp_path):
+    m = write_dataset(toy_job(tmp_path / "ds", n_units=1))
+    with tarfile.open(tmp_path / "ds" / m["shards"][0]["file"]) as tar:
+        infos = tar.getmembers()
+    assert all(i.mtime == 0 and i.uname == "" for i in infos)
+    assert infos[0].name.endswith(".json") and infos[1].name.endswith(".f000.jpg")
