@@ -189,3 +189,15 @@ def test_tar_members_have_fixed_metadata(tmp_path):
         infos = tar.getmembers()
     assert all(i.mtime == 0 and i.uname == "" for i in infos)
     assert infos[0].name.endswith(".json") and infos[1].name.endswith(".f000.jpg")
+
+
+def test_hugging_face_datasets_loads_the_shards_through_the_card(tmp_path):
+    datasets = pytest.importorskip("datasets", reason="the dev extra installs Hugging Face datasets")
+    out = tmp_path / "ds"
+    write_dataset(toy_job(out))
+    ds = datasets.load_dataset(str(out), cache_dir=str(tmp_path / "cache"))
+    assert set(ds) == {"train", "val"}
+    assert ds["train"].num_rows + ds["val"].num_rows == 12
+    row = ds["train"][0]
+    assert row["json"]["key"].startswith("synthetic_toy_") and row["f007.jpg"].size == (32, 32)
+    assert any(r["caption"] is None for r in ds["train"]["json"])  # failures keep a null caption

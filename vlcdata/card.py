@@ -12,6 +12,7 @@ from PIL import Image
 
 from vlcdata.fsutil import atomic_write_bytes, atomic_write_text
 from vlcdata.readers import StoredEpisode, iter_stored
+from vlcdata.sinks.webdataset import frame_member
 
 CARD = "README.md"
 CONTACT_SHEET = "contact_sheet.png"
@@ -58,9 +59,30 @@ def _yaml_header(manifest: dict[str, Any]) -> str:
     if manifest["storage"] == "webdataset":
         header["configs"] = [{"config_name": "default",
                               "data_files": [{"split": s, "path": pattern.format(split=s)} for s in splits]}]
+        header["dataset_info"] = {"features": _webdataset_features(manifest)}
     else:
         header["configs"] = [{"config_name": "default", "data_files": pattern}]
     return "---\n" + yaml.safe_dump(header, sort_keys=False) + "---\n"
+
+
+# Declared so `datasets.load_dataset(DIR)` does not infer types from the first sample (a failure's null caption
+# would otherwise fix the column type to null). `extra` varies by source and stays in the raw KEY.json only.
+_META_FEATURES: list[dict[str, Any]] = [
+    {"name": "key", "dtype": "string"}, {"name": "source", "dtype": "string"},
+    {"name": "dataset", "dtype": "string"}, {"name": "split", "dtype": "string"},
+    {"name": "caption", "dtype": "string"}, {"name": "success", "dtype": "bool"},
+    {"name": "task", "dtype": "string"}, {"name": "frame_steps", "sequence": "int64"},
+    {"name": "num_steps", "dtype": "int64"}, {"name": "fps", "dtype": "float64"},
+    {"name": "embodiment", "dtype": "string"}, {"name": "camera", "dtype": "string"},
+    {"name": "group", "dtype": "string"}, {"name": "num_frames", "dtype": "int64"},
+    {"name": "height", "dtype": "int64"}, {"name": "width", "dtype": "int64"},
+]
+
+
+def _webdataset_features(manifest: dict[str, Any]) -> list[dict[str, Any]]:
+    k = int(manifest.get("frames", {}).get("stored_frames") or 0)
+    return [{"name": "json", "struct": _META_FEATURES},
+            *[{"name": frame_member("", i).lstrip("."), "dtype": "image"} for i in range(k)]]
 
 
 def _size_category(n: int) -> str:
