@@ -25,6 +25,7 @@ app.add_typer(ingest_app, name="ingest")
 dataset_tools.register(app)
 # Each source registers its own command (one line per source):
 # generate_app.command("metaworld")(...), ingest_app.command("openx")(...), ...
+generate_app.command("metaworld")(__import__("vlcdata.commands.metaworld", fromlist=["_"]).generate)
 
 
 def main() -> None:

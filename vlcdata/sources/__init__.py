@@ -1,0 +1,1 @@
+"""Sources: one module per origin of episodes (simulated or ingested); each only reads and yields Episodes."""
