@@ -26,6 +26,8 @@ dataset_tools.register(app)
 # Each source registers its own command (one line per source):
 # generate_app.command("metaworld")(...), ingest_app.command("openx")(...), ...
 generate_app.command("metaworld")(__import__("vlcdata.commands.metaworld", fromlist=["_"]).generate)
+ingest_app.command("vlmbench")(__import__("vlcdata.commands.vlmbench", fromlist=["_"]).ingest_vlmbench)
+ingest_app.command("openx")(__import__("vlcdata.commands.openx", fromlist=["_"]).ingest_openx)
 
 
 def main() -> None:
