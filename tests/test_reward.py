@@ -1,0 +1,102 @@
+"""The critic as an RL reward: incremental scoring equals from-scratch scoring; normalisation; the wrapper."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from vlcmodel.checkpoint import build_critic
+from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, VLCRewardWrapper, score_video_from_scratch
+
+
+@pytest.fixture(scope="module")
+def critic():
+    torch.manual_seed(0)
+    return build_critic("tiny", image_size=32).eval()
+
+
+def _frames(n: int, size: int = 40, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.integers(0, 256, size=(n, size, size, 3), dtype=np.uint8)
+
+
+def test_incremental_scores_equal_from_scratch(critic):
+    frames = _frames(30)
+    scorer = EpisodeScorer(critic, "Open the drawer", max_steps=4)  # small buffer: exercises growth too
+    incremental = [scorer.add_frame(f) for f in frames]
+    scratch = [score_video_from_scratch(critic, "Open the drawer", frames[: t + 1]) for t in range(len(frames))]
+    np.testing.assert_allclose(incremental, scratch, rtol=1e-4, atol=1e-5)
+    # the history really matters: scores change as frames arrive, and padding (t < 12) is handled
+    assert len(set(np.round(incremental, 6))) > 10
+
+
+def test_normalizer_matches_hand_computation():
+    gamma, eps = 0.9, 1e-8
+    rewards = [1.0, -2.0, 0.5, 3.0]
+    terminated = [False, True, False, False]
+    norm = ReturnNormalizer(gamma, eps)
+    got = [norm(r, d) for r, d in zip(rewards, terminated, strict=True)]
+    # by hand: discounted returns, then the running (count-weighted) variance starting at var 1, count 1e-4
+    returns, ret = [], 0.0
+    for r, d in zip(rewards, terminated, strict=True):
+        ret = ret * gamma * (1 - d) + r
+        returns.append(ret)
+    expected = []
+    for t, r in enumerate(rewards):
+        seen = np.array(returns[: t + 1])
+        count = 1e-4 + len(seen)
+        mean = seen.sum() / count  # prior mean 0 with weight 1e-4
+        var = (1e-4 * 1.0 + ((seen - mean) ** 2).sum() + 1e-4 * mean**2) / count
+        expected.append(r / np.sqrt(var + eps))
+    np.testing.assert_allclose(got, expected, rtol=1e-9)
+
+
+def test_normalizer_matches_gymnasium():
+    from gymnasium.wrappers.utils import RunningMeanStd
+
+    rms, disc = RunningMeanStd(shape=()), np.array([0.0])
+    norm = ReturnNormalizer(0.99)
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        r, d = float(rng.normal()), bool(rng.random() < 0.1)
+        disc = disc * 0.99 * (1 - d) + r
+        rms.update(disc)
+        assert norm(r, d) == pytest.approx(r / np.sqrt(rms.var + 1e-8), rel=1e-9)
+
+
+class _ToyEnv(gym.Env):
+    """A tiny env with images: the frame brightens each step, success from step 3."""
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(-1, 1, (2,))
+        self.action_space = gym.spaces.Box(-1, 1, (1,))
+        self.t = 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return np.zeros(2, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(2, np.float32), 0.0, False, False, {"success": float(self.t >= 3)}
+
+    def frame(self):
+        return np.full((40, 40, 3), 20 * self.t, dtype=np.uint8)
+
+
+def test_wrapper_shifts_normalises_and_adds_sparse(critic):
+    toy = _ToyEnv()
+    env = VLCRewardWrapper(toy, critic, "Reach a goal", toy.frame, w_vlc=1.0, w_sparse=50.0)
+    env.reset()
+    out = [env.step(np.zeros(1)) for _ in range(6)]
+    infos = [o[4] for o in out]
+    rewards = [o[1] for o in out]
+    assert infos[0]["vlc_reward"] == 0.0 and rewards[0] == 0.0  # r_1 = 0
+    frames = np.stack([np.full((40, 40, 3), 20 * t, dtype=np.uint8) for t in range(7)])
+    raw = [score_video_from_scratch(critic, "Reach a goal", frames[: t + 2]) for t in range(6)]
+    np.testing.assert_allclose([i["vlc_score"] for i in infos], raw, rtol=1e-4, atol=1e-5)
+    norm = ReturnNormalizer(0.99)
+    expected = [norm(s - raw[0]) + 50.0 * float(t + 1 >= 3) for t, s in enumerate(raw)]
+    np.testing.assert_allclose(rewards, expected, rtol=1e-4, atol=1e-5)
