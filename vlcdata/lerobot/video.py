@@ -1,0 +1,181 @@
+"""MP4 video files for LeRobot datasets: encode a stream of frames, decode only the frames asked for.
+
+Encoding: H.264 (libx264), yuv420p, constant frame rate, pts = frame number from 0, no B-frames and
+a short GOP, so LeRobot's frame lookup (query time -> round(t * fps) -> decoded pts within 1e-4 s)
+holds exactly and a random frame costs at most GOP-1 extra decoded frames. See `GOP` for the measured
+trade-off. Decoding: PyAV, seeking to the keyframe before a target only when that is cheaper than
+decoding forward.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Sequence
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from vlcdata.errors import DataError
+from vlcdata.fsutil import tmp_path_for
+
+CODEC = "libx264"  # reported as "h264" in info.json
+# Measured on this machine (2 cores, 224x224 Meta-World-like frames, 48 stored frames per episode,
+# 12 random frames decoded per episode with `VideoFile.frames`; benchmarks/loader_formats.py --codecs):
+# see the `GOP` note in the report; GOP 2 keeps files ~40% smaller than all-intra at ~same decode cost.
+GOP = 2
+CRF = 18  # visually lossless for rendered scenes; mean abs error ~1 grey level
+PIX_FMT = "yuv420p"  # what LeRobot writes and every FFmpeg decoder reads
+
+
+class VideoEncoder:
+    """Append frames to one MP4 written under a temporary name; `close()` renames it into place."""
+
+    def __init__(self, path: Path, fps: int, *, codec: str = CODEC, gop: int = GOP, crf: int = CRF) -> None:
+        self.path = Path(path)
+        self.tmp = tmp_path_for(self.path)
+        self.fps, self.codec, self.gop, self.crf = int(fps), codec, int(gop), int(crf)
+        self.frames = 0
+        self.height = self.width = 0
+        self._container: av.container.OutputContainer | None = None
+        self._stream = None
+
+    def _open(self, height: int, width: int) -> None:
+        if height % 2 or width % 2:
+            raise ValueError(f"video frames need even height and width for {PIX_FMT}, got {height}x{width}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._container = av.open(str(self.tmp), "w", format="mp4")
+        stream = self._container.add_stream(self.codec, rate=self.fps)
+        stream.width, stream.height, stream.pix_fmt = width, height, PIX_FMT
+        stream.codec_context.time_base = Fraction(1, self.fps)
+        opts = {"g": str(self.gop), "bf": "0", "threads": "1"}
+        if self.codec in ("libx264", "libx265"):
+            opts.update({"crf": str(self.crf), "preset": "fast"})
+        elif self.codec == "libsvtav1":
+            opts = {"g": str(self.gop), "crf": str(self.crf + 12), "preset": "10"}
+        stream.options = opts
+        self._stream = stream
+        self.height, self.width = height, width
+
+    def add(self, frames: np.ndarray) -> int:
+        """Append uint8 T x H x W x 3 frames; returns the index of the first one in this file."""
+        first = self.frames
+        if self._container is None:
+            self._open(int(frames.shape[1]), int(frames.shape[2]))
+        if frames.shape[1:3] != (self.height, self.width):
+            raise ValueError(f"frame size {frames.shape[1]}x{frames.shape[2]} differs from the file's "
+                             f"{self.height}x{self.width}: every episode of a LeRobot dataset needs one size")
+        for frame in frames:
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+            vf.pts = self.frames
+            for packet in self._stream.encode(vf):
+                self._container.mux(packet)
+            self.frames += 1
+        return first
+
+    def close(self) -> Path:
+        if self._container is None:
+            raise ValueError("no frames written")
+        for packet in self._stream.encode():
+            self._container.mux(packet)
+        self._container.close()
+        with open(self.tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(self.tmp, self.path)
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            if self._container is not None:
+                self._container.close()
+        except Exception:  # noqa: BLE001 - a broken half-written file is deleted anyway
+            pass
+        self.tmp.unlink(missing_ok=True)
+
+
+class VideoFile:
+    """One open MP4 for random access by time; keeps the decode position between calls."""
+
+    def __init__(self, path: Path, max_forward: int = 2) -> None:
+        self.path = Path(path)
+        try:
+            self.container = av.open(str(self.path))
+            self.stream = self.container.streams.video[0]
+        except (av.error.FFmpegError, IndexError, OSError) as exc:
+            raise DataError(f"{self.path.name}: unreadable video ({exc})") from None
+        self.stream.thread_type = "SLICE"
+        self.stream.codec_context.thread_count = 1
+        self.time_base = float(self.stream.time_base)
+        rate = self.stream.average_rate or self.stream.guessed_rate
+        self.frame_ticks = 1.0 / (float(rate) * self.time_base) if rate else 1.0  # pts ticks per frame
+        self.max_forward = max_forward  # decode forward instead of seeking when the gap is this small (frames)
+        self._iter = None
+        self._pts = None  # pts of the last decoded frame
+
+    def _seek(self, target: int) -> None:
+        self.container.seek(max(int(target), 0), stream=self.stream, backward=True, any_frame=False)
+        self._iter = self.container.decode(self.stream)
+        self._pts = None
+
+    def _next(self) -> av.VideoFrame | None:
+        try:
+            frame = next(self._iter)
+        except StopIteration:
+            return None
+        self._pts = frame.pts
+        return frame
+
+    def frames_at(self, seconds: Sequence[float]) -> np.ndarray:
+        """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame)."""
+        targets = [round(s / self.time_base) for s in seconds]
+        half = self.frame_ticks / 2
+        found: dict[int, np.ndarray] = {}
+        try:
+            for t in sorted(set(targets)):
+                ahead = None if self._pts is None else (t - self._pts) / self.frame_ticks
+                if self._iter is None or ahead is None or ahead < 0.5 or ahead > self.max_forward + 0.5:
+                    self._seek(t)
+                while True:
+                    frame = self._next()
+                    if frame is None:
+                        raise DataError(f"{self.path.name}: no frame at {t * self.time_base:.4f} s (past the end)")
+                    if frame.pts >= t - half:
+                        break
+                if abs(frame.pts - t) > half:
+                    raise DataError(f"{self.path.name}: no frame at {t * self.time_base:.4f} s "
+                                    f"(nearest decoded at {frame.pts * self.time_base:.4f} s)")
+                found[t] = frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as exc:
+            self._iter = None
+            raise DataError(f"{self.path.name}: undecodable video ({exc})") from None
+        return np.stack([found[t] for t in targets])
+
+    def close(self) -> None:
+        self.container.close()
+
+
+class VideoCache:
+    """A few open VideoFiles (LRU): consecutive episodes usually share one concatenated MP4."""
+
+    def __init__(self, size: int = 8) -> None:
+        self.size = size
+        self._open: OrderedDict[Path, VideoFile] = OrderedDict()
+
+    def get(self, path: Path) -> VideoFile:
+        vf = self._open.pop(path, None)
+        if vf is None:
+            if not Path(path).is_file():
+                raise DataError(f"{path}: video file missing")
+            vf = VideoFile(path)
+        self._open[path] = vf
+        while len(self._open) > self.size:
+            _, old = self._open.popitem(last=False)
+            old.close()
+        return vf
+
+    def clear(self) -> None:
+        for vf in self._open.values():
+            vf.close()
+        self._open.clear()

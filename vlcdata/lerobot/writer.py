@@ -1,0 +1,358 @@
+"""LeRobot v3.0 sink: every work unit encodes one MP4, `finalize` writes the LeRobot metadata.
+
+Layout written (codebase v3.0, readable by LeRobot's `LeRobotDataset`):
+
+    videos/<video_key>/chunk-CCC/file-FFF.mp4   one per work unit (file number = unit index), its episodes
+                                                concatenated; written by the unit, atomically
+    .vlcdata/lerobot/unit-NNNNNN.json           the unit's episode records (metadata, place in the MP4,
+                                                pixel histograms for stats); written by the unit
+    data/chunk-CCC/file-FFF.parquet             per-frame rows in global order       } written by
+    meta/episodes/chunk-CCC/file-FFF.parquet    one row per episode, episodes 0..N-1  } `finalize`
+    meta/tasks.parquet, meta/stats.json         tasks (string = pandas index), stats  } from the unit
+    meta/info.json                              written last                          } records
+
+Global episode order is (split, unit, order within unit), so every split is one contiguous range in
+info.json's `splits`. `finalize` is a pure function of the unit records: rerunning it (after a crash or
+a resumed run) rewrites the same files and removes stale ones.
+
+Frames: the stored frames (K per episode, see `vlcdata.sampling.storage_indices`) are consecutive video
+frames at a nominal `fps` (default 10, one rate for the whole dataset as LeRobot requires; 10 Hz is a
+typical robot control rate, so a LeRobot viewer plays 48 stored frames in ~5 s). The true original step
+of each frame is the per-frame `frame_step` column; the source's real rate is `vlc/source_fps`.
+
+Task per episode: the caption; a failure (no caption) gets its task name instead, and the per-episode
+and per-frame `negative` flag (caption-less: use only as a negative) and `success` flag tell them apart.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from vlcdata.episode import Episode
+from vlcdata.fsutil import atomic_write_json, sha256_file, tmp_path_for
+from vlcdata.lerobot import format as fmt
+from vlcdata.lerobot.stats import array_stats, frame_histogram, histogram_stats
+from vlcdata.lerobot.video import CODEC, CRF, GOP, PIX_FMT, VideoEncoder
+
+SPLIT_ORDER = ("train", "val", "validation", "test")
+ROWS_PER_DATA_FILE = 1_000_000  # ~20k episodes of 48 frames; an episode never spans two files
+EPISODES_PER_META_FILE = 20_000
+CODEC_NAMES = {"libx264": "h264", "libx265": "hevc", "libsvtav1": "av1"}
+
+
+def staging_rel_path(unit_index: int) -> str:
+    return f"{fmt.STAGING_DIR}/unit-{unit_index:06d}.json"
+
+
+class LeRobotUnit:
+    """One work unit: its episodes go into one MP4 and one staging record."""
+
+    def __init__(self, out_dir: Path, unit_index: int, sink: LeRobotSink) -> None:
+        self.out_dir, self.unit_index, self.sink = Path(out_dir), unit_index, sink
+        self.video_rel = fmt.video_rel_path(sink.video_key, unit_index)
+        self.encoder = VideoEncoder(self.out_dir / self.video_rel, sink.fps, codec=sink.codec, gop=sink.gop,
+                                    crf=sink.crf)
+        self.episodes: list[dict[str, Any]] = []
+
+    def write(self, episode: Episode) -> None:
+        first = self.encoder.add(episode.frames)
+        self.episodes.append({
+            "meta": episode.metadata(),
+            "from_frame": first,
+            "length": episode.num_frames,
+            "hist": frame_histogram(episode.frames).tolist(),
+        })
+
+    def commit(self) -> list[dict[str, Any]]:
+        if not self.episodes:
+            self.encoder.abort()
+            return []
+        video = self.encoder.close()
+        staging = self.out_dir / staging_rel_path(self.unit_index)
+        atomic_write_json(staging, {
+            "unit": self.unit_index,
+            "video_key": self.sink.video_key,
+            "video_file": self.video_rel,
+            "fps": self.sink.fps,
+            "codec": self.sink.codec,
+            "height": self.encoder.height,
+            "width": self.encoder.width,
+            "frames": self.encoder.frames,
+            "episodes": self.episodes,
+        })
+        splits = ",".join(sorted({e["meta"]["split"] for e in self.episodes}))
+        return [
+            {"file": self.video_rel, "split": splits, "sha256": sha256_file(video), "bytes": video.stat().st_size,
+             "episodes": len(self.episodes), "role": "video"},
+            {"file": staging_rel_path(self.unit_index), "split": splits, "sha256": sha256_file(staging),
+             "bytes": staging.stat().st_size, "episodes": 0, "role": "staging"},
+        ]
+
+    def abort(self) -> None:
+        self.encoder.abort()
+
+
+def _split_rank(split: str) -> tuple[int, str]:
+    return (SPLIT_ORDER.index(split) if split in SPLIT_ORDER else len(SPLIT_ORDER), split)
+
+
+def load_unit_records(out_dir: Path, records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The staging records of all units, in unit order."""
+    units = []
+    for rec in sorted(records, key=lambda r: r["index"]):
+        for f in rec["files"]:
+            if f.get("role") == "staging":
+                units.append(json.loads((Path(out_dir) / f["file"]).read_text()))
+    return units
+
+
+def _write_parquet(path: Path, table: pa.Table) -> None:
+    """Atomic parquet write (temporary name, fsync, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path_for(path)
+    try:
+        pq.write_table(table, tmp, compression="snappy")
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def tasks_table(tasks: list[str]) -> pa.Table:
+    """meta/tasks.parquet as pandas writes it: the task string is the (unnamed) index."""
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
+                      "__index_level_0__": pa.array(tasks, pa.string())})
+    pandas_meta = {
+        "index_columns": ["__index_level_0__"],
+        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                            "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+             "metadata": None},
+            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object",
+             "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+def _hf_metadata(features: dict[str, dict[str, Any]], columns: list[str]) -> bytes:
+    """The `huggingface` schema metadata (datasets.Features) LeRobot's own writer puts on data files."""
+    hf = {name: {"dtype": features[name]["dtype"], "_type": "Value"} for name in columns}
+    return json.dumps({"info": {"features": hf}}).encode()
+
+
+def _cleanup_stale(out_dir: Path, pattern_dir: str, keep: set[str]) -> None:
+    base = out_dir / pattern_dir
+    if not base.is_dir():
+        return
+    for p in base.glob("*/*.parquet"):
+        if p.relative_to(out_dir).as_posix() not in keep:
+            p.unlink()
+
+
+class LeRobotSink:
+    """Writes a LeRobot v3.0 dataset (see the module docstring for the layout)."""
+
+    name = "lerobot"
+
+    def __init__(self, fps: int = 10, video_key: str = fmt.DEFAULT_VIDEO_KEY, codec: str = CODEC, gop: int = GOP,
+                 crf: int = CRF, robot_type: str | None = None) -> None:
+        if int(fps) != fps or fps < 1:
+            raise ValueError(f"fps must be a positive integer (LeRobot stores one int rate), got {fps}")
+        if "/" in video_key or not video_key:
+            raise ValueError(f"video_key {video_key!r} must be a non-empty name without '/'")
+        self.fps, self.video_key, self.codec, self.gop, self.crf = int(fps), video_key, codec, gop, crf
+        self.robot_type = robot_type
+
+    def open_unit(self, out_dir: Path, unit_index: int) -> LeRobotUnit:
+        return LeRobotUnit(out_dir, unit_index, self)
+
+    # ---- finalize: merge unit records into the LeRobot metadata ----
+    def finalize(self, out_dir: Path, records: list[dict[str, Any]]) -> None:
+        out_dir = Path(out_dir)
+        units = load_unit_records(out_dir, records)
+        eps = [(u, e) for u in units for e in u["episodes"]]
+        eps.sort(key=lambda ue: _split_rank(ue[1]["meta"]["split"]))  # stable: unit order kept within a split
+        if not eps:
+            raise ValueError("no episodes to write: a LeRobot dataset needs at least one")
+        sizes = {(u["height"], u["width"]) for u, _ in eps}
+        if len(sizes) > 1:
+            raise ValueError(f"episodes have different frame sizes {sorted(sizes)}: a LeRobot dataset needs one")
+        keys = {u["video_key"] for u, _ in eps}
+        if len(keys) > 1:
+            raise ValueError(f"units used different video keys {sorted(keys)}")
+        height, width = sizes.pop()
+        fps = units[0]["fps"]
+        video_key = keys.pop()
+
+        tasks: list[str] = []
+        task_index: dict[str, int] = {}
+        for _, e in eps:
+            t = episode_task(e["meta"])
+            if t not in task_index:
+                task_index[t] = len(tasks)
+                tasks.append(t)
+
+        features = self._features(video_key, height, width, fps, units[0]["codec"])
+        data_files, ep_rows, frame_cols = self._data(eps, task_index, fps)
+        keep_data = set()
+        for file_no, (start, stop) in enumerate(data_files):
+            chunk, file = fmt.chunk_file(file_no)
+            rel = fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
+            table = pa.table({k: pa.array(v[start:stop]) for k, v in frame_cols.items()})
+            table = table.cast(pa.schema([(k, _arrow_type(features[k]["dtype"])) for k in frame_cols]))
+            table = table.replace_schema_metadata({b"huggingface": _hf_metadata(features, list(frame_cols))})
+            _write_parquet(out_dir / rel, table)
+            keep_data.add(rel)
+        _cleanup_stale(out_dir, "data", keep_data)
+
+        ep_stats = [self._episode_stats(u, e, row, frame_cols, video_key) for (u, e), row in zip(eps, ep_rows,
+                                                                                               strict=True)]
+        keep_meta = set()
+        for file_no, start in enumerate(range(0, len(eps), EPISODES_PER_META_FILE)):
+            chunk, file = fmt.chunk_file(file_no)
+            rel = fmt.EPISODES_PATH.format(chunk_index=chunk, file_index=file)
+            stop = min(start + EPISODES_PER_META_FILE, len(eps))
+            rows = [self._episode_row(eps[i], i, ep_rows[i], ep_stats[i], video_key, fps, (chunk, file))
+                    for i in range(start, stop)]
+            _write_parquet(out_dir / rel, pa.Table.from_pylist(rows))
+            keep_meta.add(rel)
+        _cleanup_stale(out_dir, fmt.EPISODES_DIR, keep_meta)
+
+        _write_parquet(out_dir / fmt.TASKS, tasks_table(tasks))
+        atomic_write_json(out_dir / fmt.STATS, self._dataset_stats(eps, frame_cols, video_key))
+        atomic_write_json(out_dir / fmt.INFO, self._info(eps, tasks, features, fps))
+
+    def _features(self, video_key: str, height: int, width: int, fps: int, codec: str) -> dict[str, Any]:
+        video = {
+            "dtype": "video", "shape": [height, width, 3], "names": ["height", "width", "channels"],
+            "info": {"video.height": height, "video.width": width, "video.codec": CODEC_NAMES.get(codec, codec),
+                     "video.pix_fmt": PIX_FMT, "video.is_depth_map": False, "video.fps": fps,
+                     "video.channels": 3, "has_audio": False},
+        }
+        return {video_key: video, **fmt.VLC_FRAME_FEATURES, **fmt.REQUIRED_FEATURES}
+
+    def _data(self, eps: list, task_index: dict[str, int], fps: int):
+        """Per-frame columns in global order, each episode's row range, and the data-file row ranges."""
+        cols: dict[str, list[np.ndarray]] = {k: [] for k in ("timestamp", "frame_index", "episode_index", "index",
+                                                             "task_index", "frame_step", "success", "negative")}
+        ep_rows, files = [], []
+        row, file_start = 0, 0
+        for g, (_, e) in enumerate(eps):
+            n = e["length"]
+            if row - file_start + n > ROWS_PER_DATA_FILE and row > file_start:
+                files.append((file_start, row))
+                file_start = row
+            meta = e["meta"]
+            fi = np.arange(n, dtype=np.int64)
+            cols["timestamp"].append((fi / fps).astype(np.float32))
+            cols["frame_index"].append(fi)
+            cols["episode_index"].append(np.full(n, g, np.int64))
+            cols["index"].append(np.arange(row, row + n, dtype=np.int64))
+            cols["task_index"].append(np.full(n, task_index[episode_task(meta)], np.int64))
+            cols["frame_step"].append(np.asarray(meta["frame_steps"], np.int64))
+            cols["success"].append(np.full(n, bool(meta["success"])))
+            cols["negative"].append(np.full(n, meta["caption"] is None))
+            ep_rows.append((row, row + n, len(files)))
+            row += n
+        files.append((file_start, row))
+        return files, ep_rows, {k: np.concatenate(v) for k, v in cols.items()}
+
+    @staticmethod
+    def _episode_stats(unit, e, row, frame_cols, video_key) -> dict[str, dict[str, Any]]:
+        start, stop, _ = row
+        stats = {k: array_stats(v[start:stop]) for k, v in frame_cols.items()}
+        stats[video_key] = histogram_stats(np.asarray(e["hist"]), e["length"])
+        return stats
+
+    def _episode_row(self, ue, g, row, stats, video_key, fps, meta_file) -> dict[str, Any]:
+        unit, e = ue
+        meta = e["meta"]
+        start, stop, data_file = row
+        d_chunk, d_file = fmt.chunk_file(data_file)
+        v_chunk, v_file = fmt.chunk_file(unit["unit"])
+        out: dict[str, Any] = {
+            "episode_index": g,
+            "tasks": [episode_task(meta)],
+            "length": e["length"],
+            "data/chunk_index": d_chunk,
+            "data/file_index": d_file,
+            "dataset_from_index": start,
+            "dataset_to_index": stop,
+            f"videos/{video_key}/chunk_index": v_chunk,
+            f"videos/{video_key}/file_index": v_file,
+            f"videos/{video_key}/from_timestamp": e["from_frame"] / fps,
+            f"videos/{video_key}/to_timestamp": (e["from_frame"] + e["length"]) / fps,
+        }
+        for feat, st in stats.items():
+            for k, v in st.items():
+                out[f"stats/{feat}/{k}"] = v
+        out["meta/episodes/chunk_index"], out["meta/episodes/file_index"] = meta_file
+        out.update({
+            "success": bool(meta["success"]),
+            "negative": meta["caption"] is None,
+            "vlc/key": meta["key"],
+            "vlc/caption": meta["caption"],
+            "vlc/task": meta["task"],
+            "vlc/split": meta["split"],
+            "vlc/frame_steps": [int(s) for s in meta["frame_steps"]],
+            "vlc/num_steps": int(meta["num_steps"]),
+            "vlc/source_fps": float(meta["fps"]),
+            "vlc/dataset": meta["dataset"],
+            "vlc/source": meta["source"],
+            "vlc/embodiment": meta["embodiment"],
+            "vlc/camera": meta["camera"],
+            "vlc/group": meta.get("group"),
+            "vlc/extra": json.dumps(meta.get("extra") or {}, sort_keys=True),
+        })
+        return out
+
+    @staticmethod
+    def _dataset_stats(eps, frame_cols, video_key) -> dict[str, Any]:
+        stats = {k: array_stats(v) for k, v in frame_cols.items()}
+        hist = np.sum([np.asarray(e["hist"]) for _, e in eps], axis=0)
+        stats[video_key] = histogram_stats(hist, sum(e["length"] for _, e in eps))
+        return stats
+
+    def _info(self, eps, tasks, features, fps) -> dict[str, Any]:
+        splits: dict[str, list[int]] = {}
+        for g, (_, e) in enumerate(eps):
+            s = e["meta"]["split"]
+            splits.setdefault(s, [g, g])[1] = g + 1
+        robot = self.robot_type or ",".join(sorted({e["meta"]["embodiment"] for _, e in eps}))
+        return {
+            "codebase_version": fmt.CODEBASE_VERSION,
+            "robot_type": robot,
+            "total_episodes": len(eps),
+            "total_frames": sum(e["length"] for _, e in eps),
+            "total_tasks": len(tasks),
+            "chunks_size": fmt.CHUNKS_SIZE,
+            "data_files_size_in_mb": fmt.DATA_FILE_SIZE_MB,
+            "video_files_size_in_mb": fmt.VIDEO_FILE_SIZE_MB,
+            "fps": fps,
+            "splits": {s: f"{a}:{b}" for s, (a, b) in splits.items()},
+            "data_path": fmt.DATA_PATH,
+            "video_path": fmt.VIDEO_PATH,
+            "features": features,
+        }
+
+
+def episode_task(meta: dict[str, Any]) -> str:
+    """The LeRobot task string of an episode: its caption, or its task name for a caption-less failure."""
+    return meta["caption"] if meta["caption"] is not None else meta["task"]
+
+
+def _arrow_type(dtype: str) -> pa.DataType:
+    return {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}[dtype]
