@@ -225,6 +225,15 @@ def test_restricted_unpickler_reads_every_protocol_and_both_module_names():
             np.testing.assert_array_equal(demo.random_seed[1], np.random.RandomState(3).get_state()[1])
 
 
+def test_restricted_unpickler_reads_a_demo_rewritten_by_vlmbench_loader():
+    """VLM_dataset re-pickles a Demo with its ObservationConfig (CameraConfig, noise models, RenderMode)."""
+    for protocol in (2, 5):
+        demo = loads_restricted(demo_bytes(num_obs=3, instructions=["Grasp the star."], with_config=True,
+                                           protocol=protocol))
+        cam = demo.observation_config.front_camera
+        assert cam.render_mode._args == (2,) and cam.image_size == (360, 360) and len(demo) == 3
+
+
 @pytest.mark.parametrize("payload", [
     "os.system", "subprocess.Popen", "builtins.eval", "builtins.getattr", "importlib.import_module",
 ])

@@ -60,9 +60,63 @@ def fake_rlbench_modules(flavor: str = "amsolver") -> Iterator[tuple[type, type]
             sys.modules.pop(n, None)
 
 
+@contextmanager
+def fake_config_modules(flavor: str = "amsolver") -> Iterator[type]:
+    """`{flavor}.observation_config`, `{flavor}.noise_model` and `pyrep.const.RenderMode` while pickling.
+
+    Yields a factory of the ObservationConfig that VLMbench's VLM_dataset stores on a Demo it rewrites.
+    """
+    import enum
+
+    names = [f"{flavor}.observation_config", f"{flavor}.noise_model", "pyrep", "pyrep.const"]
+    assert not any(n in sys.modules for n in names)
+
+    class RenderMode(enum.Enum):
+        OPENGL = 1
+        OPENGL3 = 2
+
+    class Identity:
+        pass
+
+    class CameraConfig:
+        def __init__(self):
+            self.rgb, self.rgb_noise, self.render_mode = True, Identity(), RenderMode.OPENGL3
+            self.image_size = (360, 360)
+
+    class ObservationConfig:
+        def __init__(self):
+            self.front_camera, self.wrist_camera = CameraConfig(), CameraConfig()
+            self.joint_positions_noise, self.gripper_open = Identity(), True
+
+    placed = {f"{flavor}.observation_config": [ObservationConfig, CameraConfig],
+              f"{flavor}.noise_model": [Identity], "pyrep.const": [RenderMode]}
+    modules = {n: types.ModuleType(n) for n in names}
+    for mod, classes in placed.items():
+        for cls in classes:
+            cls.__module__ = mod
+            cls.__qualname__ = cls.__name__
+            setattr(modules[mod], cls.__name__, cls)
+    sys.modules.update(modules)
+    try:
+        yield ObservationConfig
+    finally:
+        for n in names:
+            sys.modules.pop(n, None)
+
+
 def demo_bytes(*, num_obs: int, instructions, seed: int = 0, flavor: str = "amsolver", protocol: int = 5,
-               extra_misc=None) -> bytes:
-    """A pickled Demo as VLMbench's generator writes it (images set to None, low-dim arrays kept)."""
+               extra_misc=None, with_config: bool = False) -> bytes:
+    """A pickled Demo as VLMbench's generator writes it (images set to None, low-dim arrays kept).
+
+    with_config: as VLMbench's data loader rewrites it (an `observation_config` attribute added).
+    """
+    if with_config:
+        with fake_config_modules(flavor) as config_cls:
+            return _demo_bytes(num_obs, instructions, seed, flavor, protocol, extra_misc, config_cls())
+    return _demo_bytes(num_obs, instructions, seed, flavor, protocol, extra_misc, None)
+
+
+def _demo_bytes(num_obs, instructions, seed, flavor, protocol, extra_misc, config) -> bytes:
     rng = np.random.default_rng(seed)
     with fake_rlbench_modules(flavor) as (Demo, Observation):
         observations = []
@@ -81,6 +135,8 @@ def demo_bytes(*, num_obs: int, instructions, seed: int = 0, flavor: str = "amso
         demo = Demo(observations, random_seed=np.random.RandomState(seed).get_state())
         if instructions is not None:
             demo.high_level_instructions = instructions
+        if config is not None:
+            demo.observation_config = config
         return pickle.dumps(demo, protocol=protocol)
 
 

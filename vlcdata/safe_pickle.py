@@ -4,7 +4,8 @@ A pickle can call any importable function while it loads (`os.system`, `subproce
 file from elsewhere must never reach `pickle.load`. `load_demo` uses a restricted unpickler whose
 `find_class` knows a short allowlist:
 
-- the demo classes (`Demo`, `Observation`, observation/camera configs, PyRep's `RenderMode`) under
+- the demo classes (`Demo`, `Observation`, the observation/camera configs and noise models VLMbench's
+  data loader adds when it rewrites a pickle, PyRep's `RenderMode`) under
   both VLMbench's module names (`amsolver.*`) and RLBench's (`rlbench.*`), mapped to inert stand-ins
   defined here: they only store the attributes the pickle gives them;
 - the numpy helpers that rebuild arrays, dtypes and scalars (`numpy._core.*` and the numpy 1.x
@@ -92,6 +93,12 @@ class CameraConfig(StandIn):
     _stand_in_for = "CameraConfig"
 
 
+class NoiseModel(StandIn):
+    """Stand-in for the configs' noise models (`Identity`, `GaussianNoise`)."""
+
+    _stand_in_for = "NoiseModel"
+
+
 class RenderMode(StandIn):
     """PyRep's RenderMode enum member, kept as its raw value in `_args`."""
 
@@ -103,6 +110,9 @@ _STAND_INS: dict[str, type[StandIn]] = {
     "backend.observation.Observation": Observation,
     "observation_config.ObservationConfig": ObservationConfig,
     "observation_config.CameraConfig": CameraConfig,
+    "noise_model.NoiseModel": NoiseModel,
+    "noise_model.Identity": NoiseModel,
+    "noise_model.GaussianNoise": NoiseModel,
 }
 
 

@@ -44,11 +44,11 @@ def ingest_vlmbench(
 ) -> None:
     """Convert VLMbench (RLBench-layout) episodes into WebDataset shards or a LeRobot dataset.
 
-    Successes become captioned videos (caption = the first of the Demo's high_level_instructions);
-    fail cases become negatives (no caption, success false). All episodes of one variation folder share
-    a `group` id: the paper's test groups, for group accuracy. low_dim_obs.pkl files are read with a
-    restricted unpickler (no RLBench import, no code from the file runs); bad episodes are skipped and
-    listed in manifest.json. One work unit per variation folder: interrupted runs resume.
+    Successes are captioned with the first of their Demo's high_level_instructions.
+    Fail cases become negatives: no caption, success false.
+    All episodes of one variation folder share a group id (the paper's test groups, for group accuracy).
+    low_dim_obs.pkl is read with a restricted unpickler: RLBench is not imported and no code in the file runs.
+    Bad episodes are skipped and listed in manifest.json; an interrupted run resumes.
 
     Examples:
 
