@@ -1,0 +1,1 @@
+"""`vlcmodel`: the Video-Language Critic (model, objectives, streaming trainer, scorer)."""

@@ -1,0 +1,1 @@
+"""One module per `vlcmodel` command: argument parsing only; the work lives in vlcmodel.*."""

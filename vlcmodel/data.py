@@ -1,0 +1,291 @@
+"""Streaming training/validation batches from WebDataset shards or a LeRobot v3.0 dataset.
+
+Nothing is loaded into memory as a whole: shards stream through `webdataset` (globs, brace lists,
+local paths or URLs / `pipe:`), split by node (rank) and by DataLoader worker, through a shuffle
+buffer. Each sample keeps its JPEGs encoded until its 12 frame positions are chosen (shared
+`vlcdata.sampling` policies over the DISTINCT stored frames), and only those are decoded. Augmentation
+draws one set of random parameters per video and applies it to all its frames.
+
+Determinism and resume: the stream is a pure function of (seed, epoch, rank, worker); the random
+frames and augmentation of a sample come from a seed derived from (seed, epoch, key). Batches are
+formed inside the workers and the DataLoader hands them out round-robin, so "the first N batches of a
+rank" is reproducible and a resumed run skips exactly those (without decoding them).
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import itertools
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset
+
+from vlcdata import sampling
+from vlcdata.errors import UserError
+from vlcdata.readers import decode_jpeg
+from vlcmodel.preprocess import frames_to_pixels, normalize
+
+
+def expand_shards(spec: str | list[str]) -> list[str]:
+    """Shard URLs from globs, brace lists (`train-{000000..000009}.tar`), URLs; several joined by '::' or a list."""
+    import webdataset as wds
+
+    parts = spec if isinstance(spec, list) else [p for p in str(spec).split("::") if p]
+    urls: list[str] = []
+    for part in parts:
+        for url in wds.shardlists.expand_urls(part):
+            if "://" not in url and not url.startswith("pipe:") and any(ch in url for ch in "*?["):
+                urls.extend(sorted(glob.glob(os.path.expanduser(url))))
+            else:
+                urls.append(url)
+    return urls
+
+
+def distinct_positions(meta: dict[str, Any], num_stored: int) -> np.ndarray:
+    """Stored positions that hold distinct original steps (short episodes store repeated steps)."""
+    steps = meta.get("frame_steps")
+    if not steps or len(steps) != num_stored:
+        return np.arange(num_stored, dtype=np.int64)
+    _, first = np.unique(np.asarray(steps, dtype=np.int64), return_index=True)
+    return np.sort(first).astype(np.int64)
+
+
+def sample_seed(seed: int, epoch: int, key: str) -> int:
+    digest = hashlib.blake2b(f"{seed}/{epoch}/{key}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & 0x7FFFFFFF
+
+
+def build_augment(image_size: int, num_frames: int) -> Any:
+    """One albumentations pipeline whose random parameters are shared by all frames of a video."""
+    import albumentations as A
+
+    targets = {f"image{i}": "image" for i in range(1, num_frames)}
+    return A.Compose(
+        [
+            A.RandomResizedCrop(size=(image_size, image_size), scale=(0.7, 1.0), ratio=(0.9, 1.1)),
+            A.ColorJitter(brightness=0.2, contrast=0.2, saturation=0.2, hue=0.02, p=0.8),
+            A.Affine(rotate=(-5, 5), p=0.5),
+        ],
+        additional_targets=targets,
+    )
+
+
+@dataclass
+class StreamSettings:
+    """How items become training/validation samples."""
+
+    image_size: int
+    num_frames: int = sampling.NUM_FRAMES
+    train: bool = True  # random intervals + augmentation; False: linspace, no augmentation
+    augment: bool = True
+    seed: int = 0
+
+
+class SampleMaker:
+    """(metadata, frame fetcher) -> one sample dict; shared by the WebDataset and LeRobot streams."""
+
+    def __init__(self, settings: StreamSettings) -> None:
+        self.s = settings
+        self._augment = None
+
+    def choose(self, meta: dict[str, Any], num_stored: int, epoch: int) -> tuple[np.ndarray, np.ndarray]:
+        distinct = distinct_positions(meta, num_stored)
+        if self.s.train:
+            rng = np.random.default_rng(sample_seed(self.s.seed, epoch, str(meta.get("key"))))
+            idx, mask = sampling.train_indices(len(distinct), self.s.num_frames, rng)
+        else:
+            idx, mask = sampling.eval_indices(len(distinct), self.s.num_frames)
+        return distinct[idx], mask
+
+    def pixels(self, frames: np.ndarray, seed: int) -> torch.Tensor:
+        s = self.s.image_size
+        if not (self.s.train and self.s.augment):
+            return frames_to_pixels(frames, s)
+        if self._augment is None:
+            self._augment = build_augment(s, self.s.num_frames)
+        self._augment.set_random_seed(seed)
+        out = self._augment(image=frames[0], **{f"image{i}": frames[i] for i in range(1, len(frames))})
+        stack = np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))])
+        x = torch.from_numpy(stack).permute(0, 3, 1, 2).float().div_(255.0)
+        return normalize(x)
+
+    def make(self, meta: dict[str, Any], num_stored: int, fetch: Any, epoch: int) -> dict[str, Any]:
+        positions, mask = self.choose(meta, num_stored, epoch)
+        uniq, inverse = np.unique(positions, return_inverse=True)
+        frames = fetch(uniq)[inverse]  # decode each selected position once (padding repeats the last)
+        steps = meta.get("frame_steps") or list(range(num_stored))
+        caption = meta.get("caption")
+        return {
+            "pixels": self.pixels(frames, sample_seed(self.s.seed + 1, epoch, str(meta.get("key")))),
+            "mask": torch.from_numpy(mask),
+            "caption": caption if caption else None,
+            "success": bool(meta.get("success", False)),
+            "key": str(meta.get("key")),
+            "task": str(meta.get("task", "")),
+            "steps": torch.as_tensor([int(steps[p]) for p in positions], dtype=torch.long),
+        }
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        "pixels": torch.stack([s["pixels"] for s in samples]),
+        "mask": torch.stack([s["mask"] for s in samples]),
+        "caption": [s["caption"] for s in samples],
+        "success": torch.tensor([s["success"] for s in samples]),
+        "key": [s["key"] for s in samples],
+        "task": [s["task"] for s in samples],
+        "steps": torch.stack([s["steps"] for s in samples]),
+    }
+
+
+def _worker() -> tuple[int, int]:
+    info = torch.utils.data.get_worker_info()
+    return (0, 1) if info is None else (info.id, info.num_workers)
+
+
+def _batches_before(start_batches: int, worker: int, num_workers: int) -> int:
+    """How many of a rank's first `start_batches` batches came from `worker` (round-robin hand-out)."""
+    return max(0, (start_batches - worker + num_workers - 1) // num_workers)
+
+
+class _BatchStream(IterableDataset):
+    """Common part: epochs (infinite when repeat), skip for resume, decode, batch inside the worker."""
+
+    def __init__(self, settings: StreamSettings, batch_size: int, repeat: bool, start_batches: int = 0) -> None:
+        super().__init__()
+        self.settings = settings
+        self.batch_size = batch_size
+        self.repeat = repeat
+        self.start_batches = start_batches
+
+    def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        maker = SampleMaker(self.settings)
+        worker, num_workers = _worker()
+        # A resumed loader hands its first batch out from worker 0, which must continue where the worker
+        # that produced batch `start_batches` stopped: rotate the logical worker ids accordingly.
+        worker = (worker + self.start_batches) % num_workers
+        if torch.utils.data.get_worker_info() is not None:
+            os.environ["WORKER"], os.environ["NUM_WORKERS"] = str(worker), str(num_workers)  # read by webdataset
+        skip = _batches_before(self.start_batches, worker, num_workers) * self.batch_size
+        batch: list[dict[str, Any]] = []
+        for epoch in itertools.count() if self.repeat else [0]:
+            produced = False
+            for meta, num_stored, fetch in self.items(epoch):
+                produced = True
+                if skip > 0:
+                    skip -= 1
+                    continue
+                batch.append(maker.make(meta, num_stored, fetch, epoch))
+                if len(batch) == self.batch_size:
+                    yield collate(batch)
+                    batch = []
+            if not produced:
+                return  # this worker holds no data (fewer shards than workers)
+        if batch:
+            yield collate(batch)
+
+
+class ShardStream(_BatchStream):
+    """Batches from WebDataset shards (see the module docstring)."""
+
+    def __init__(self, urls: list[str], settings: StreamSettings, batch_size: int, *, repeat: bool = True,
+                 split_nodes: bool = True, shuffle_buffer: int = 256, start_batches: int = 0) -> None:
+        super().__init__(settings, batch_size, repeat, start_batches)
+        if not urls:
+            raise UserError("no shards matched")
+        self.urls = list(urls)
+        self.split_nodes = split_nodes
+        self.shuffle_buffer = shuffle_buffer if settings.train else 0
+
+    def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
+        import webdataset as wds
+
+        urls = list(self.urls)
+        if self.settings.train:
+            np.random.default_rng([self.settings.seed, epoch]).shuffle(urls)  # same order on every rank
+        src: Iterator[dict[str, Any]] = iter({"url": u} for u in urls)
+        if self.split_nodes:
+            src = wds.split_by_node(src)
+        src = wds.split_by_worker(src)
+        samples = wds.tariterators.tarfile_samples(src)
+        if self.shuffle_buffer > 1:
+            rank, _, worker, _ = wds.utils.pytorch_worker_info()
+            seed = sample_seed(self.settings.seed, epoch, f"shuffle/{rank}/{worker}")
+            samples = wds.filters._shuffle(iter(samples), self.shuffle_buffer, min(64, self.shuffle_buffer),
+                                           seed=seed)
+        for sample in samples:
+            if "json" not in sample:
+                continue
+            meta = json.loads(sample["json"])
+            exts = sorted(k for k in sample if k.startswith("f") and k.endswith(".jpg"))
+
+            def fetch(positions: np.ndarray, sample: dict[str, Any] = sample, exts: list[str] = exts) -> np.ndarray:
+                return np.stack([decode_jpeg(sample[exts[int(p)]]) for p in positions])
+
+            yield meta, len(exts), fetch
+
+
+class LeRobotStream(_BatchStream):
+    """Batches from a LeRobot v3.0 dataset via `vlcdata.lerobot.reader.LeRobotEpisodes` (random access).
+
+    Episodes are permuted per epoch (same permutation on every rank), then split by rank and worker.
+    """
+
+    def __init__(self, root: str, settings: StreamSettings, batch_size: int, *, camera: str | None = None,
+                 repeat: bool = True, split_nodes: bool = True, splits: tuple[str, ...] | None = None,
+                 start_batches: int = 0) -> None:
+        super().__init__(settings, batch_size, repeat, start_batches)
+        self.root, self.camera, self.split_nodes, self.splits = root, camera, split_nodes, splits
+        self._episodes: Any = None
+
+    def _open(self) -> Any:
+        if self._episodes is None:
+            try:
+                from vlcdata.lerobot.reader import LeRobotEpisodes
+            except ImportError as exc:
+                raise UserError(f"the LeRobot reader is not available ({exc})") from None
+            self._episodes = LeRobotEpisodes(self.root, camera=self.camera)
+        return self._episodes
+
+    def __getstate__(self) -> dict[str, Any]:  # workers reopen the dataset themselves
+        return {**self.__dict__, "_episodes": None}
+
+    def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
+        import webdataset as wds
+
+        eps = self._open()
+        order = np.arange(len(eps))
+        if self.settings.train:
+            np.random.default_rng([self.settings.seed, epoch]).shuffle(order)
+        rank, world, worker, num_workers = wds.utils.pytorch_worker_info()
+        if self.split_nodes:
+            order = order[rank::world]
+        order = order[worker::num_workers]
+        for i in order:
+            meta = eps.meta(int(i))
+            if self.splits and meta.get("split") not in self.splits:
+                continue
+            n = int(meta.get("num_frames") or len(meta.get("frame_steps") or []))
+
+            def fetch(positions: np.ndarray, i: int = int(i)) -> np.ndarray:
+                return np.asarray(eps.frames(i, [int(p) for p in positions]))
+
+            yield meta, n, fetch
+
+
+def make_loader(stream: IterableDataset, workers: int) -> DataLoader:
+    """A DataLoader over batches made in the workers; spawn context (fork + decoders can hang)."""
+    kwargs: dict[str, Any] = {}
+    if workers > 0:
+        kwargs = {"multiprocessing_context": "spawn", "persistent_workers": False, "prefetch_factor": 2}
+    return DataLoader(stream, batch_size=None, num_workers=workers, pin_memory=torch.cuda.is_available(), **kwargs)

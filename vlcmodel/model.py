@@ -1,0 +1,199 @@
+"""The critic S(v_1:t, c): CLIP frame features + caption feature -> causal temporal transformer -> score per step.
+
+The temporal transformer sees `[caption, frame_1 .. frame_T]` with learned temporal position and type
+embeddings (CLIP4Clip's "tight" aggregation) and a causal mask, so frame t attends to the caption and
+frames <= t only: one forward pass gives the score of every prefix, and the score at t is exactly the
+score of the video cut at t. That is what lets the RL reward run the temporal part alone on cached
+per-frame features. This module knows tensors, not files (see `vlcmodel.checkpoint`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+@dataclass
+class CriticConfig:
+    """Everything needed to rebuild the architecture (JSON-serialisable; weights live elsewhere)."""
+
+    clip: str = "tiny"  # "tiny" or the hub id / local dir the backbones came from (provenance)
+    embed_dim: int = 512  # CLIP projection width = temporal transformer width
+    temporal_layers: int = 4
+    temporal_heads: int = 8
+    max_frames: int = 12
+    image_size: int = 224
+    text_tower: str | None = None  # HF text-encoder dir used instead of CLIP's text model (provenance)
+    text_kind: str = "clip"  # "clip": CLIPTextModelWithProjection; "hf": AutoModel + mean pooling + linear
+    max_text_len: int = 32
+    vision_config: dict[str, Any] = field(default_factory=dict)  # CLIPVisionConfig.to_dict()
+    text_config: dict[str, Any] = field(default_factory=dict)  # CLIPTextConfig or the HF text config
+    pretrained_vision: bool = False  # weights came from a checkpoint (-> the small learning rate)
+    pretrained_text: bool = False
+    init_logit_scale: float = math.log(1 / 0.07)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CriticConfig:
+        known = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        return cls(**known)
+
+
+class TemporalBlock(nn.Module):
+    """A pre-LN transformer block with CLIP's parameter names (so CLIP text blocks load into it)."""
+
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        if width % heads:
+            raise ValueError(f"temporal width {width} is not divisible by {heads} heads")
+        self.heads = heads
+        self.self_attn = nn.Module()
+        self.self_attn.q_proj = nn.Linear(width, width)
+        self.self_attn.k_proj = nn.Linear(width, width)
+        self.self_attn.v_proj = nn.Linear(width, width)
+        self.self_attn.out_proj = nn.Linear(width, width)
+        self.layer_norm1 = nn.LayerNorm(width)
+        self.mlp = nn.Module()
+        self.mlp.fc1 = nn.Linear(width, 4 * width)
+        self.mlp.fc2 = nn.Linear(4 * width, width)
+        self.layer_norm2 = nn.LayerNorm(width)
+
+    def forward(self, x: Tensor, attn_bias: Tensor) -> Tensor:
+        b, n, d = x.shape
+        h = self.layer_norm1(x)
+        a = self.self_attn
+
+        def split(t: Tensor) -> Tensor:
+            return t.view(b, n, self.heads, d // self.heads).transpose(1, 2)
+
+        out = F.scaled_dot_product_attention(split(a.q_proj(h)), split(a.k_proj(h)), split(a.v_proj(h)),
+                                             attn_mask=attn_bias)
+        x = x + a.out_proj(out.transpose(1, 2).reshape(b, n, d))
+        h = self.mlp.fc1(self.layer_norm2(x))
+        h = h * torch.sigmoid(1.702 * h)  # quick_gelu, as in CLIP
+        return x + self.mlp.fc2(h)
+
+
+class HFTextTower(nn.Module):
+    """Any Hugging Face text encoder (e.g. MiniLM): mean-pooled last hidden state -> linear to embed_dim."""
+
+    def __init__(self, encoder: nn.Module, embed_dim: int) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.projection = nn.Linear(encoder.config.hidden_size, embed_dim, bias=False)
+
+    def forward(self, input_ids: Tensor, attention_mask: Tensor) -> Tensor:
+        hidden = self.encoder(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
+        m = attention_mask.unsqueeze(-1).to(hidden.dtype)
+        return self.projection((hidden * m).sum(1) / m.sum(1).clamp(min=1.0))
+
+
+class VideoLanguageCritic(nn.Module):
+    """S(v_1:t, c) for every t in one pass. Build it with `vlcmodel.checkpoint.build_critic`."""
+
+    def __init__(self, config: CriticConfig, vision: nn.Module, text: nn.Module, tokenizer: Any) -> None:
+        super().__init__()
+        self.config = config
+        self.image_size = int(config.image_size)
+        self.vision = vision  # CLIPVisionModelWithProjection
+        self.text = text  # CLIPTextModelWithProjection or HFTextTower
+        self.tokenizer = tokenizer
+        d = config.embed_dim
+        self.position_embedding = nn.Parameter(torch.zeros(config.max_frames + 1, d))
+        self.type_embedding = nn.Parameter(torch.zeros(2, d))  # 0: caption token, 1: frame token
+        nn.init.normal_(self.position_embedding, std=0.01)
+        nn.init.normal_(self.type_embedding, std=0.01)
+        self.blocks = nn.ModuleList(TemporalBlock(d, config.temporal_heads) for _ in range(config.temporal_layers))
+        self.final_norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, 1)
+        nn.init.normal_(self.head.weight, std=0.02)
+        nn.init.zeros_(self.head.bias)
+        self.logit_scale = nn.Parameter(torch.tensor(float(config.init_logit_scale)))
+
+    # -- encoders ---------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return self.head.weight.device
+
+    def tokenize(self, captions: list[str]) -> dict[str, Tensor]:
+        tok = self.tokenizer(list(captions), padding=True, truncation=True, max_length=self.config.max_text_len,
+                             return_tensors="pt")
+        return {"input_ids": tok["input_ids"].to(self.device), "attention_mask": tok["attention_mask"].to(self.device)}
+
+    def encode_text(self, captions: list[str]) -> Tensor:
+        """[C] captions -> [C, D] caption features."""
+        tok = self.tokenize(captions)
+        if self.config.text_kind == "clip":
+            return self.text(**tok).text_embeds
+        return self.text(**tok)
+
+    def encode_frames(self, pixels: Tensor) -> Tensor:
+        """[B, T, 3, S, S] normalised pixels -> [B, T, D] frame features (frames are independent)."""
+        b, t = pixels.shape[:2]
+        feats = self.vision(pixel_values=pixels.reshape(b * t, *pixels.shape[2:])).image_embeds
+        return feats.reshape(b, t, -1)
+
+    # -- temporal part ----------------------------------------------------------------------------
+    def score_features(self, text: Tensor, frames: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Paired rows: text [B, D], frames [B, T, D], mask [B, T] -> [B, T], score of v_1:t with c_b.
+
+        Causal: the score at t depends on the caption and frames <= t only. Masked (padded) frames are
+        never attended to, so their own scores are meaningless and must be ignored by the caller.
+        """
+        b, t, d = frames.shape
+        if t > self.config.max_frames:
+            raise ValueError(f"{t} frames > max_frames {self.config.max_frames}")
+        text = F.normalize(text.float(), dim=-1).to(frames.dtype)
+        frames = F.normalize(frames, dim=-1)
+        x = torch.cat([text[:, None, :], frames], dim=1)  # [B, 1 + T, D]
+        types = torch.ones(t + 1, dtype=torch.long, device=x.device)
+        types[0] = 0
+        x = x + self.position_embedding[: t + 1].to(x.dtype) + self.type_embedding[types].to(x.dtype)
+        allowed = torch.ones(t + 1, t + 1, dtype=torch.bool, device=x.device).tril()[None].expand(b, -1, -1)
+        if mask is not None:
+            keys = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=x.device), mask.to(x.device).bool()], 1)
+            eye = torch.eye(t + 1, dtype=torch.bool, device=x.device)[None]
+            allowed = (allowed & keys[:, None, :]) | eye  # a padded query still attends to itself (no NaN)
+        bias = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill(~allowed, float("-inf"))
+        bias = bias[:, None]  # [B, 1, L, L], broadcast over heads
+        for block in self.blocks:
+            x = block(x, bias)
+        return self.head(self.final_norm(x[:, 1:])).squeeze(-1)
+
+    def score_matrix(self, text: Tensor, frames: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Every caption against every video: text [C, D], frames [V, T, D] -> [C, V, T]."""
+        c, (v, t, d) = text.shape[0], frames.shape
+        rows_text = text[:, None, :].expand(c, v, text.shape[-1]).reshape(c * v, -1)
+        rows_frames = frames[None].expand(c, v, t, d).reshape(c * v, t, d)
+        rows_mask = None if mask is None else mask[None].expand(c, v, t).reshape(c * v, t)
+        return self.score_features(rows_text, rows_frames, rows_mask).view(c, v, t)
+
+    def forward(self, pixels: Tensor, captions: list[str], mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Unique captions x videos: returns (scores [C, V, T], logit scale). What DDP wraps."""
+        scores = self.score_matrix(self.encode_text(captions), self.encode_frames(pixels), mask)
+        return scores, self.logit_scale
+
+    # -- bookkeeping ------------------------------------------------------------------------------
+    def pretrained_parameters(self) -> set[int]:
+        """ids of parameters loaded from pretrained backbones (they get the small learning rate)."""
+        ids: set[int] = set()
+        if self.config.pretrained_vision:
+            ids |= {id(p) for p in self.vision.parameters()}
+        if self.config.pretrained_text:
+            tower = self.text.encoder if isinstance(self.text, HFTextTower) else self.text
+            ids |= {id(p) for p in tower.parameters()}
+            if self.config.text_kind == "clip":
+                pass  # CLIP's text projection is pretrained too (part of self.text)
+        return ids
+
+
+def last_valid_index(mask: Tensor) -> Tensor:
+    """[B, T] bool mask (valid frames first) -> [B] index of the last valid frame."""
+    return (mask.long().sum(-1) - 1).clamp(min=0)

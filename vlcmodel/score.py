@@ -1,0 +1,113 @@
+"""Per-time-step critic scores of stored episodes or of a video file, and a plot of them."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlcdata import sampling
+from vlcdata.errors import UserError
+from vlcmodel.data import distinct_positions, expand_shards
+from vlcmodel.model import VideoLanguageCritic
+from vlcmodel.preprocess import frames_to_pixels
+
+
+@torch.no_grad()
+def score_frames(critic: VideoLanguageCritic, frames: np.ndarray, caption: str) -> np.ndarray:
+    """uint8 [n, H, W, 3] (already the sampled frames, n <= max_frames) -> scores [n] of every prefix."""
+    pixels = frames_to_pixels(frames, critic.image_size)[None].to(critic.device)
+    feats = critic.encode_frames(pixels)
+    return critic.score_features(critic.encode_text([caption]), feats)[0].float().cpu().numpy()
+
+
+def iter_shard_episodes(spec: str) -> Iterator[Any]:
+    """StoredEpisodes of every shard of a spec (local files; streamed one at a time)."""
+    from vlcdata.readers import iter_stored
+
+    urls = expand_shards(spec)
+    if not urls:
+        raise UserError(f"--shards {spec}: no shard matched")
+    for url in urls:
+        if not Path(url).is_file():
+            raise UserError(f"{url}: scoring reads local shard files")
+        yield from iter_stored(Path(url))
+
+
+def score_stored(critic: VideoLanguageCritic, episodes: Iterator[Any], limit: int,
+                 caption: str | None = None) -> list[dict[str, Any]]:
+    """Score up to `limit` stored episodes with their caption (or `caption`; failures: their task's caption)."""
+    picked = []
+    task_caption: dict[str, str] = {}
+    for ep in episodes:
+        if ep.meta.get("caption"):
+            task_caption.setdefault(ep.meta.get("task", ""), ep.meta["caption"])
+        if len(picked) < limit:
+            picked.append(ep)
+        elif all(e.meta.get("caption") or e.meta.get("task") in task_caption for e in picked):
+            break
+    results = []
+    for ep in picked:
+        text = caption or ep.meta.get("caption") or task_caption.get(ep.meta.get("task", ""))
+        if not text:
+            raise UserError(f"{ep.key}: no caption known for task {ep.meta.get('task')!r}; pass --caption")
+        distinct = distinct_positions(ep.meta, ep.num_frames)
+        idx, mask = sampling.eval_indices(len(distinct), critic.config.max_frames)
+        positions = distinct[idx[mask]]
+        scores = score_frames(critic, ep.frames(positions), text)
+        steps = [int(ep.meta["frame_steps"][p]) for p in positions] if ep.meta.get("frame_steps") else positions
+        results.append({"key": ep.key, "caption": text, "success": ep.meta.get("success"),
+                        "steps": [int(s) for s in steps], "scores": scores.tolist()})
+    return results
+
+
+def read_video(path: str | Path) -> np.ndarray:
+    """All frames of a video file as uint8 [n, H, W, 3] (PyAV)."""
+    import av
+
+    try:
+        with av.open(str(path)) as container:
+            frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    except (av.error.FFmpegError, OSError) as exc:
+        raise UserError(f"--video {path}: cannot read ({exc})") from None
+    if not frames:
+        raise UserError(f"--video {path}: no frames")
+    return np.stack(frames)
+
+
+def score_video(critic: VideoLanguageCritic, path: str | Path, caption: str) -> dict[str, Any]:
+    frames = read_video(path)
+    idx, mask = sampling.eval_indices(len(frames), critic.config.max_frames)
+    idx = idx[mask]
+    scores = score_frames(critic, frames[idx], caption)
+    return {"key": Path(path).name, "caption": caption, "success": None, "steps": idx.tolist(),
+            "scores": scores.tolist()}
+
+
+def plot_scores(results: list[dict[str, Any]], path: str | Path) -> None:
+    """One line per episode: score against the original time step (PNG, written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vlcdata.fsutil import tmp_path_for
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for r in results:
+        tag = "" if r["success"] is None else (" (success)" if r["success"] else " (failure)")
+        ax.plot(r["steps"], r["scores"], marker="o", label=f"{r['key']}{tag}"[:60],
+                linestyle="-" if r["success"] is not False else "--")
+    ax.set_xlabel("time step")
+    ax.set_ylabel("critic score S(v_1:t, c)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path_for(path)
+    fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+    tmp.replace(path)
