@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import io
+import os
 import pickle
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -285,3 +290,32 @@ def test_resize_keeps_aspect_by_centre_crop():
 def test_help_has_examples():
     res = CliRunner().invoke(app, ["ingest", "vlmbench", "--help"])
     assert res.exit_code == 0 and "Examples" in res.output and "--camera" in res.output
+
+
+def test_killed_run_resumes_to_the_same_shards(tmp_path):
+    """SIGKILL a real `vlcdata` process after its first unit; the rerun completes the identical dataset."""
+    layout = [VariationSpec("train", "pick_cube_color", v, successes=[EpisodeSpec(v * 3 + 1, num_frames=40),
+                                                                      EpisodeSpec(v * 3 + 2, num_frames=40)],
+                            failures=[EpisodeSpec(v * 3 + 3, num_frames=40)]) for v in range(8)]
+    root = build_layout(tmp_path / "root", layout)
+    args = ["--root", str(root), "--frames", "24", "--resolution", "64", "--workers", "0", "--quiet"]
+    cmd = [sys.executable, "-m", "vlcdata.cli", "ingest", "vlmbench", *args]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([*cmd, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first_done = out / ".vlcdata" / "done" / "000000.json"
+    deadline = time.monotonic() + 60
+    while not first_done.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    if (out / "manifest.json").exists():
+        pytest.skip("the run finished before it could be killed")
+    assert len(list((out / ".vlcdata" / "done").glob("*.json"))) < 8
+    resumed = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    clean = subprocess.run([*cmd, "--out", str(tmp_path / "clean")], capture_output=True, text=True)
+    assert clean.returncode == 0, clean.stderr
+    a, b = read_manifest(out), read_manifest(tmp_path / "clean")
+    assert [(s["file"], s["sha256"]) for s in a["shards"]] == [(s["file"], s["sha256"]) for s in b["shards"]]
+    assert a["totals"] == b["totals"] and a["totals"]["episodes"] == 24
+    assert not list(out.rglob(".tmp-*"))
