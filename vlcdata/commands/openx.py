@@ -1,0 +1,120 @@
+"""`vlcdata ingest openx`: Open X-Embodiment RLDS datasets -> a vlc video-caption dataset."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from vlcdata.errors import UserError, cli_errors
+from vlcdata.sinks import FORMATS
+
+
+def _data_dir(value: str) -> str:
+    """Local paths are made absolute (stable fingerprint); URLs such as gs://... pass through unchanged."""
+    if "://" in value:
+        return value.rstrip("/")
+    return str(Path(value).expanduser().resolve())
+
+
+@cli_errors
+def ingest_openx(
+    data_dir: str = typer.Option(..., "--data-dir",
+                                 help="Directory holding <dataset>/<version>/ TFDS folders (local or gs://...)."),
+    datasets: str = typer.Option("language", "--datasets",
+                                 help="`language` (every language-annotated dataset of manifests/openx.yaml that "
+                                      "the data dir holds) or comma-separated dataset names."),
+    out: Path = typer.Option(None, "--out", help="Output dataset directory (created; a rerun resumes)."),
+    list_only: bool = typer.Option(False, "--list",
+                                   help="Print the datasets, versions, files and episodes in --data-dir and what "
+                                        "--datasets would read; convert nothing."),
+    frames: int = typer.Option(48, "--frames", min=1, help="Frames stored per episode (uniform over the video)."),
+    resolution: int = typer.Option(224, "--resolution", min=8, help="Stored frames are RESOLUTION x RESOLUTION."),
+    aspect: str = typer.Option("crop", "--aspect",
+                               help="Non-square cameras: crop (centre crop of the short side, default) or pad "
+                                    "(whole frame, black borders)."),
+    val_fraction: float = typer.Option(0.0, "--val-fraction", min=0.0, max=1.0,
+                                       help="Put this fraction of episodes (chosen by key hash) in split val."),
+    fmt: str = typer.Option("webdataset", "--format", help=f"Output format: {' or '.join(FORMATS)}."),
+    workers: int = typer.Option(min(4, os.cpu_count() or 1), "--workers",
+                                help="Parallel worker processes (0: run inline)."),
+    engine: str = typer.Option("local", "--engine", help="local (process pool) or ray."),
+    ray_address: str = typer.Option(None, "--ray-address",
+                                    help="Ray cluster address with --engine ray (e.g. auto); default: a local Ray."),
+    max_bad: float = typer.Option(0.25, "--max-bad", min=0.0, max=1.0,
+                                  help="Fail the run if more than this fraction of episodes is skipped (bad data or "
+                                       "no instruction)."),
+    catalog: Path = typer.Option(None, "--catalog", help="Dataset catalog (default: manifests/openx.yaml)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, different dataset in --out."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Convert Open X-Embodiment RLDS datasets into captioned videos (WebDataset shards or LeRobot).
+
+    Per episode: the first non-empty instruction is the caption (an episode without one is skipped and
+    listed), the primary third-person camera's frames (key from manifests/openx.yaml) are subsampled to
+    --frames steps, and only those images are decoded, resized to --resolution (square; --aspect crop or
+    pad). Episodes are demonstrations: success = true. One work unit per input TFRecord file, on a local
+    process pool or on Ray (`--engine ray`, needs `pip install '.[ray]'`); an interrupted run resumes.
+    Needs `pip install '.[openx]'` (TensorFlow + tensorflow-datasets).
+
+    Examples:
+
+      vlcdata ingest openx --data-dir /data/open_x --list
+
+      vlcdata ingest openx --data-dir /data/open_x --datasets language --out data/openx
+
+      vlcdata ingest openx --data-dir /data/open_x --datasets fractal20220817_data,bridge --out data/openx-small
+
+      vlcdata ingest openx --data-dir gs://gresearch/robotics --datasets taco_play --out data/taco
+
+      vlcdata ingest openx --data-dir /data/open_x --out data/openx --engine ray --ray-address auto
+    """
+    from vlcdata.sources import openx as src
+
+    if aspect not in src.ASPECTS:
+        raise UserError(f"unknown --aspect {aspect!r}; choose crop or pad")
+    if fmt not in FORMATS:
+        raise UserError(f"unknown --format {fmt!r}; choose {' or '.join(FORMATS)}")
+    if engine not in ("local", "ray"):
+        raise UserError(f"unknown --engine {engine!r}; choose local or ray")
+    if engine == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise UserError("--engine ray needs Ray: pip install '.[ray]'") from None
+    root = _data_dir(data_dir)
+    cat = src.load_catalog(catalog)
+    if list_only:
+        typer.echo(src.describe(root, cat, datasets))
+        return
+    if out is None:
+        raise UserError("--out is required (or use --list)")
+    chosen = src.select_datasets(datasets, cat, src.scan_data_dir(root, {n: s.version for n, s in cat.items()}))
+    plans = [p for spec, found in chosen for p in src.plan_files(spec, found)]
+    if not plans:
+        raise UserError("the chosen datasets list no TFRecord files in their dataset_info.json")
+    opts = src.Options(frames=frames, resolution=resolution, aspect=aspect, val_fraction=val_fraction)
+    units = src.make_units(plans, cat, opts)
+    fingerprint = {"source": src.SOURCE, "data_dir": root,
+                   "datasets": {s.name: f.version for s, f in chosen}, "units": len(units),
+                   "frames": frames, "resolution": resolution, "aspect": aspect, "val_fraction": val_fraction,
+                   "format": fmt}
+    command = (f"vlcdata ingest openx --data-dir {root} --datasets {datasets} --out {out} --frames {frames} "
+               f"--resolution {resolution} --aspect {aspect} --val-fraction {val_fraction:g} --format {fmt}")
+    from vlcdata.executor import DatasetJob, RunFailed, write_dataset
+
+    job = DatasetJob(
+        out_dir=out, units=units, unit_fn=src.ingest_file, fingerprint=fingerprint, command=command, storage=fmt,
+        frame_info={"stored_frames": frames, "height": resolution, "width": resolution, "aspect": aspect},
+        sources={s.name: s.source_info() for s, _ in chosen}, workers=workers, engine=engine,
+        ray_address=ray_address, max_bad=max_bad, overwrite=overwrite, quiet=quiet, desc="openx files",
+    )
+    try:
+        manifest = write_dataset(job)
+    except RunFailed as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    t = manifest["totals"]
+    per = ", ".join(f"{k} {v['episodes']}" for k, v in manifest["by_dataset"].items())
+    typer.echo(f"wrote {out}: {t['episodes']} episodes, {t['frames']} frames ({per}); {t['rejected']} skipped")
