@@ -19,6 +19,7 @@ Public API (also used by the evaluation code; keep stable): `make_env`, `expert_
 
 from __future__ import annotations
 
+import atexit
 import functools
 import json
 import os
@@ -163,6 +164,7 @@ def physics_state(env: Any) -> np.ndarray:
 # ---------------------------------------------------------------- rendering
 
 _GL_CONTEXT: Any = None
+_WORKER: dict[str, Any] = {}  # this process's env + renderer, reused across units of the same task
 
 
 def _gl_context() -> Any:
@@ -170,8 +172,19 @@ def _gl_context() -> Any:
     global _GL_CONTEXT
     if _GL_CONTEXT is None:
         _GL_CONTEXT = mujoco.GLContext(640, 480)
+        atexit.register(_release_gl)  # runs before mujoco's eglTerminate (registered earlier; atexit is LIFO)
     _GL_CONTEXT.make_current()
     return _GL_CONTEXT
+
+
+def _release_gl() -> None:
+    """At exit: free this process's renderer and GL context while the display is still alive."""
+    global _GL_CONTEXT
+    if "renderer" in _WORKER:
+        _WORKER.pop("renderer").close()
+    if _GL_CONTEXT is not None:
+        _GL_CONTEXT.free()
+        _GL_CONTEXT = None
 
 
 class FrameRenderer:
@@ -337,9 +350,6 @@ def plan_units(tasks: list[str], successes: int, failures: int, config: dict[str
                 uid = f"{task}/{kind}/{start:04d}-{slots[-1][0]:04d}"
                 units.append(WorkUnit(len(units), uid, {"task": task, "kind": kind, "slots": slots, **config}))
     return units
-
-
-_WORKER: dict[str, Any] = {}  # this process's env + renderer, reused across units of the same task
 
 
 def _worker_env(task: str, camera: str, size: int, full_quality: bool) -> tuple[Any, FrameRenderer]:
