@@ -1,0 +1,254 @@
+"""`vlcmodel eval ...`: SAC with the critic as reward, the model-based 1-of-6 table, offline metrics, curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from vlcdata.errors import UserError, cli_errors
+from vlcdata.fsutil import atomic_write_json, atomic_write_text
+
+eval_app = typer.Typer(
+    help="Evaluate a critic: as an RL reward (SAC on Meta-World), model-based ranking, offline metrics.",
+    no_args_is_help=True,
+)
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {name}: no CUDA device here")
+    return name
+
+
+def _load_critic(path: str | None, device: str):
+    from vlcmodel.checkpoint import load_critic
+
+    if not path:
+        raise UserError("--critic DIR is required")
+    if not (Path(path) / "config.json").is_file():
+        raise UserError(f"--critic {path}: not a critic directory (no config.json; e.g. runs/x/best)")
+    return load_critic(path, device=device).eval()
+
+
+def _seeds(spec: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in spec.split(",") if s.strip()]
+    except ValueError:
+        raise UserError(f"--seeds {spec!r}: give integers like 0,1,2") from None
+    if not seeds:
+        raise UserError("--seeds is empty")
+    return seeds
+
+
+@eval_app.command("sac")
+@cli_errors
+def sac(
+    task: str = typer.Option(..., "--task", help="Meta-World task, e.g. drawer-open-v3."),
+    reward: str = typer.Option("vlc", "--reward", help="sparse (50 x success), dense (Meta-World's) or vlc."),
+    out: Path = typer.Option(..., "--out", help="Task directory; runs go to OUT/REWARD/seedK (resumable)."),
+    critic: str = typer.Option(None, "--critic", help="Critic directory (for --reward vlc), e.g. runs/mw40/best."),
+    caption: str = typer.Option(None, "--caption", help="Instruction for the critic (default: the task's)."),
+    steps: int = typer.Option(200_000, "--steps", min=1, help="Environment steps per seed."),
+    seeds: str = typer.Option("0", "--seeds", help="Comma-separated seeds, run one after another."),
+    eval_every: int = typer.Option(20_000, "--eval-every", min=1),
+    eval_episodes: int = typer.Option(50, "--eval-episodes", min=1),
+    checkpoint_every: int = typer.Option(20_000, "--checkpoint-every", min=1),
+    episode_steps: int = typer.Option(200, "--episode-steps", min=1),
+    w_vlc: float = typer.Option(1.0, "--w-vlc"),
+    w_sparse: float = typer.Option(50.0, "--w-sparse"),
+    batch_size: int = typer.Option(256, "--batch-size", min=1),
+    learning_starts: int = typer.Option(5000, "--learning-starts", min=0),
+    buffer_size: int = typer.Option(1_000_000, "--buffer-size", min=1),
+    resolution: int = typer.Option(None, "--resolution", help="Render size for the critic (default: its input size)."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda[:N]."),
+    compile: bool = typer.Option(False, "--compile", help="torch.compile the SAC losses (GPU: faster updates)."),
+    threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Train SAC on one Meta-World task (39-d state) with a sparse, dense or critic reward; plot success curves.
+
+    Writes OUT/REWARD/seedK/curve.json per seed, and OUT/summary.json + OUT/curves.png over every reward and
+    seed found in OUT (mean and standard error; with dense runs present, the success of each reward at the
+    step where dense first reaches 98%). A rerun resumes from the last checkpoint; finished seeds are skipped.
+
+    Examples:
+
+      vlcmodel eval sac --task drawer-open-v3 --reward vlc --critic runs/mw40/best --seeds 0,1,2 --out evals/drawer
+
+      vlcmodel eval sac --task drawer-open-v3 --reward sparse --steps 200000 --seeds 0,1,2 --out evals/drawer
+
+      vlcmodel eval sac --task drawer-open-v3 --reward dense --steps 200000 --seeds 0,1,2 --out evals/drawer
+    """
+    import torch
+    from tqdm import tqdm
+
+    from vlcmodel.eval.envs import caption_for
+    from vlcmodel.eval.sac import SACConfig
+    from vlcmodel.eval.sac_loop import REWARDS, RunConfig, train_run
+    from vlcmodel.eval.sac_report import write_report
+
+    if reward not in REWARDS:
+        raise UserError(f"--reward {reward!r}: choose one of {', '.join(REWARDS)}")
+    caption_for(task)
+    dev = _device(device)
+    if threads:
+        torch.set_num_threads(threads)
+    if reward == "vlc":
+        crit = _load_critic(critic, "cpu")
+        resolution = resolution or crit.image_size
+        critic = str(Path(critic).resolve())
+        del crit
+    elif critic:
+        raise UserError(f"--critic is only used with --reward vlc (got --reward {reward})")
+    sac_cfg = SACConfig(batch_size=batch_size, learning_starts=learning_starts, buffer_size=buffer_size,
+                        compile=compile)
+    for seed in _seeds(seeds):
+        cfg = RunConfig(task=task, reward=reward, seed=seed, steps=steps, episode_steps=episode_steps,
+                        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every,
+                        w_vlc=w_vlc, w_sparse=w_sparse, critic=critic, caption=caption,
+                        resolution=resolution or 224, sac=sac_cfg)
+        bar = tqdm(total=steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
+
+        def progress(done: int, total: int, info: dict, bar=bar) -> None:
+            bar.n = done
+            if done % 200 == 0 or done == total:
+                bar.refresh()
+
+        evals = train_run(cfg, out, torch.device(dev), progress=progress)
+        bar.close()
+        if not quiet and evals:
+            last = evals[-1]
+            print(f"{reward} seed {seed}: success {100 * last['success_rate']:.0f}% at step {last['step']}")
+    summary = write_report(out, task)
+    if summary["converged_step"] is not None:
+        print(f"dense reaches 98% at step {summary['converged_step']}; success there:")
+        for r, v in summary["success_at_converged"].items():
+            print(f"  {r}: {100 * v['mean']:.1f} ± {100 * v['stderr']:.1f}")
+    print(f"wrote {out / 'summary.json'} and {out / 'curves.png'}")
+
+
+@eval_app.command("rank")
+@cli_errors
+def rank(
+    critic: str = typer.Option(..., "--critic", help="Critic directory, e.g. runs/mw40/best."),
+    tasks: str = typer.Option("mw10", "--tasks", help="A split of manifests/metaworld.json or task1,task2,..."),
+    inits: int = typer.Option(50, "--inits", min=1, help="Scene initialisations per task."),
+    failures: int = typer.Option(5, "--failures", min=1, help="Wrong-target runs per initialisation."),
+    resolution: int = typer.Option(None, "--resolution", help="Render size (default: the critic's input size)."),
+    max_steps: int = typer.Option(200, "--max-steps", min=2),
+    seed: int = typer.Option(0, "--seed"),
+    name: str = typer.Option("VLC", "--name", help="Row label of the table."),
+    out: Path = typer.Option(None, "--out", help="Write the rows and mean as JSON here (+ .md table)."),
+    device: str = typer.Option("auto", "--device"),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """The paper's model-based experiment: accuracy of scoring the successful run highest out of 1 + 5.
+
+    Per task and initialisation: the scripted expert's successful run vs. 5 runs of the expert driven to
+    random wrong targets (object / goal positions). Prints the per-task table with the mean.
+
+    Examples:
+
+      vlcmodel eval rank --critic runs/mw40/best --tasks mw10 --inits 50
+
+      vlcmodel eval rank --critic runs/demo/critic/best --tasks reach-v3,faucet-open-v3 --inits 5 --out rank.json
+    """
+    import numpy as np
+    from tqdm import tqdm
+
+    from vlcmodel.eval.envs import resolve_tasks
+    from vlcmodel.eval.rank import columns_for, evaluate_column, format_table
+
+    model = _load_critic(critic, _device(device))
+    cols = columns_for(resolve_tasks(tasks))
+    bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
+    rows = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
+                            failures=failures, seed=seed, progress=bar) for c in cols]
+    bar.close()
+    table = format_table(rows, name)
+    print(table)
+    accs = [r["accuracy"] for r in rows if r["accuracy"] is not None]
+    if out is not None:
+        atomic_write_json(out, {"critic": critic, "inits": inits, "failures": failures, "rows": rows,
+                                "mean": float(np.mean(accs)) if accs else None})
+        atomic_write_text(out.with_suffix(".md"), table + "\n")
+
+
+@eval_app.command("offline")
+@cli_errors
+def offline(
+    critic: str = typer.Option(..., "--critic", help="Critic directory, e.g. runs/mw40/best."),
+    shards: str = typer.Option(..., "--shards", help="Held-out shards, e.g. 'data/mw10/test-*.tar'."),
+    out: Path = typer.Option(None, "--out", help="Write the metrics as JSON here."),
+    limit: int = typer.Option(None, "--limit", min=1, help="At most this many episodes."),
+    device: str = typer.Option("auto", "--device"),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Offline metrics: success-vs-failure AUROC, caption retrieval R@1, monotonicity, group accuracy.
+
+    Examples:
+
+      vlcmodel eval offline --critic runs/mw40/best --shards 'data/mw10/test-*.tar'
+
+      vlcmodel eval offline --critic runs/vlmbench/best --shards 'data/vlmbench/test-*.tar' --out offline.json
+    """
+    from tqdm import tqdm
+
+    from vlcmodel.eval.offline import encode_episodes, format_table, offline_metrics
+    from vlcmodel.score import iter_shard_episodes
+
+    model = _load_critic(critic, _device(device))
+    captions = {}
+    try:
+        from vlcdata.sources.metaworld import task_catalog
+
+        captions = {t: v["caption"] for t, v in task_catalog()["tasks"].items()}
+    except ImportError:  # pragma: no cover - the catalog ships with the package
+        pass
+    bar = tqdm(desc="encode", disable=quiet, unit="episode")
+    videos = encode_episodes(model, iter_shard_episodes(shards), limit=limit, progress=bar)
+    bar.close()
+    result = offline_metrics(model, videos, captions)
+    result["critic"], result["shards"] = critic, shards
+    print(format_table(result))
+    if out is not None:
+        atomic_write_json(out, result)
+
+
+@eval_app.command("curves")
+@cli_errors
+def curves(
+    critic: str = typer.Option(..., "--critic", help="Critic directory, e.g. runs/mw40/best."),
+    task: str = typer.Option(..., "--task", help="Meta-World task, e.g. faucet-open-v3."),
+    out: Path = typer.Option(..., "--out", help="PNG to write (a .json with the numbers goes next to it)."),
+    failures: int = typer.Option(1, "--failures", min=0),
+    resolution: int = typer.Option(None, "--resolution", help="Render size (default: the critic's input size)."),
+    seed: int = typer.Option(0, "--seed"),
+    device: str = typer.Option("auto", "--device"),
+) -> None:
+    """Reward over time of a successful and unsuccessful episode (offset so r_1 = 0, scaled to the success peak).
+
+    Examples:
+
+      vlcmodel eval curves --critic runs/mw40/best --task faucet-open-v3 --out curves.png
+
+      vlcmodel eval curves --critic runs/demo/critic/best --task reach-v3 --failures 2 --out reach.png
+    """
+    from vlcmodel.eval.curves import reward_curves
+    from vlcmodel.eval.envs import caption_for
+    from vlcmodel.eval.plots import plot_reward_curves
+
+    caption_for(task)
+    model = _load_critic(critic, _device(device))
+    episodes = reward_curves(model, task, resolution=resolution or model.image_size, failures=failures, seed=seed)
+    plot_reward_curves(episodes, out, title=f"{task}: {caption_for(task)}")
+    atomic_write_json(out.with_suffix(".json"), {"task": task, "critic": critic, "episodes": episodes})
+    for ep in episodes:
+        print(f"{ep['label']}: final reward {ep['normalized'][-1]:+.2f} (x success peak), {len(ep['rewards'])} steps")
+    print(f"wrote {out}")
+

@@ -1,0 +1,310 @@
+"""Soft Actor-Critic on Meta-World state observations, adapted from CleanRL's `sac_continuous_action.py`.
+
+As in the paper (Appendix "Policy training"): actor and critics with 3 hidden layers of 400 units, Adam,
+CleanRL's defaults otherwise (gamma 0.99, tau 0.005, batch 256, 5000 random steps, policy lr 3e-4, Q lr 1e-3,
+automatic entropy tuning, delayed actor updates every 2 steps with 2 updates each).
+
+Differences from CleanRL that change speed, not the algorithm:
+- the two Q networks are one batched ensemble (one bmm per layer instead of two matmuls);
+- the actor loss reads the Q networks through detached weights, so its backward computes no Q weight grads;
+- the entropy coefficient stays a tensor (no `.item()` host syncs in the update) and the alpha loss reuses
+  the actor step's log-probabilities; targets are updated with one fused `lerp_` over all tensors;
+- the replay buffer is one preallocated tensor on the training device, sampled with `torch.randint`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from vlcdata.fsutil import atomic_write_json
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+@dataclass
+class SACConfig:
+    hidden: int = 400
+    layers: int = 3
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 256
+    learning_starts: int = 5000
+    policy_lr: float = 3e-4
+    q_lr: float = 1e-3
+    policy_frequency: int = 2
+    target_network_frequency: int = 1
+    alpha: float = 0.2
+    autotune: bool = True
+    buffer_size: int = 1_000_000
+    compile: bool = False
+
+
+def _linear_init(fan_in: int, *shape: int) -> torch.Tensor:
+    bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default init (kaiming_uniform with a=sqrt(5))
+    return torch.empty(*shape).uniform_(-bound, bound)
+
+
+class QEnsemble(nn.Module):
+    """E independent Q(s, a) MLPs evaluated together with batched matmuls."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layers: int, members: int = 2) -> None:
+        super().__init__()
+        dims = [obs_dim + act_dim] + [hidden] * layers + [1]
+        self.weights = nn.ParameterList(
+            [nn.Parameter(_linear_init(i, members, i, o)) for i, o in zip(dims[:-1], dims[1:], strict=True)])
+        self.biases = nn.ParameterList(
+            [nn.Parameter(_linear_init(i, members, 1, o)) for i, o in zip(dims[:-1], dims[1:], strict=True)])
+        self.members = members
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """[B, obs], [B, act] -> [E, B]. `detach` reads the weights without recording grads for them."""
+        x = torch.cat([obs, act], dim=-1).unsqueeze(0).expand(self.members, -1, -1)
+        n = len(self.weights)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if detach:
+                w, b = w.detach(), b.detach()
+            x = torch.baddbmm(b, x, w)
+            if i < n - 1:
+                x = F.relu(x)
+        return x.squeeze(-1)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy (CleanRL's parameterisation of log std)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, layers: int,
+                 low: np.ndarray, high: np.ndarray) -> None:
+        super().__init__()
+        mods: list[nn.Module] = []
+        d = obs_dim
+        for _ in range(layers):
+            mods += [nn.Linear(d, hidden), nn.ReLU()]
+            d = hidden
+        self.trunk = nn.Sequential(*mods)
+        self.fc_mean = nn.Linear(hidden, act_dim)
+        self.fc_logstd = nn.Linear(hidden, act_dim)
+        self.register_buffer("action_scale", torch.tensor((high - low) / 2.0, dtype=torch.float32))
+        self.register_buffer("action_bias", torch.tensor((high + low) / 2.0, dtype=torch.float32))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(obs)
+        log_std = torch.tanh(self.fc_logstd(h))
+        return self.fc_mean(h), LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+
+    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mean, log_std = self(obs)
+        std = log_std.exp()
+        x = mean + std * torch.randn_like(mean)
+        y = torch.tanh(x)
+        action = y * self.action_scale + self.action_bias
+        log_prob = -0.5 * ((x - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        log_prob = log_prob - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
+        return action, log_prob.sum(-1), torch.tanh(mean) * self.action_scale + self.action_bias
+
+
+class SACAgent:
+    """Networks, optimisers and the update step; `state_tensors`/`load_state_tensors` for safetensors."""
+
+    def __init__(self, obs_dim: int, act_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
+                 device: torch.device | str = "cpu") -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.layers, low, high).to(self.device)
+        self.qf = QEnsemble(obs_dim, act_dim, cfg.hidden, cfg.layers).to(self.device)
+        self.qf_target = QEnsemble(obs_dim, act_dim, cfg.hidden, cfg.layers).to(self.device)
+        self.qf_target.load_state_dict(self.qf.state_dict())
+        self.qf_target.requires_grad_(False)
+        fused = {"fused": True}
+        self.q_opt = torch.optim.Adam(self.qf.parameters(), lr=cfg.q_lr, **fused)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.policy_lr, **fused)
+        self.target_entropy = -float(act_dim)
+        self.log_alpha = torch.zeros(1, device=self.device, requires_grad=cfg.autotune)
+        if not cfg.autotune:
+            self.log_alpha.data.fill_(math.log(cfg.alpha))
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.q_lr, **fused)
+        self._q_params = list(self.qf.parameters())
+        self._target_params = list(self.qf_target.parameters())
+        self.num_updates = 0
+        self._q_loss_fn = self._q_loss
+        self._actor_loss_fn = self._actor_loss
+        if cfg.compile:
+            self._q_loss_fn = torch.compile(self._q_loss)
+            self._actor_loss_fn = torch.compile(self._actor_loss)
+
+    # -- losses (pure tensor code, optionally compiled) --
+    def _q_loss(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
+                done: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            next_a, next_logp, _ = self.actor.sample(next_obs)
+            q_next = self.qf_target(next_obs, next_a).min(0).values - alpha * next_logp
+            target = rew + (1.0 - done) * self.cfg.gamma * q_next
+        q = self.qf(obs, act)
+        return (q - target.unsqueeze(0)).pow(2).mean(1).sum()
+
+    def _actor_loss(self, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pi, logp, _ = self.actor.sample(obs)
+        q_pi = self.qf(obs, pi, detach=True).min(0).values
+        return (alpha * logp - q_pi).mean(), logp.detach()
+
+    def update(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
+               done: torch.Tensor, global_step: int) -> None:
+        """One CleanRL training iteration at `global_step` (Q step; delayed actor/alpha steps; target update)."""
+        cfg = self.cfg
+        alpha = self.log_alpha.detach().exp()
+        q_loss = self._q_loss_fn(obs, act, rew, next_obs, done, alpha)
+        self.q_opt.zero_grad(set_to_none=True)
+        q_loss.backward()
+        self.q_opt.step()
+        if global_step % cfg.policy_frequency == 0:
+            for _ in range(cfg.policy_frequency):
+                actor_loss, logp = self._actor_loss_fn(obs, alpha)
+                self.actor_opt.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_opt.step()
+                if cfg.autotune:
+                    alpha_loss = (-self.log_alpha.exp() * (logp + self.target_entropy)).mean()
+                    self.alpha_opt.zero_grad(set_to_none=True)
+                    alpha_loss.backward()
+                    self.alpha_opt.step()
+                    alpha = self.log_alpha.detach().exp()
+        if global_step % cfg.target_network_frequency == 0:
+            with torch.no_grad():
+                torch._foreach_lerp_(self._target_params, self._q_params, cfg.tau)
+        self.num_updates += 1
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        single = x.ndim == 1
+        action, _, mean = self.actor.sample(x[None] if single else x)
+        out = (mean if deterministic else action).cpu().numpy()
+        return out[0] if single else out
+
+    # -- checkpointing: flat tensor dicts (safetensors) --
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        out: dict[str, torch.Tensor] = {}
+        for name, mod in (("actor", self.actor), ("qf", self.qf), ("qf_target", self.qf_target)):
+            for k, v in mod.state_dict().items():
+                out[f"{name}.{k}"] = v.detach().cpu().contiguous()
+        out["log_alpha"] = self.log_alpha.detach().cpu().clone()
+        for name, opt in (("q_opt", self.q_opt), ("actor_opt", self.actor_opt), ("alpha_opt", self.alpha_opt)):
+            for idx, st in opt.state_dict()["state"].items():
+                for k, v in st.items():
+                    out[f"{name}.{idx}.{k}"] = torch.as_tensor(v).detach().cpu().clone().reshape(-1) \
+                        if k == "step" else v.detach().cpu().contiguous()
+        return out
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
+        for name, mod in (("actor", self.actor), ("qf", self.qf), ("qf_target", self.qf_target)):
+            prefix = f"{name}."
+            mod.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)})
+        self.log_alpha.data.copy_(tensors["log_alpha"].to(self.device))
+        for name, opt in (("q_opt", self.q_opt), ("actor_opt", self.actor_opt), ("alpha_opt", self.alpha_opt)):
+            sd = opt.state_dict()
+            state: dict[int, dict[str, torch.Tensor]] = {}
+            for key, v in tensors.items():
+                if key.startswith(f"{name}."):
+                    _, idx, k = key.split(".", 2)
+                    state.setdefault(int(idx), {})[k] = v.reshape(()) if k == "step" else v
+            sd["state"] = state
+            opt.load_state_dict(sd)
+
+
+class ReplayBuffer:
+    """Transitions as rows of one preallocated tensor: [obs | action | reward | next_obs | done]."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu") -> None:
+        self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
+        self.width = 2 * obs_dim + act_dim + 2
+        self.data = torch.zeros(capacity, self.width, dtype=torch.float32, device=device)
+        self.pos = 0
+        self.size = 0
+        self._row = torch.zeros(self.width, dtype=torch.float32)
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool) -> None:
+        o, a = self.obs_dim, self.act_dim
+        row = self._row
+        row[:o] = torch.from_numpy(np.asarray(obs, dtype=np.float32))
+        row[o:o + a] = torch.from_numpy(np.asarray(action, dtype=np.float32))
+        row[o + a] = float(reward)
+        row[o + a + 1:2 * o + a + 1] = torch.from_numpy(np.asarray(next_obs, dtype=np.float32))
+        row[-1] = float(done)
+        self.data[self.pos].copy_(row, non_blocking=False)
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, ...]:
+        idx = torch.randint(0, self.size, (batch_size,), device=self.data.device, generator=generator)
+        rows = self.data[idx]
+        o, a = self.obs_dim, self.act_dim
+        return (rows[:, :o], rows[:, o:o + a], rows[:, o + a], rows[:, o + a + 1:2 * o + a + 1], rows[:, -1])
+
+    def save(self, path: Path) -> None:
+        np.save(path, self.data[: self.size].cpu().numpy(), allow_pickle=False)
+
+    def load(self, path: Path, pos: int) -> None:
+        arr = np.load(path, allow_pickle=False)
+        self.data[: len(arr)] = torch.from_numpy(arr).to(self.data.device)
+        self.size = len(arr)
+        self.pos = pos
+
+
+@dataclass
+class RunState:
+    """Everything besides tensors that a resumed run needs (JSON)."""
+
+    step: int = 0
+    episodes: int = 0
+    evaluations: list[dict[str, Any]] = field(default_factory=list)
+    np_rng: dict[str, Any] = field(default_factory=dict)
+    normalizer: dict[str, float] | None = None
+    buffer_pos: int = 0
+
+
+def save_checkpoint(ckpt_dir: Path, agent: SACAgent, buffer: ReplayBuffer, state: RunState,
+                    config: dict[str, Any]) -> None:
+    """Write agent.safetensors + buffer.npy + state.json into a fresh dir, then swap it in (no torn state)."""
+    from safetensors.torch import save_file
+
+    tmp = ckpt_dir.with_name(ckpt_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    tensors = agent.state_tensors()
+    tensors["torch_rng"] = torch.get_rng_state()
+    if torch.cuda.is_available():
+        tensors["cuda_rng"] = torch.cuda.get_rng_state()
+    save_file(tensors, str(tmp / "agent.safetensors"))
+    buffer.save(tmp / "buffer.npy")
+    atomic_write_json(tmp / "state.json", {"config": config, **asdict(state)})
+    old = ckpt_dir.with_name(ckpt_dir.name + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if ckpt_dir.exists():
+        ckpt_dir.rename(old)
+    tmp.rename(ckpt_dir)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(ckpt_dir: Path, agent: SACAgent, buffer: ReplayBuffer) -> tuple[RunState, dict[str, Any]]:
+    from safetensors.torch import load_file
+
+    raw = json.loads((ckpt_dir / "state.json").read_text())
+    config = raw.pop("config")
+    state = RunState(**raw)
+    tensors = load_file(str(ckpt_dir / "agent.safetensors"))
+    torch.set_rng_state(tensors.pop("torch_rng"))
+    cuda_rng = tensors.pop("cuda_rng", None)
+    if cuda_rng is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state(cuda_rng)
+    agent.load_state_tensors({k: v.to(agent.device) for k, v in tensors.items()})
+    buffer.load(ckpt_dir / "buffer.npy", state.buffer_pos)
+    return state, config
