@@ -241,3 +241,31 @@ def test_unwritable_out_is_refused(tmp_path: Path) -> None:
     assert result.exit_code == 2 and result.output.startswith("error: ")
     assert len(result.output.strip().splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
+
+
+def test_task_catalog_splits_and_experts() -> None:
+    every = mw.resolve_tasks("all", None)
+    assert len(every) == 50 and every == sorted(metaworld.env_dict.ALL_V3_ENVIRONMENTS)
+    mw10 = mw.resolve_tasks(None, "mw10")
+    assert mw10 == every[::5] and mw10[0] == "assembly-v3" and mw10[-1] == "stick-push-v3"
+    assert sorted(mw.resolve_tasks(None, "mw40") + mw10) == every
+    assert all(mw.expert_policy(t) is not None and mw.caption(t) for t in every)
+    assert mw.resolve_tasks("reach, push-v3,reach-v3", None) == ["reach-v3", "push-v3"]
+
+
+def test_renderers_share_one_context_safely() -> None:
+    """Two renderers in one process render their own env; freeing one does not blacken a newer one."""
+    import gc
+
+    a, b = mw.make_env("reach-v3", 1), mw.make_env("door-open-v3", 1)
+    a.reset()
+    b.reset()
+    ra, rb = mw.FrameRenderer(a, size=32), mw.FrameRenderer(b, size=32)
+    img_a, img_b = ra.render(), rb.render()
+    assert img_a.any() and img_b.any() and not np.array_equal(img_a, img_b)
+    del ra
+    gc.collect()
+    rc = mw.FrameRenderer(a, size=32)
+    assert np.array_equal(rc.render(), img_a) and np.array_equal(rb.render(), img_b)
+    rb.close()
+    assert np.array_equal(rc.render(), img_a)
