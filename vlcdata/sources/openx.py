@@ -270,7 +270,7 @@ def decode_frame(data: bytes, res: int, aspect: str, bgr: bool) -> np.ndarray:
                 im.draft("RGB", _draft_size(*im.size, res, aspect))
             im = im.convert("RGB")
     except Exception as exc:  # PIL raises many types on bad data
-        raise DataError(f"undecodable image ({type(exc).__name__}: {exc})") from None
+        raise DataError(f"undecodable image ({type(exc).__name__})") from None  # no object repr: stable manifest
     w, h = im.size
     if aspect == "crop":
         side = min(w, h)

@@ -1,0 +1,278 @@
+"""`vlcdata ingest openx` on small RLDS datasets built here with tensorflow_datasets (see openx_fixtures)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+pytest.importorskip("tensorflow", reason="needs the openx extra: pip install '.[openx]'")
+tfds = pytest.importorskip("tensorflow_datasets", reason="needs the openx extra: pip install '.[openx]'")
+
+import openx_fixtures as fx  # noqa: E402  (tests/ is on sys.path: rootdir conftest)
+
+from vlcdata.cli import app  # noqa: E402
+from vlcdata.readers import iter_stored  # noqa: E402
+from vlcdata.sampling import storage_indices  # noqa: E402
+from vlcdata.sources import openx as src  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+FRAMES, RES = 8, 32
+COMMON = ["--frames", str(FRAMES), "--resolution", str(RES), "--quiet"]
+
+
+def run(*args: str):
+    return CliRunner().invoke(app, ["ingest", "openx", *args])
+
+
+def stored(out: Path) -> dict[str, list]:
+    """dataset -> [StoredEpisode, ...] in shard order."""
+    by: dict[str, list] = {}
+    for tar in sorted(out.glob("*.tar")):
+        for ep in iter_stored(tar):
+            by.setdefault(ep.meta["dataset"], []).append(ep)
+    return by
+
+
+def shard_hashes(out: Path) -> dict[str, str]:
+    return {s["file"]: s["sha256"] for s in json.loads((out / "manifest.json").read_text())["shards"]}
+
+
+@pytest.fixture(scope="module")
+def oxe_dir(tmp_path_factory) -> Path:
+    return fx.build_all(tmp_path_factory.mktemp("open_x"))
+
+
+@pytest.fixture(scope="module")
+def ingested(oxe_dir, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ingest") / "openx"
+    res = run("--data-dir", str(oxe_dir), "--datasets", "language", "--out", str(out), "--workers", "0", *COMMON)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def test_catalog_lists_every_required_dataset_with_sources():
+    cat = src.load_catalog()
+    for name, camera, path, enc in [
+        ("fractal20220817_data", "image", "steps/observation/natural_language_instruction", "string"),
+        ("bridge", "image", "steps/observation/natural_language_instruction", "string"),
+        ("taco_play", "rgb_static", "steps/observation/natural_language_instruction", "string"),
+        ("language_table", "rgb", "steps/observation/instruction", "char_codes"),
+        ("austin_buds_dataset_converted_externally_to_rlds", "image", "steps/language_instruction", "string"),
+    ]:
+        s = cat[name]
+        assert (s.image_key, s.instruction_path, s.instruction_encoding) == (camera, path, enc)
+        assert s.embodiment and s.fps > 0 and s.citation
+    assert not cat["kuka"].language_subset and cat["language_table"].language_subset
+    header = (REPO / "manifests" / "openx.yaml").read_text()
+    assert "oxe_dataset_configs.py" in header and "lerobot" in header  # says where the facts came from
+
+
+def test_ingest_captions_counts_and_skips(ingested):
+    m = json.loads((ingested / "manifest.json").read_text())
+    expected = {f.name: sum(len(v) for v in f.splits.values()) - len(f.empty_instruction) for f in fx.FIXTURES}
+    assert {k: v["episodes"] for k, v in m["by_dataset"].items()} == expected
+    assert {k: v["frames"] for k, v in m["by_dataset"].items()} == {k: FRAMES * n for k, n in expected.items()}
+    assert m["totals"]["successes"] == m["totals"]["episodes"] == sum(expected.values())
+    reasons = sorted((r["item"].split("/")[0], r["reason"]) for r in m["rejected"])
+    assert reasons == [("fractal20220817_data", "no instruction"), ("language_table", "no instruction")]
+    assert set(m["sources"]) == set(expected) and all(v["citation"] for v in m["sources"].values())
+    card = (ingested / "README.md").read_text()
+    assert "taco_play" in card and "open_x_embodiment_rt_x_2023" in card
+
+
+def test_frames_come_from_the_primary_camera_in_step_order(ingested):
+    by = stored(ingested)
+    for f in fx.FIXTURES:
+        eps = by[f.name]
+        numbers = []
+        for ep in eps:
+            meta = ep.meta
+            n = int(meta["caption"].split("task ")[1].split(":")[0])
+            numbers.append((meta["extra"]["rlds_split"], meta["extra"]["file"], n))
+            assert meta["caption"] == fx.caption(f, n)  # first non-empty instruction, decoded (char codes too)
+            length = f.splits[meta["extra"]["rlds_split"]][fx.episode_numbers(f)[meta["extra"]["rlds_split"]].index(n)]
+            assert meta["num_steps"] == length
+            assert meta["frame_steps"] == storage_indices(length, FRAMES).tolist()
+            assert meta["camera"] == f.camera and meta["success"] is True and meta["split"] == "train"
+            frames = ep.frames()
+            assert frames.shape == (FRAMES, RES, RES, 3)
+            for img, step in zip(frames, meta["frame_steps"], strict=True):
+                want = np.array(fx.primary_colour(f, n, step), dtype=float)
+                assert np.abs(img.reshape(-1, 3).mean(0) - want).max() < 8, (f.name, n, step)
+        assert numbers == sorted(numbers)  # file order, then record order
+    keys = [e.meta["key"] for eps in by.values() for e in eps]
+    assert len(set(keys)) == len(keys) and all(len(k) + len(".f000.jpg") <= 100 for k in keys)
+
+
+def test_reading_matches_tfds_as_dataset(oxe_dir):
+    """Our per-file record parse yields tfds's own episodes, in tfds's order, with its pixels."""
+    name = "fractal20220817_data"
+    builder = tfds.builder_from_directory(str(oxe_dir / name / "0.1.0"))
+    theirs = []
+    for ex in builder.as_dataset(split="train", shuffle_files=False):
+        steps = list(ex["steps"])
+        theirs.append(([s["observation"]["natural_language_instruction"].numpy() for s in steps],
+                       np.stack([s["observation"]["image"].numpy() for s in steps])))
+    spec = src.load_catalog()[name]
+    ours = []
+    for plan in src.plan_files(spec, src.FoundDataset(name, "0.1.0", str(oxe_dir / name / "0.1.0"))):
+        p = {"image_key": spec.image_key, "instruction_path": spec.instruction_path}
+        parse = src.parse_spec(builder, p)
+        for raw in src.import_tf()[0].data.TFRecordDataset(plan.path):
+            ex = src.import_tf()[0].io.parse_single_example(raw, parse)
+            ours.append((ex[spec.instruction_path].numpy(), ex[spec.image_path].numpy()))
+    assert len(ours) == len(theirs)
+    for (our_text, our_img), (their_text, their_img) in zip(ours, theirs, strict=True):
+        assert list(our_text) == list(their_text)
+        decoded = np.stack([src.decode_frame(b, 40, "pad", False) for b in our_img])
+        assert decoded.shape[0] == their_img.shape[0]
+        assert np.abs(decoded[:, 4:-4].astype(int).mean((1, 2)) - their_img.astype(int).mean((1, 2))).max() < 3
+
+
+def test_list_shows_datasets_files_and_episodes(oxe_dir):
+    res = run("--data-dir", str(oxe_dir), "--list", "--datasets", "bridge,taco_play")
+    assert res.exit_code == 0, res.output
+    assert "bridge 0.1.0: 2 file(s), 5 episode(s) [test=2, train=3] - read" in res.output
+    assert "fractal20220817_data 0.1.0: 2 file(s), 6 episode(s) [train=6] - language subset" in res.output
+    assert "would read 2 dataset(s), 3 file(s), 8 episode(s)" in res.output
+
+
+def test_user_errors_are_one_line(oxe_dir, tmp_path):
+    (tmp_path / "empty").mkdir()
+    bad_cat = yaml.safe_load((REPO / "manifests" / "openx.yaml").read_text())
+    bad_cat["datasets"]["taco_play"]["image_key"] = "rgb_front"
+    (tmp_path / "cat.yaml").write_text(yaml.safe_dump(bad_cat))
+    out = str(tmp_path / "o")
+    cases = [
+        (["--data-dir", str(oxe_dir), "--datasets", "fractal,bridge", "--out", out],
+         "unknown Open X dataset(s): fractal"),
+        (["--data-dir", str(tmp_path / "empty"), "--out", out], "holds no TFDS datasets"),
+        (["--data-dir", str(tmp_path / "nope"), "--out", out], "is not a directory"),
+        (["--data-dir", str(oxe_dir), "--datasets", "kuka", "--out", out], "not in the data dir: kuka"),
+        (["--data-dir", str(oxe_dir), "--datasets", "taco_play", "--out", out, "--catalog", str(tmp_path / "cat.yaml")],
+         "taco_play: feature steps/observation/rgb_front"),
+        (["--data-dir", str(oxe_dir), "--out", out, "--aspect", "stretch"], "unknown --aspect"),
+    ]
+    for args, message in cases:
+        res = run(*args)
+        assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, (args, res.output)
+
+
+def test_missing_extra_gives_install_hint(tmp_path):
+    code = ("import sys; sys.modules['tensorflow'] = None; sys.modules['tensorflow_datasets'] = None\n"
+            "from vlcdata.cli import main\n"
+            f"sys.argv = ['vlcdata', 'ingest', 'openx', '--data-dir', '{tmp_path}', '--out', '{tmp_path}/o']\n"
+            "main()")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and res.stderr.strip() == f"error: {src.EXTRA_HINT}", res.stderr
+
+
+def _corrupt_copy(oxe_dir: Path, dest: Path) -> Path:
+    """fractal copy: file 0 gets an undecodable image in episode 1; file 1 is cut inside its 2nd record."""
+    import tensorflow as tf
+
+    shutil.copytree(oxe_dir / "fractal20220817_data", dest / "fractal20220817_data")
+    vdir = dest / "fractal20220817_data" / "0.1.0"
+    f0, f1 = sorted(vdir.glob("*.tfrecord-*"))
+    records = [r.numpy() for r in tf.data.TFRecordDataset(str(f0))]
+    ex = tf.train.Example.FromString(records[1])
+    ex.features.feature["steps/observation/image"].bytes_list.value[0] = b"\xff\xd8 not a jpeg"
+    records[1] = ex.SerializeToString()
+    with tf.io.TFRecordWriter(str(f0)) as w:
+        for r in records:
+            w.write(r)
+    sizes = [len(r.numpy()) + 16 for r in tf.data.TFRecordDataset(str(f1))]  # 16 bytes framing per record
+    with open(f1, "r+b") as fh:
+        fh.truncate(sizes[0] + sizes[1] // 2)
+    return dest
+
+
+def test_bad_data_is_skipped_and_listed_then_max_bad_fails(oxe_dir, tmp_path):
+    data = _corrupt_copy(oxe_dir, tmp_path / "data")
+    out = tmp_path / "out"
+    res = run("--data-dir", str(data), "--datasets", "fractal20220817_data", "--out", str(out), "--workers", "0",
+              "--max-bad", "0.9", *COMMON)
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "manifest.json").read_text())
+    reasons = {r["item"].split("/", 1)[1]: r["reason"] for r in m["rejected"]}
+    assert reasons["fractal20220817_data-train.tfrecord-00000-of-00002#1"].startswith("step 0: undecodable image")
+    assert reasons["fractal20220817_data-train.tfrecord-00001-of-00002#1+"].startswith("corrupt record")
+    # file 0: episodes 0, 2 good; file 1: episode 3 (first record) has no instruction
+    assert m["by_dataset"]["fractal20220817_data"]["episodes"] == 2 and len(m["rejected"]) == 3
+    res = run("--data-dir", str(data), "--datasets", "fractal20220817_data", "--out", str(tmp_path / "strict"),
+              "--workers", "0", "--max-bad", "0.2", *COMMON)
+    assert res.exit_code == 1 and "3 of 5 items were bad" in res.output, res.output
+    assert not (tmp_path / "strict" / "manifest.json").exists()
+
+
+def test_aspect_pad_bgr_and_val_fraction(oxe_dir, tmp_path):
+    cat = yaml.safe_load((REPO / "manifests" / "openx.yaml").read_text())
+    cat["datasets"]["taco_play"]["channel_order"] = "bgr"
+    (tmp_path / "cat.yaml").write_text(yaml.safe_dump(cat))
+    out = tmp_path / "pad"
+    res = run("--data-dir", str(oxe_dir), "--datasets", "taco_play", "--out", str(out), "--workers", "0",
+              "--aspect", "pad", "--catalog", str(tmp_path / "cat.yaml"), "--val-fraction", "0.5", *COMMON)
+    assert res.exit_code == 0, res.output
+    eps = stored(out)["taco_play"]
+    f = fx.BY_NAME["taco_play"]
+    for ep in eps:
+        n = int(ep.meta["caption"].split("task ")[1].split(":")[0])
+        img = ep.frames([0])[0].astype(int)
+        assert img[:3].max() < 10 and img[-3:].max() < 10  # 30x40 padded to square: black bars top and bottom
+        r, g, b = fx.primary_colour(f, n, 0)
+        assert np.abs(img[RES // 2, RES // 2] - [b, g, r]).max() < 8  # stored BGR -> swapped
+    splits = {ep.meta["key"]: ep.meta["split"] for ep in eps}
+    assert splits == {k: src.output_split(k, 0.5) for k in splits} and set(splits.values()) <= {"train", "val"}
+
+
+def test_killed_run_resumes_without_redoing_work(oxe_dir, ingested, tmp_path):
+    """SIGKILL in the middle of unit 3; the rerun (process pool) only does the missing units, and the result
+    is byte-identical to the uninterrupted run."""
+    out = tmp_path / "openx"
+    args = ["ingest", "openx", "--data-dir", str(oxe_dir), "--datasets", "language", "--out", str(out),
+            *COMMON]
+    code = ("import sys, openx_fixtures\nfrom vlcdata.sources import openx\n"
+            "openx._ORIGINAL_INGEST = openx.ingest_file; openx.ingest_file = openx_fixtures.killing_ingest\n"
+            f"from vlcdata.cli import app\napp({[*args, '--workers', '0']!r})")
+    env = {**os.environ, "VLC_TEST_KILL_AT": "3", "PYTHONPATH": str(REPO / "tests")}
+    killed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert killed.returncode == -9, killed.stderr
+    done = sorted(p.name for p in (out / ".vlcdata" / "done").glob("*.json"))
+    assert done == ["000000.json", "000001.json", "000002.json"] and not (out / "manifest.json").exists()
+    before = {p.name: p.stat().st_mtime_ns for p in out.glob("*.tar")}
+    time.sleep(0.05)
+    res = CliRunner().invoke(app, [*args, "--workers", "2"])
+    assert res.exit_code == 0, res.output
+    after = {p.name: p.stat().st_mtime_ns for p in out.glob("*.tar")}
+    assert all(after[n] == before[n] for n in ("train-000000.tar", "train-000001.tar", "train-000002.tar"))
+    assert shard_hashes(out) == shard_hashes(ingested)
+    assert not [p for p in out.rglob("*") if p.name.startswith(".tmp-")]
+
+
+def test_ray_engine_on_local_ray(oxe_dir, ingested, tmp_path):
+    ray = pytest.importorskip("ray", reason="needs the ray extra: pip install '.[ray]'")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "ray"
+        res = run("--data-dir", str(oxe_dir), "--datasets", "language", "--out", str(out), "--engine", "ray",
+                  *COMMON)
+        assert res.exit_code == 0, res.output
+    finally:
+        ray.shutdown()
+    assert shard_hashes(out) == shard_hashes(ingested)
+    assert json.loads((out / "manifest.json").read_text())["totals"]["episodes"] == 19
+
+
+def test_help_has_examples():
+    res = run("--help")
+    assert res.exit_code == 0 and "Examples" in res.output and "--engine" in res.output
