@@ -1,10 +1,10 @@
 """MP4 video files for LeRobot datasets: encode a stream of frames, decode only the frames asked for.
 
-Encoding: H.264 (libx264), yuv420p, constant frame rate, pts = frame number from 0, no B-frames and
-a short GOP, so LeRobot's frame lookup (query time -> round(t * fps) -> decoded pts within 1e-4 s)
-holds exactly and a random frame costs at most GOP-1 extra decoded frames. See `GOP` for the measured
-trade-off. Decoding: PyAV, seeking to the keyframe before a target only when that is cheaper than
-decoding forward.
+Encoding: AV1 (SVT-AV1; h264/hevc selectable), yuv420p, constant frame rate, pts = frame number from 0,
+a keyframe every `GOP` frames, so LeRobot's frame lookup (query time -> round(t * fps) -> decoded pts
+within 1e-4 s) holds exactly and a random frame costs at most GOP-1 extra decoded frames. See `CODEC`
+for the measured trade-off. Decoding: PyAV, seeking to the keyframe before a target unless the target
+is only a frame or two ahead of the current decode position.
 """
 
 from __future__ import annotations
@@ -21,22 +21,31 @@ import numpy as np
 from vlcdata.errors import DataError
 from vlcdata.fsutil import tmp_path_for
 
-CODEC = "libx264"  # reported as "h264" in info.json
-# Measured on this machine (2 cores, 224x224 Meta-World-like frames, 48 stored frames per episode,
-# 12 random frames decoded per episode with `VideoFile.frames`; benchmarks/loader_formats.py --codecs):
-# see the `GOP` note in the report; GOP 2 keeps files ~40% smaller than all-intra at ~same decode cost.
+# AV1 (SVT-AV1 encoder, dav1d decoder) with a keyframe every 2 frames, CRF 30: LeRobot's own default
+# encoding. Measured here (benchmarks/loader_formats.py --codecs; 2 CPU cores, 24 Meta-World episodes,
+# 48 stored 224x224 frames each, 12 random frames decoded per episode, one decode thread), ms per
+# sampled frame, ours (PyAV) / real LeRobot reader (torchcodec), and total MP4 size:
+#   av1  g=2  crf 30: 0.7-0.8 / 1.0 ms, 3.6 MB  <- chosen: fastest for both readers, half of all-intra h264
+#   av1  g=12 crf 30: 1.6 / 1.0 ms, 1.4 MB
+#   h264 g=1  crf 18: 0.7-0.9 / 6.7 ms, 7.0 MB  (torchcodec's h264 path is slow here)
+#   h264 g=2  crf 18: 0.9-2.0 / 9.9 ms, 5.9 MB
+#   h264 g=48 crf 18: 4.3 / 9.3 ms, 1.9 MB
+# Mean absolute pixel error against the source frames: 2.7 (av1 crf 30) vs 2.4-2.6 (h264 crf 18) grey levels.
+CODEC = "libsvtav1"  # reported as "av1" in info.json
 GOP = 2
-CRF = 18  # visually lossless for rendered scenes; mean abs error ~1 grey level
+CRFS = {"libsvtav1": 30, "libx264": 18, "libx265": 20}
 PIX_FMT = "yuv420p"  # what LeRobot writes and every FFmpeg decoder reads
+os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
 
 
 class VideoEncoder:
     """Append frames to one MP4 written under a temporary name; `close()` renames it into place."""
 
-    def __init__(self, path: Path, fps: int, *, codec: str = CODEC, gop: int = GOP, crf: int = CRF) -> None:
+    def __init__(self, path: Path, fps: int, *, codec: str = CODEC, gop: int = GOP, crf: int | None = None) -> None:
         self.path = Path(path)
         self.tmp = tmp_path_for(self.path)
-        self.fps, self.codec, self.gop, self.crf = int(fps), codec, int(gop), int(crf)
+        self.fps, self.codec, self.gop = int(fps), codec, int(gop)
+        self.crf = int(crf if crf is not None else CRFS.get(codec, 23))
         self.frames = 0
         self.height = self.width = 0
         self._container: av.container.OutputContainer | None = None
@@ -54,7 +63,7 @@ class VideoEncoder:
         if self.codec in ("libx264", "libx265"):
             opts.update({"crf": str(self.crf), "preset": "fast"})
         elif self.codec == "libsvtav1":
-            opts = {"g": str(self.gop), "crf": str(self.crf + 12), "preset": "10"}
+            opts = {"g": str(self.gop), "crf": str(self.crf), "preset": "10"}
         stream.options = opts
         self._stream = stream
         self.height, self.width = height, width

@@ -39,7 +39,7 @@ from vlcdata.episode import Episode
 from vlcdata.fsutil import atomic_write_json, sha256_file, tmp_path_for
 from vlcdata.lerobot import format as fmt
 from vlcdata.lerobot.stats import array_stats, frame_histogram, histogram_stats
-from vlcdata.lerobot.video import CODEC, CRF, GOP, PIX_FMT, VideoEncoder
+from vlcdata.lerobot.video import CODEC, GOP, PIX_FMT, VideoEncoder
 
 SPLIT_ORDER = ("train", "val", "validation", "test")
 ROWS_PER_DATA_FILE = 1_000_000  # ~20k episodes of 48 frames; an episode never spans two files
@@ -168,7 +168,7 @@ class LeRobotSink:
     name = "lerobot"
 
     def __init__(self, fps: int = 10, video_key: str = fmt.DEFAULT_VIDEO_KEY, codec: str = CODEC, gop: int = GOP,
-                 crf: int = CRF, robot_type: str | None = None) -> None:
+                 crf: int | None = None, robot_type: str | None = None) -> None:
         if int(fps) != fps or fps < 1:
             raise ValueError(f"fps must be a positive integer (LeRobot stores one int rate), got {fps}")
         if "/" in video_key or not video_key:
