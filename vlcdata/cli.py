@@ -28,6 +28,7 @@ dataset_tools.register(app)
 generate_app.command("metaworld")(__import__("vlcdata.commands.metaworld", fromlist=["_"]).generate)
 ingest_app.command("vlmbench")(__import__("vlcdata.commands.vlmbench", fromlist=["_"]).ingest_vlmbench)
 ingest_app.command("openx")(__import__("vlcdata.commands.openx", fromlist=["_"]).ingest_openx)
+ingest_app.command("lerobot")(__import__("vlcdata.commands.lerobot", fromlist=["_"]).ingest_lerobot)
 
 
 def main() -> None:

@@ -1,0 +1,104 @@
+"""`vlcdata ingest lerobot`: an existing LeRobot dataset (local or from the Hub) -> a video-caption dataset."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from vlcdata.errors import UserError, cli_errors
+from vlcdata.sinks import FORMATS
+
+
+@cli_errors
+def ingest_lerobot(
+    out: Path = typer.Option(..., "--out", help="Output dataset directory."),
+    root: Path = typer.Option(None, "--root", help="Local LeRobot dataset (the directory holding meta/info.json)."),
+    repo_id: str = typer.Option(None, "--repo-id", help="Hugging Face Hub dataset id, e.g. lerobot/taco_play "
+                                "(downloaded when online; a cached copy is used offline)."),
+    revision: str = typer.Option(None, "--revision", help="Hub revision (branch, tag such as v3.0, or commit)."),
+    cache_dir: Path = typer.Option(None, "--cache-dir", help="Where Hub downloads go (default: the HF cache)."),
+    camera: str = typer.Option(None, "--camera", help="Video/image feature key, e.g. observation.images.top "
+                               "(default: the first video feature)."),
+    frames: int = typer.Option(48, "--frames", min=1, help="Stored frames per episode (K), uniform over it."),
+    resolution: int = typer.Option(224, "--resolution", min=8, help="Stored frames are RESOLUTION x RESOLUTION."),
+    aspect: str = typer.Option("crop", "--aspect", help="Non-square frames: crop (centre square) or pad (borders)."),
+    val_fraction: float = typer.Option(0.0, "--val-fraction", min=0.0, max=1.0,
+                                       help="Move this fraction of the source's train episodes to split val."),
+    limit: int = typer.Option(None, "--limit", min=1, help="Only the first N episodes (try a large dataset)."),
+    episodes_per_unit: int = typer.Option(50, "--episodes-per-unit", min=1, help="Episodes per work unit "
+                                          "(resume grain; each unit writes its own shard/video)."),
+    fmt: str = typer.Option("webdataset", "--format", help="Output format: webdataset or lerobot."),
+    workers: int = typer.Option(os.cpu_count() or 1, "--workers", min=0, help="Worker processes (0: run inline)."),
+    max_bad: float = typer.Option(0.25, "--max-bad", min=0.0, max=1.0,
+                                  help="Fail the run when more than this fraction of episodes is unreadable."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing different dataset at --out."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
+) -> None:
+    """Convert a LeRobot dataset (codebase v2.0, v2.1 or v3.0) into video-caption episodes.
+
+    Each episode's task string becomes its caption; episodes the dataset marks as failed (a per-episode
+    success/is_success field, per-frame next.success never true, or this project's own flags) become
+    caption-less negatives. Only the --frames stored frames of --camera are decoded. Work units are
+    ranges of --episodes-per-unit episodes; an interrupted run resumes.
+
+    Examples:
+
+      vlcdata ingest lerobot --root /data/lerobot/droid --out data/droid
+
+      vlcdata ingest lerobot --repo-id lerobot/taco_play --camera observation.images.rgb_static --out data/taco
+
+      vlcdata ingest lerobot --root data/mw-lerobot --format webdataset --out data/mw-wds
+    """
+    from vlcdata.executor import DatasetJob, RunFailed, write_dataset
+    from vlcdata.lerobot.reader import LeRobotEpisodes
+    from vlcdata.sources import lerobot as src
+    from vlcdata.summary import summary_text
+
+    if (root is None) == (repo_id is None):
+        raise UserError("give exactly one of --root (a local dataset) or --repo-id (a Hub dataset)")
+    if aspect not in src.ASPECTS:
+        raise UserError(f"unknown --aspect {aspect!r}; choose crop or pad")
+    if fmt not in FORMATS:
+        raise UserError(f"unknown --format {fmt!r}; choose {' or '.join(FORMATS)}")
+    if fmt == "lerobot" and resolution % 2:
+        raise UserError("--format lerobot needs an even --resolution (yuv420p video)")
+    if root is not None:
+        if not root.is_dir():
+            raise UserError(f"--root {root} is not a directory")
+        root, name, origin = root.resolve(), root.resolve().name, str(root.resolve())
+        if out.resolve() == root:
+            raise UserError("--out must differ from --root")
+    else:
+        root = src.download(repo_id, revision, cache_dir)
+        name, origin = repo_id.split("/")[-1], f"https://huggingface.co/datasets/{repo_id}"
+    eps = LeRobotEpisodes(root, camera=camera, name=name)
+    total = len(eps) if limit is None else min(limit, len(eps))
+    if total == 0:
+        raise UserError(f"{origin} holds no episodes")
+    payload = {"root": str(root), "camera": eps.camera, "name": name, "frames": frames, "resolution": resolution,
+               "aspect": aspect, "val_fraction": val_fraction}
+    units = src.plan_units(total, episodes_per_unit, payload)
+    fingerprint = {"source": "lerobot", "origin": repo_id or origin, "revision": revision, "camera": eps.camera,
+                   "frames": frames, "resolution": resolution, "aspect": aspect, "val_fraction": val_fraction,
+                   "limit": limit, "episodes_per_unit": episodes_per_unit, "format": fmt}
+    command = ("vlcdata ingest lerobot " + (f"--repo-id {repo_id}" if repo_id else f"--root {origin}")
+               + (f" --revision {revision}" if revision else "") + f" --camera {eps.camera} --frames {frames} "
+               f"--resolution {resolution} --aspect {aspect} --val-fraction {val_fraction:g}"
+               + (f" --limit {limit}" if limit else "") + f" --episodes-per-unit {episodes_per_unit} "
+               f"--format {fmt} --out {out}")
+    job = DatasetJob(
+        out_dir=out, units=units, unit_fn=src.unit_fn, fingerprint=fingerprint, command=command, storage=fmt,
+        frame_info={"stored_frames": frames, "height": resolution, "width": resolution},
+        sources={f"lerobot/{name}": src.source_info(eps, origin)}, workers=workers, max_bad=max_bad,
+        overwrite=overwrite, quiet=quiet, desc="lerobot units",
+    )
+    try:
+        manifest = write_dataset(job)
+    except RunFailed as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    if not quiet:
+        typer.echo(summary_text(manifest))
+    typer.echo(f"wrote {out}")

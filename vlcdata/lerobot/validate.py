@@ -1,0 +1,145 @@
+"""Check a LeRobot v3.0 dataset written by this project against its manifest and the format's rules.
+
+Checks what LeRobot's reader relies on (rows of the episodes table are episodes 0..N-1; per-frame rows in
+global `index` order; timestamps = frame_index / fps; every split a contiguous range; each episode's
+frames at its `from_timestamp` in the MP4) plus this project's promises (manifest files intact, counts,
+stored frames per episode, no all-black episode). Every frame of every video is decoded once.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import av
+import numpy as np
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from vlcdata.fsutil import sha256_file
+from vlcdata.lerobot import format as fmt
+
+
+def _check_files(directory: Path, manifest: dict[str, Any]) -> list[str]:
+    problems = []
+    for f in manifest["shards"]:
+        path = directory / f["file"]
+        if not path.is_file():
+            problems.append(f"{f['file']}: missing")
+        elif path.stat().st_size != f["bytes"]:
+            problems.append(f"{f['file']}: {path.stat().st_size} bytes, manifest says {f['bytes']}")
+        elif sha256_file(path) != f["sha256"]:
+            problems.append(f"{f['file']}: sha256 mismatch (corrupted or modified)")
+    return problems
+
+
+def _read_dir(directory: Path, sub: str) -> list[dict[str, Any]] | None:
+    paths = sorted((directory / sub).glob("*/*.parquet"))
+    if not paths:
+        return None
+    rows = []
+    for p in paths:
+        cols = [c for c in pq.read_schema(p).names if not c.startswith("stats/")]
+        rows.extend(pq.read_table(p, columns=cols).to_pylist())
+    return rows
+
+
+def _check_video(path: Path, fps: int, spans: list[tuple[int, int, int]]) -> list[str]:
+    """Decode the whole file: frame count, pts = i / fps, and no all-black episode. spans: (episode, from, to)."""
+    problems = []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            tb = float(stream.time_base)
+            maxima = []
+            for i, frame in enumerate(container.decode(stream)):
+                if abs(frame.pts * tb - i / fps) > 1e-4:
+                    problems.append(f"{path.name}: frame {i} at {frame.pts * tb:.4f} s, expected {i / fps:.4f} s")
+                    break
+                maxima.append(int(frame.to_ndarray(format="rgb24").max()))
+    except (av.error.FFmpegError, OSError) as exc:
+        return [f"{path}: undecodable video ({exc})"]
+    end = max(stop for _, _, stop in spans)
+    if len(maxima) < end:
+        problems.append(f"{path}: {len(maxima)} frames, episodes need {end}")
+        return problems
+    for ep, start, stop in spans:
+        if max(maxima[start:stop]) == 0:
+            problems.append(f"{path.name}: episode {ep} has all-black frames")
+    return problems
+
+
+def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = False) -> list[str]:
+    """Problems found (empty list: the LeRobot dataset matches its manifest)."""
+    directory = Path(directory)
+    problems = _check_files(directory, manifest)
+    if not (directory / fmt.INFO).is_file():
+        return [*problems, f"{fmt.INFO}: missing (the run's finalize step did not finish: rerun it)"]
+    info = json.loads((directory / fmt.INFO).read_text())
+    if info.get("codebase_version") != fmt.CODEBASE_VERSION:
+        problems.append(f"{fmt.INFO}: codebase_version {info.get('codebase_version')}, expected {fmt.CODEBASE_VERSION}")
+    totals = manifest["totals"]
+    if info.get("total_episodes") != totals["episodes"]:
+        problems.append(f"{fmt.INFO}: {info.get('total_episodes')} episodes, manifest says {totals['episodes']}")
+    if info.get("total_frames") != totals["frames"]:
+        problems.append(f"{fmt.INFO}: {info.get('total_frames')} frames, manifest says {totals['frames']}")
+    episodes = _read_dir(directory, fmt.EPISODES_DIR)
+    data = _read_dir(directory, "data")
+    if episodes is None or data is None:
+        return [*problems, "meta/episodes or data parquet files missing"]
+    fps = int(info["fps"])
+    stored = manifest.get("frames", {}).get("stored_frames")
+    video_keys = [k for k, ft in info["features"].items() if ft["dtype"] == "video"]
+    tasks = pq.read_table(directory / fmt.TASKS).to_pylist() if (directory / fmt.TASKS).is_file() else []
+    task_names = {t["task_index"]: t.get("__index_level_0__") for t in tasks}
+    if not tasks:
+        problems.append(f"{fmt.TASKS}: missing or empty")
+    if sorted(task_names) != list(range(len(task_names))) or len(task_names) != info.get("total_tasks"):
+        problems.append(f"{fmt.TASKS}: task indices are not 0..{info.get('total_tasks', 0) - 1}")
+
+    splits = fmt.parse_splits(info.get("splits", {}), len(episodes))
+    keys = set()
+    row = 0
+    videos: dict[str, list[tuple[int, int, int]]] = {}
+    for i, ep in enumerate(episodes):
+        name = f"episode {i}"
+        if ep["episode_index"] != i:
+            problems.append(f"meta/episodes row {i} holds episode {ep['episode_index']}")
+            break
+        if ep["dataset_from_index"] != row or ep["dataset_to_index"] != row + ep["length"]:
+            problems.append(f"{name}: rows {ep['dataset_from_index']}:{ep['dataset_to_index']}, expected "
+                            f"{row}:{row + ep['length']}")
+        row += ep["length"]
+        if stored and ep["length"] != stored:
+            problems.append(f"{name}: {ep['length']} frames, manifest says {stored}")
+        if ep.get("vlc/split") is not None and ep["vlc/split"] != splits[i]:
+            problems.append(f"{name}: split {ep['vlc/split']} outside info.json's {splits[i]} range")
+        if ep.get("vlc/key") in keys:
+            problems.append(f"{name}: duplicate key {ep['vlc/key']}")
+        keys.add(ep.get("vlc/key"))
+        if not ep["tasks"] or ep["tasks"][0] not in task_names.values():
+            problems.append(f"{name}: task {ep['tasks']} not in {fmt.TASKS}")
+        for k in video_keys:
+            rel = info["video_path"].format(video_key=k, chunk_index=ep[f"videos/{k}/chunk_index"],
+                                            file_index=ep[f"videos/{k}/file_index"])
+            start = round(ep[f"videos/{k}/from_timestamp"] * fps)
+            videos.setdefault(rel, []).append((i, start, start + ep["length"]))
+    if len(episodes) != totals["episodes"]:
+        problems.append(f"meta/episodes holds {len(episodes)} episodes, manifest says {totals['episodes']}")
+    if len(data) != info.get("total_frames"):
+        problems.append(f"data parquet holds {len(data)} rows, info.json says {info.get('total_frames')}")
+    index = np.array([r["index"] for r in data])
+    if not np.array_equal(index, np.arange(len(data))):
+        problems.append("data parquet: `index` is not 0..N-1 in file order")
+    frame_index = np.array([r["frame_index"] for r in data], dtype=np.float64)
+    ts = np.array([r["timestamp"] for r in data], dtype=np.float64)
+    if np.abs(ts - frame_index / fps).max(initial=0) > 1e-4:
+        problems.append("data parquet: timestamps are not frame_index / fps")
+    for rel, spans in tqdm(sorted(videos.items()), desc="videos", unit="file", disable=quiet):
+        path = directory / rel
+        if not path.is_file():
+            problems.append(f"{rel}: missing")
+            continue
+        problems.extend(_check_video(path, fps, spans))
+    return problems

@@ -1,0 +1,140 @@
+"""Existing LeRobot datasets (v2.0/v2.1/v3.0, local root or Hugging Face Hub) as a source of Episodes.
+
+Each episode: its (first) task string is the caption; it is a failure (no caption, kept as a negative)
+only where the dataset says so (`vlcdata.lerobot.reader`: per-episode success fields, per-frame
+`next.success`, or this project's own flags when re-ingesting our LeRobot output). Only the K stored
+frames (`storage_indices`) of the chosen camera are decoded, then resized to RESOLUTION x RESOLUTION.
+A work unit is a range of episodes (`episodes_per_unit`), so an interrupted run resumes per range.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from vlcdata.episode import Episode, make_key
+from vlcdata.errors import DataError, UserError
+from vlcdata.executor import UnitWriter, WorkUnit
+from vlcdata.lerobot.reader import LeRobotEpisodes
+from vlcdata.sampling import storage_indices
+
+ASPECTS = ("crop", "pad")
+SOURCE_INFO_BASE = {
+    "citation": """@misc{cadene2024lerobot,
+  author = {Cadene, Remi and Alibert, Simon and Soare, Alexander and Gallouedec, Quentin and Zouitine, Adil
+            and Palma, Steven and Kooijmans, Pepijn and Aractingi, Michel and Shukor, Mustafa and Aubakirova, Dana
+            and Russi, Martino and Capuano, Francesco and Pascal, Caroline and Choghari, Jade and Moss, Jess
+            and Wolf, Thomas},
+  title = {LeRobot: State-of-the-art Machine Learning for Real-World Robotics in Pytorch},
+  howpublished = {https://github.com/huggingface/lerobot},
+  year = {2024}
+}""",
+}
+
+
+def download(repo_id: str, revision: str | None = None, cache_dir: Path | None = None) -> Path:
+    """A local snapshot of a Hub dataset (the cached copy when offline); UserError when unreachable."""
+    from huggingface_hub import snapshot_download
+
+    kwargs: dict[str, Any] = {"repo_id": repo_id, "repo_type": "dataset", "revision": revision,
+                              "cache_dir": str(cache_dir) if cache_dir else None}
+    try:
+        return Path(snapshot_download(**kwargs))
+    except Exception as exc:  # noqa: BLE001 - network, auth, offline mode, missing repo: one line for the user
+        try:
+            return Path(snapshot_download(**kwargs, local_files_only=True))
+        except Exception:  # noqa: BLE001
+            pass
+        raise UserError(f"cannot download {repo_id} from the Hugging Face Hub ({type(exc).__name__}); "
+                        "check the network and the repo id, or pass --root with a local copy") from None
+
+
+def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:
+    """T x H x W x 3 -> T x res x res x 3: centre crop of the short side (crop) or black borders (pad)."""
+    h, w = frames.shape[1:3]
+    if (h, w) == (res, res):
+        return frames
+    out = np.zeros((len(frames), res, res, 3), dtype=np.uint8)
+    for i, f in enumerate(frames):
+        im = Image.fromarray(f)
+        if aspect == "crop":
+            side = min(w, h)
+            left, top = (w - side) // 2, (h - side) // 2
+            out[i] = np.asarray(im.resize((res, res), Image.BICUBIC, box=(left, top, left + side, top + side)))
+        else:
+            scale = res / max(w, h)
+            nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+            top, left = (res - nh) // 2, (res - nw) // 2
+            out[i, top:top + nh, left:left + nw] = np.asarray(im.resize((nw, nh), Image.BICUBIC))
+    return out
+
+
+def output_split(split: str, key: str, val_fraction: float) -> str:
+    """The source split, or val for a deterministic val_fraction of its train episodes (by key hash)."""
+    if split != "train" or val_fraction <= 0:
+        return split
+    h = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big") / 2**64
+    return "val" if h < val_fraction else split
+
+
+def plan_units(num_episodes: int, per_unit: int, payload: dict[str, Any]) -> list[WorkUnit]:
+    return [WorkUnit(u, f"episodes-{start:06d}-{min(start + per_unit, num_episodes):06d}",
+                     {**payload, "start": start, "stop": min(start + per_unit, num_episodes)})
+            for u, start in enumerate(range(0, num_episodes, per_unit))]
+
+
+_OPEN: dict[tuple[str, str | None, str], LeRobotEpisodes] = {}
+
+
+def _episodes(p: dict[str, Any]) -> LeRobotEpisodes:
+    key = (p["root"], p["camera"], p["name"])
+    if key not in _OPEN:
+        _OPEN.clear()
+        _OPEN[key] = LeRobotEpisodes(Path(p["root"]), camera=p["camera"], name=p["name"])
+    return _OPEN[key]
+
+
+def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
+    """Episode i with K stored frames decoded (only those) and resized."""
+    meta = eps.meta(i)
+    n = eps.length(i)
+    positions = storage_indices(n, p["frames"])
+    unique, inverse = np.unique(positions, return_inverse=True)
+    frames = eps.frames(i, unique)[inverse]  # short episodes repeat steps: decode each once
+    frames = resize(frames, p["resolution"], p["aspect"])
+    steps = [meta["frame_steps"][int(j)] for j in positions]
+    if eps.ours:  # our own output: keep its records as they are
+        split, key = meta["split"], meta["key"]
+    else:
+        split = output_split(meta["split"], make_key("lerobot", eps.name, meta["split"], f"{i:06d}"),
+                             p["val_fraction"])
+        key = make_key("lerobot", eps.name, split, f"{i:06d}")
+    if meta["success"] and meta["caption"] is None:
+        raise DataError("successful episode without a task string")
+    return Episode(
+        key=key, source=meta["source"], dataset=meta["dataset"], split=split, caption=meta["caption"],
+        success=meta["success"], task=meta["task"], frames=frames, frame_steps=steps, num_steps=meta["num_steps"],
+        fps=meta["fps"], embodiment=meta["embodiment"], camera=meta["camera"], group=meta["group"],
+        extra={**meta["extra"], "lerobot_episode_index": i} if not eps.ours else meta["extra"],
+    )
+
+
+def unit_fn(unit: WorkUnit, writer: UnitWriter) -> None:
+    p = unit.payload
+    eps = _episodes(p)
+    for i in range(p["start"], p["stop"]):
+        try:
+            episode = episode_at(eps, i, p)
+        except (DataError, ValueError) as exc:
+            writer.reject(f"episode {i}", str(exc))
+            continue
+        writer.add(episode)
+
+
+def source_info(eps: LeRobotEpisodes, origin: str) -> dict[str, Any]:
+    return {**SOURCE_INFO_BASE, "origin": origin, "codebase_version": eps.version,
+            "license": eps.info.get("license", "see the source dataset"), "robot_type": eps.info.get("robot_type")}
