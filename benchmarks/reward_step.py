@@ -1,0 +1,74 @@
+"""Reward latency per environment step: incremental features vs re-encoding the 12 sampled frames each step.
+
+Ours (`vlcmodel.reward.EpisodeScorer`): encode only the new frame, keep every frame's features, run the
+temporal transformer on the 12-frame linspace of the history. Baseline (what the reference implementation
+does): at every step, pick the same 12 frames of the history and push all 12 through the image encoder
+again, then the temporal transformer. Same critic (random-weight ViT-B/32 shapes, CLIPConfig defaults),
+same frames, one run; the scores of the two are checked to agree. Rendering is left out (equal in both).
+
+  python benchmarks/reward_step.py            # 30-step episode, CPU, a few minutes
+  python benchmarks/reward_step.py --full     # a 200-step episode (the RL episode length)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from vlcmodel.checkpoint import build_critic
+from vlcmodel.reward import EpisodeScorer, score_video_from_scratch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--full", action="store_true")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--clip", default="vit-b32-random")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = ap.parse_args()
+    steps = args.steps or (200 if args.full else 30)
+    critic = build_critic(args.clip).eval().to(args.device)
+    caption = "Open the drawer"
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(steps, 224, 224, 3), dtype=np.uint8)
+
+    def sync() -> None:
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    # warm-up both paths
+    warm = EpisodeScorer(critic, caption, max_steps=steps)
+    for f in frames[:3]:
+        warm.add_frame(f)
+    score_video_from_scratch(critic, caption, frames[:3])
+
+    scorer = EpisodeScorer(critic, caption, max_steps=steps)
+    ours, inc_scores = [], []
+    for t in range(steps):
+        sync()
+        t0 = time.perf_counter()
+        inc_scores.append(scorer.add_frame(frames[t]))
+        sync()
+        ours.append(time.perf_counter() - t0)
+    base, ref_scores = [], []
+    for t in range(steps):
+        sync()
+        t0 = time.perf_counter()
+        ref_scores.append(score_video_from_scratch(critic, caption, frames[: t + 1]))
+        sync()
+        base.append(time.perf_counter() - t0)
+    err = float(np.max(np.abs(np.array(inc_scores) - np.array(ref_scores))))
+    ms_ours, ms_base = 1000 * float(np.mean(ours)), 1000 * float(np.mean(base))
+    print(f"critic: {args.clip} (image {critic.image_size}px, embed {critic.config.embed_dim}), device {args.device}, "
+          f"torch threads {torch.get_num_threads()}, episode of {steps} steps")
+    print(f"incremental (encode 1 new frame + temporal transformer): {ms_ours:.1f} ms/step")
+    print(f"re-encode 12 frames every step (reference implementation): {ms_base:.1f} ms/step")
+    print(f"max |score difference| between the two: {err:.2e}")
+    print(f"ratio: {ms_base / ms_ours:.2f}")
+
+
+if __name__ == "__main__":
+    main()
