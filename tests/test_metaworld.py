@@ -269,3 +269,16 @@ def test_renderers_share_one_context_safely() -> None:
     assert np.array_equal(rc.render(), img_a) and np.array_equal(rb.render(), img_b)
     rb.close()
     assert np.array_equal(rc.render(), img_a)
+
+
+@pytest.mark.slow
+def test_every_task_generates_and_validates(tmp_path: Path) -> None:
+    """All 50 tasks: an expert success and a noisy failure each, none rejected, the dataset validates."""
+    out = tmp_path / "mw50"
+    result = _run(["generate", "metaworld", "--tasks", "all", "--successes", "1", "--failures", "1", "--frames", "8",
+                   "--resolution", "32", "--workers", "2", "--quiet", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["totals"]["successes"] == 50 and manifest["totals"]["failures"] == 50
+    assert not manifest["rejected"]
+    assert _run(["validate", str(out), "--quiet"]).exit_code == 0
