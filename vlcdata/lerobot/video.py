@@ -35,6 +35,8 @@ CODEC = "libsvtav1"  # reported as "av1" in info.json
 GOP = 2
 CRFS = {"libsvtav1": 30, "libx264": 18, "libx265": 20}
 PIX_FMT = "yuv420p"  # what LeRobot writes and every FFmpeg decoder reads
+AV1_MIN_SIDE = 64  # SVT-AV1 mis-orders frames of tiny pictures (seen at 16x16): use h264 below this
+FALLBACK_CODEC = "libx264"
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
 
 
@@ -54,6 +56,8 @@ class VideoEncoder:
     def _open(self, height: int, width: int) -> None:
         if height % 2 or width % 2:
             raise ValueError(f"video frames need even height and width for {PIX_FMT}, got {height}x{width}")
+        if self.codec == "libsvtav1" and min(height, width) < AV1_MIN_SIDE:
+            self.codec, self.crf = FALLBACK_CODEC, CRFS[FALLBACK_CODEC]
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._container = av.open(str(self.tmp), "w", format="mp4")
         stream = self._container.add_stream(self.codec, rate=self.fps)
@@ -98,6 +102,8 @@ class VideoEncoder:
     def abort(self) -> None:
         try:
             if self._container is not None:
+                for _ in self._stream.encode():  # drain the encoder (SVT-AV1 complains otherwise)
+                    pass
                 self._container.close()
         except Exception:  # noqa: BLE001 - a broken half-written file is deleted anyway
             pass

@@ -81,7 +81,7 @@ class LeRobotUnit:
             "video_key": self.sink.video_key,
             "video_file": self.video_rel,
             "fps": self.sink.fps,
-            "codec": self.sink.codec,
+            "codec": self.encoder.codec,  # the fallback for tiny frames may differ from the sink's
             "height": self.encoder.height,
             "width": self.encoder.width,
             "frames": self.encoder.frames,
@@ -190,6 +190,9 @@ class LeRobotSink:
         sizes = {(u["height"], u["width"]) for u, _ in eps}
         if len(sizes) > 1:
             raise ValueError(f"episodes have different frame sizes {sorted(sizes)}: a LeRobot dataset needs one")
+        codecs = {u["codec"] for u, _ in eps}
+        if len(codecs) > 1:
+            raise ValueError(f"units used different codecs {sorted(codecs)}")
         keys = {u["video_key"] for u, _ in eps}
         if len(keys) > 1:
             raise ValueError(f"units used different video keys {sorted(keys)}")

@@ -1,0 +1,93 @@
+"""Our LeRobot v3.0 output read by the REAL LeRobot reader (`lerobot-dataset` 0.4.4) and lerobot-doctor.
+
+The reader cannot live in this project's environment (lerobot pins torch < 2.11), so it runs in a venv of
+its own, built by `bash /work/shared/tools/lerobot-reader-venv.sh /tmp/lrenv/venv` (set VLC_LEROBOT_VENV
+for another location). Without that venv the test is skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_lerobot import NUM_FRAMES, SIZE, expected_episodes, write_toy
+
+VENV = Path(os.environ.get("VLC_LEROBOT_VENV", "/tmp/lrenv/venv"))
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(not (VENV / "bin/python").is_file(),
+                       reason=f"no real LeRobot reader venv at {VENV} (build: bash "
+                              "/work/shared/tools/lerobot-reader-venv.sh VENV; or set VLC_LEROBOT_VENV)"),
+]
+
+READ = r"""
+import json, sys
+import numpy as np
+from ledataset.datasets.lerobot_dataset import LeRobotDataset
+root, out = sys.argv[1], sys.argv[2]
+ds = LeRobotDataset("local/vlc-test", root=root)
+key = ds.meta.video_keys[0]
+eps = []
+frames = []
+for e in range(ds.num_episodes):
+    row = ds.meta.episodes[e]
+    items = [ds[i] for i in range(row["dataset_from_index"], row["dataset_to_index"])]
+    eps.append({"episode_index": e, "tasks": list(row["tasks"]), "task": [it["task"] for it in items],
+                "frame_index": [int(it["frame_index"]) for it in items],
+                "episode_of_items": [int(it["episode_index"]) for it in items],
+                "frame_step": [int(it["frame_step"]) for it in items],
+                "success": [bool(it["success"]) for it in items], "key": row["vlc/key"]})
+    frames.append(np.stack([(it[key].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0) for it in items]))
+np.save(out + ".npy", np.stack(frames))
+json.dump({"num_episodes": ds.num_episodes, "num_frames": ds.num_frames, "fps": ds.fps,
+           "video_keys": ds.meta.video_keys, "episodes": eps}, open(out + ".json", "w"))
+"""
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": "", "HF_DATASETS_CACHE": os.environ.get(
+        "HF_DATASETS_CACHE", "/tmp/vlc-hf-datasets-cache")}
+
+
+def test_real_lerobot_reader_loads_our_output(tmp_path: Path) -> None:
+    root = tmp_path / "toy"
+    write_toy(root, workers=0)
+    script = tmp_path / "read.py"
+    script.write_text(READ)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real")],
+                         capture_output=True, text=True, env=_env(), timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads((tmp_path / "real.json").read_text())
+    frames = np.load(tmp_path / "real.npy")
+    want = expected_episodes()
+    assert got["num_episodes"] == len(want) and got["num_frames"] == len(want) * NUM_FRAMES and got["fps"] == 10
+    assert got["video_keys"] == ["observation.image"]
+    assert frames.shape == (len(want), NUM_FRAMES, SIZE, SIZE, 3)
+    for e in got["episodes"]:
+        ep = want[e["key"]]
+        task = ep.caption or ep.task
+        assert e["tasks"] == [task] and e["task"] == [task] * NUM_FRAMES
+        assert e["frame_index"] == list(range(NUM_FRAMES))
+        assert e["episode_of_items"] == [e["episode_index"]] * NUM_FRAMES
+        assert e["frame_step"] == ep.frame_steps and e["success"] == [ep.success] * NUM_FRAMES
+        decoded = frames[e["episode_index"]].astype(int)
+        err = np.abs(decoded - ep.frames.astype(int)).mean(axis=(1, 2, 3))
+        assert err.max() < 3, (e["key"], err)  # the right frame (neighbours differ by 5 levels), pixel-close
+
+
+def test_lerobot_doctor_finds_no_format_problem(tmp_path: Path) -> None:
+    root = tmp_path / "toy"
+    write_toy(root, workers=0)
+    res = subprocess.run([str(VENV / "bin/lerobot-doctor"), "check", "--json", str(root)], capture_output=True,
+                         text=True, env=_env(), timeout=600)
+    report = json.loads(res.stdout[res.stdout.index("{"):])
+    assert report["codebase_version"] == "v3.0" and report["total_episodes"] == len(expected_episodes())
+    checks = {c["name"]: c for c in report["checks"]}
+    # The other checks judge policy-training fitness (no action features: a video-caption dataset has none).
+    for name in ("Metadata & Format Compliance", "Temporal Consistency", "Video Integrity", "Feature Consistency",
+                 "Portability"):
+        assert checks[name]["severity"] == "PASS", (name, checks[name]["messages"])
