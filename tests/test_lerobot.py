@@ -335,3 +335,27 @@ def test_video_repeated_frames_and_random_access(tmp_path: Path) -> None:
         got = vf.frames_at([p / 10 for p in positions])
         want = base[[order[p] for p in positions]]
         assert np.abs(got.astype(int) - want.astype(int)).mean(axis=(1, 2, 3)).max() < 3
+
+
+def test_foreign_v3_dataset_uses_tasks_and_per_frame_success(toy: Path, tmp_path: Path) -> None:
+    """A v3.0 dataset without this project's columns: task string = caption, per-frame `success` flags failures."""
+    import shutil
+
+    root = tmp_path / "foreign"
+    shutil.copytree(toy, root, ignore=shutil.ignore_patterns(".vlcdata", "manifest.json", "README.md", "*.png"))
+    path = root / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    table = table.drop_columns([c for c in table.column_names if c.startswith("vlc/") or c in ("success",
+                                                                                              "negative")])
+    pq.write_table(table, path)
+    eps = LeRobotEpisodes(root)
+    assert not eps.ours and len(eps) == 12
+    original = LeRobotEpisodes(toy)
+    for i in range(len(eps)):
+        mine, theirs = original.meta(i), eps.meta(i)
+        assert theirs["success"] == mine["success"]
+        assert theirs["caption"] == (mine["caption"] if mine["success"] else None)
+        assert theirs["task"] == (mine["caption"] or mine["task"]) and theirs["split"] == mine["split"]
+        assert theirs["key"] == f"lerobot_foreign_{mine['split']}_{i:06d}"
+        assert theirs["frame_steps"] == list(range(NUM_FRAMES)) and theirs["fps"] == 10
+        assert np.array_equal(eps.frames(i, [2, 5]), original.frames(i, [2, 5]))

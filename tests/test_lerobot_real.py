@@ -91,3 +91,59 @@ def test_lerobot_doctor_finds_no_format_problem(tmp_path: Path) -> None:
     for name in ("Metadata & Format Compliance", "Temporal Consistency", "Video Integrity", "Feature Consistency",
                  "Portability"):
         assert checks[name]["severity"] == "PASS", (name, checks[name]["messages"])
+
+
+MAKE_REAL = r"""
+import sys
+import numpy as np
+from ledataset.datasets.lerobot_dataset import LeRobotDataset
+root = sys.argv[1]
+ds = LeRobotDataset.create("local/real", fps=15, root=root, robot_type="toyarm", use_videos=True, features={
+    "observation.images.front": {"dtype": "video", "shape": (48, 64, 3), "names": ["height", "width", "channels"]},
+    "observation.images.wrist": {"dtype": "video", "shape": (48, 64, 3), "names": ["height", "width", "channels"]},
+    "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+    "next.success": {"dtype": "bool", "shape": (1,), "names": None}})
+specs = [(20, "pick the cube", True), (12, "open the drawer", False), (30, "pick the cube", True)]
+for e, (n, task, ok) in enumerate(specs):
+    for t in range(n):
+        img = np.zeros((48, 64, 3), np.uint8); img[:] = (40 + 60 * e, 20 + 5 * t, 200 - 5 * t)
+        ds.add_frame({"observation.images.front": img, "observation.images.wrist": 255 - img,
+                      "action": np.zeros(2, np.float32), "next.success": np.array([ok and t == n - 1]), "task": task})
+    ds.save_episode()
+ds.finalize()
+"""
+
+
+def test_ingest_a_dataset_written_by_real_lerobot(tmp_path: Path) -> None:
+    """A v3.0 dataset written by LeRobot's own writer (AV1 via its defaults), ingested with --camera."""
+    from typer.testing import CliRunner
+
+    from vlcdata.cli import app
+    from vlcdata.lerobot.reader import LeRobotEpisodes
+
+    root = tmp_path / "real"
+    script = tmp_path / "make.py"
+    script.write_text(MAKE_REAL)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root)], capture_output=True, text=True,
+                         env=_env(), timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["ingest", "lerobot", "--root", str(root), "--camera", "observation.images.wrist",
+                                   "--frames", "8", "--resolution", "32", "--format", "lerobot", "--workers", "0",
+                                   "--out", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output
+    eps = LeRobotEpisodes(out)
+    assert len(eps) == 3
+    lengths = [20, 12, 30]
+    for i in range(3):
+        meta = eps.meta(i)
+        e = meta["extra"]["lerobot_episode_index"]
+        assert meta["caption"] == (None if e == 1 else "pick the cube")  # next.success never true in episode 1
+        assert meta["task"] == ("open the drawer" if e == 1 else "pick the cube")
+        assert meta["success"] == (e != 1) and meta["num_steps"] == lengths[e]
+        assert meta["camera"] == "observation.images.wrist" and meta["embodiment"] == "toyarm"
+        steps = np.round(np.linspace(0, lengths[e] - 1, 8)).astype(int)
+        assert meta["frame_steps"] == steps.tolist()
+        colour = eps.frames(i).reshape(8, -1, 3).mean(axis=1)
+        want = 255 - np.stack([(40 + 60 * e, 20 + 5 * t, 200 - 5 * t) for t in steps])
+        assert np.abs(colour - want).max() < 8

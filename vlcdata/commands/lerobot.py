@@ -71,7 +71,7 @@ def ingest_lerobot(
         if out.resolve() == root:
             raise UserError("--out must differ from --root")
     else:
-        root = src.download(repo_id, revision, cache_dir)
+        root = src.download(repo_id, revision, cache_dir, camera)
         name, origin = repo_id.split("/")[-1], f"https://huggingface.co/datasets/{repo_id}"
     eps = LeRobotEpisodes(root, camera=camera, name=name)
     total = len(eps) if limit is None else min(limit, len(eps))

@@ -35,6 +35,19 @@ V2_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parqu
 V2_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 
 
+def choose_camera(info: dict[str, Any], camera: str | None, where: str) -> str:
+    """The camera feature to read: `camera` if the dataset has it, else its first video (or image) feature."""
+    features = info.get("features", {})
+    cams = [k for k, ft in features.items() if ft.get("dtype") in ("video", "image")]
+    if not cams:
+        raise UserError(f"{where}: the dataset has no video or image feature")
+    if camera is None:
+        return ([k for k in cams if features[k]["dtype"] == "video"] or cams)[0]
+    if camera not in cams:
+        raise UserError(f"{where}: no camera {camera!r}; choose one of {', '.join(cams)}")
+    return camera
+
+
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -55,21 +68,14 @@ class LeRobotEpisodes:
         self.fps = float(self.info["fps"])
         self.name = name or self.root.name
         features = self.info.get("features", {})
-        cams = [k for k, ft in features.items() if ft.get("dtype") in ("video", "image")]
-        videos = [k for k in cams if features[k]["dtype"] == "video"]
-        if not cams:
-            raise UserError(f"{self.root}: the dataset has no video or image feature")
-        if camera is None:
-            camera = (videos or cams)[0]
-        elif camera not in cams:
-            raise UserError(f"{self.root}: no camera {camera!r}; choose one of {', '.join(cams)}")
-        self.camera = camera
-        self.camera_is_video = features[camera]["dtype"] == "video"
+        self.camera = choose_camera(self.info, camera, str(self.root))
+        self.camera_is_video = features[self.camera]["dtype"] == "video"
         self._frame_success = next((f for f in SUCCESS_FRAME_FIELDS if f in features), None)
         self._episodes = self._load_v3() if self.v3 else self._load_v2()
         self._splits = fmt.parse_splits(self.info.get("splits", {}), len(self._episodes))
         self.ours = bool(self._episodes) and "vlc/key" in self._episodes[0]
         self._frame_success_cache: dict[int, bool] = {}
+        self._column_cache: tuple[Any, Any] = (None, None)
         self._videos = VideoCache()
 
     # ---- loading ----
@@ -182,14 +188,24 @@ class LeRobotEpisodes:
         return self.root / (template or V2_DATA_PATH).format(episode_chunk=chunk, episode_index=i)
 
     def _frame_column(self, i: int, column: str) -> list[Any]:
+        """Episode i's per-frame values of a data column, in frame order (v3: one read per data file)."""
         path = self._data_path(i)
         if not path.is_file():
             raise DataError(f"{path}: data file missing")
-        filters = [("episode_index", "==", i)] if self.v3 else None
-        table = pq.read_table(path, columns=[column, "frame_index"], filters=filters)
-        order = np.argsort(np.asarray(table.column("frame_index")))
-        values = table.column(column).to_pylist()
-        return [values[j] for j in order]
+        if self.v3 and column != self.camera:  # small columns: read the file's column once for all its episodes
+            if self._column_cache[0] != (path, column):
+                table = pq.read_table(path, columns=[column, "episode_index", "frame_index"])
+                self._column_cache = ((path, column), table)
+            table = self._column_cache[1]
+            mask = np.asarray(table.column("episode_index")) == i
+            frame_index = np.asarray(table.column("frame_index"))[mask]
+            values = table.column(column).filter(mask).to_pylist()
+        else:
+            filters = [("episode_index", "==", i)] if self.v3 else None
+            table = pq.read_table(path, columns=[column, "frame_index"], filters=filters)
+            frame_index = np.asarray(table.column("frame_index"))
+            values = table.column(column).to_pylist()
+        return [values[j] for j in np.argsort(frame_index, kind="stable")]
 
     def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None); decodes only those."""

@@ -19,7 +19,8 @@ from PIL import Image
 from vlcdata.episode import Episode, make_key
 from vlcdata.errors import DataError, UserError
 from vlcdata.executor import UnitWriter, WorkUnit
-from vlcdata.lerobot.reader import LeRobotEpisodes
+from vlcdata.lerobot import format as fmt
+from vlcdata.lerobot.reader import LeRobotEpisodes, choose_camera
 from vlcdata.sampling import storage_indices
 
 ASPECTS = ("crop", "pad")
@@ -36,12 +37,11 @@ SOURCE_INFO_BASE = {
 }
 
 
-def download(repo_id: str, revision: str | None = None, cache_dir: Path | None = None) -> Path:
-    """A local snapshot of a Hub dataset (the cached copy when offline); UserError when unreachable."""
+def _snapshot(repo_id: str, revision: str | None, cache_dir: Path | None, patterns: list[str]) -> Path:
     from huggingface_hub import snapshot_download
 
     kwargs: dict[str, Any] = {"repo_id": repo_id, "repo_type": "dataset", "revision": revision,
-                              "cache_dir": str(cache_dir) if cache_dir else None}
+                              "cache_dir": str(cache_dir) if cache_dir else None, "allow_patterns": patterns}
     try:
         return Path(snapshot_download(**kwargs))
     except Exception as exc:  # noqa: BLE001 - network, auth, offline mode, missing repo: one line for the user
@@ -51,6 +51,21 @@ def download(repo_id: str, revision: str | None = None, cache_dir: Path | None =
             pass
         raise UserError(f"cannot download {repo_id} from the Hugging Face Hub ({type(exc).__name__}); "
                         "check the network and the repo id, or pass --root with a local copy") from None
+
+
+def download(repo_id: str, revision: str | None = None, cache_dir: Path | None = None,
+             camera: str | None = None) -> Path:
+    """A local snapshot of a Hub dataset with only the chosen camera's videos (the cached copy when offline).
+
+    First the metadata (to pick the camera), then the data files and that camera's videos (v3.0:
+    videos/KEY/..., v2.x: videos/chunk-C/KEY/...). UserError when the Hub cannot be reached.
+    """
+    root = _snapshot(repo_id, revision, cache_dir, ["meta/*", "README.md"])
+    if not (root / fmt.INFO).is_file():
+        raise UserError(f"{repo_id} on the Hugging Face Hub has no {fmt.INFO}: not a LeRobot dataset")
+    cam = choose_camera(fmt.read_info(root), camera, repo_id)
+    return _snapshot(repo_id, revision, cache_dir, ["meta/*", "README.md", "data/*", f"videos/{cam}/*",
+                                                    f"videos/*/{cam}/*"])
 
 
 def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:
