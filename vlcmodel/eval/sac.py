@@ -223,15 +223,25 @@ class SACAgent:
 class ReplayBuffer:
     """Transitions as rows of one preallocated tensor: [obs | action | reward | next_obs | done]."""
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu") -> None:
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu",
+                 initial: int = 65_536) -> None:
         self.capacity, self.obs_dim, self.act_dim = capacity, obs_dim, act_dim
         self.width = 2 * obs_dim + act_dim + 2
-        self.data = torch.zeros(capacity, self.width, dtype=torch.float32, device=device)
+        self.data = torch.zeros(min(capacity, initial), self.width, dtype=torch.float32, device=device)
         self.pos = 0
         self.size = 0
         self._row = torch.zeros(self.width, dtype=torch.float32)
 
+    def _reserve(self, rows: int) -> None:
+        """Storage grows by doubling up to `capacity` (small runs never allocate the full million rows)."""
+        if rows > len(self.data):
+            grown = torch.zeros(min(self.capacity, max(rows, 2 * len(self.data))), self.width,
+                                dtype=self.data.dtype, device=self.data.device)
+            grown[: self.size] = self.data[: self.size]
+            self.data = grown
+
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool) -> None:
+        self._reserve(self.pos + 1)
         o, a = self.obs_dim, self.act_dim
         row = self._row
         row[:o] = torch.from_numpy(np.asarray(obs, dtype=np.float32))
@@ -254,6 +264,7 @@ class ReplayBuffer:
 
     def load(self, path: Path, pos: int) -> None:
         arr = np.load(path, allow_pickle=False)
+        self._reserve(len(arr))
         self.data[: len(arr)] = torch.from_numpy(arr).to(self.data.device)
         self.size = len(arr)
         self.pos = pos

@@ -146,7 +146,7 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
     obs_dim = int(env.env.observation_space.shape[0])
     act_dim = int(space.shape[0])
     agent = SACAgent(obs_dim, act_dim, space.low, space.high, cfg.sac, device)
-    buffer = ReplayBuffer(min(cfg.sac.buffer_size, cfg.steps), obs_dim, act_dim, device)
+    buffer = ReplayBuffer(cfg.sac.buffer_size, obs_dim, act_dim, device)
     state = RunState()
     if ckpt.exists():
         state, saved = load_checkpoint(ckpt, agent, buffer)

@@ -1,0 +1,123 @@
+"""SAC on real Meta-World: the batched networks are the paper's networks; smoke runs of every reward; resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from vlcmodel.eval.sac import Actor, QEnsemble, SACAgent, SACConfig
+from vlcmodel.eval.sac_loop import RunConfig, train_run
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny matmuls: one thread avoids OpenMP spin contention on a busy 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_q_ensemble_equals_two_separate_mlps():
+    torch.manual_seed(0)
+    q = QEnsemble(39, 4, 400, 3)
+    obs, act = torch.randn(8, 39), torch.randn(8, 4)
+    out = q(obs, act)
+    assert out.shape == (2, 8)
+    for m in range(2):
+        x = torch.cat([obs, act], 1)
+        for i, (w, b) in enumerate(zip(q.weights, q.biases, strict=True)):
+            x = x @ w[m] + b[m, 0]
+            x = torch.relu(x) if i < 3 else x
+        torch.testing.assert_close(out[m], x[:, 0], rtol=1e-4, atol=1e-5)
+    assert [tuple(w.shape[1:]) for w in q.weights] == [(43, 400), (400, 400), (400, 400), (400, 1)]
+
+
+def test_actor_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    actor = Actor(39, 4, 400, 3, -np.ones(4), np.ones(4))
+    obs = torch.randn(16, 39)
+    torch.manual_seed(1)
+    action, logp, _ = actor.sample(obs)
+    mean, log_std = actor(obs)
+    torch.manual_seed(1)
+    x = mean + log_std.exp() * torch.randn_like(mean)
+    normal = torch.distributions.Normal(mean, log_std.exp())
+    expected = (normal.log_prob(x) - torch.log(1 - torch.tanh(x).pow(2) + 1e-6)).sum(1)
+    torch.testing.assert_close(logp, expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(action, torch.tanh(x))
+
+
+def test_update_reduces_td_error_and_checkpoint_roundtrip(tmp_path, one_thread):
+    cfg = SACConfig(hidden=64, batch_size=64)
+    agent = SACAgent(5, 2, -np.ones(2), np.ones(2), cfg)
+    g = torch.Generator().manual_seed(0)
+    obs, act = torch.randn(64, 5, generator=g), torch.rand(64, 2, generator=g) * 2 - 1
+    rew, nxt, done = obs[:, 0], torch.randn(64, 5, generator=g), torch.ones(64)  # terminal: Q target = r
+    before = (agent.qf(obs, act) - rew).pow(2).mean().item()
+    for step in range(200):
+        agent.update(obs, act, rew, nxt, done, global_step=step)
+    assert (agent.qf(obs, act) - rew).pow(2).mean().item() < before
+    clone = SACAgent(5, 2, -np.ones(2), np.ones(2), cfg)
+    clone.load_state_tensors(agent.state_tensors())
+    for a, b in zip(agent.state_tensors().values(), clone.state_tensors().values(), strict=True):
+        torch.testing.assert_close(a, b)
+
+
+def _cfg(reward: str, **kw) -> RunConfig:
+    base = dict(task="reach-v3", reward=reward, seed=0, steps=300, episode_steps=100, eval_every=150,
+                eval_episodes=2, checkpoint_every=100, resolution=32,
+                sac=SACConfig(batch_size=32, learning_starts=100))
+    base.update(kw)
+    return RunConfig(**base)
+
+
+@pytest.mark.parametrize("reward", ["sparse", "dense"])
+def test_sac_smoke_state_rewards(tmp_path, reward, one_thread):
+    evals = train_run(_cfg(reward), tmp_path, torch.device("cpu"))
+    assert [e["step"] for e in evals] == [150, 300]
+    assert all(0.0 <= e["success_rate"] <= 1.0 for e in evals)
+    run = tmp_path / reward / "seed0"
+    assert (run / "done.json").exists() and (run / "checkpoint" / "agent.safetensors").exists()
+    assert np.load(run / "checkpoint" / "buffer.npy").shape == (300, 2 * 39 + 4 + 2)
+
+
+def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
+    from vlcmodel.checkpoint import build_critic, save_critic
+
+    save_critic(build_critic("tiny", image_size=32), tmp_path / "critic")
+    cfg = _cfg("vlc", steps=200, critic=str(tmp_path / "critic"))
+    evals = train_run(cfg, tmp_path / "out", torch.device("cpu"))
+    assert [e["step"] for e in evals] == [150, 200]
+    buf = np.load(tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "buffer.npy")
+    rewards = buf[:, 39 + 4]
+    assert rewards[0] == 0.0 and np.abs(rewards).sum() > 0  # r_1 = 0, then the critic's (normalised) reward
+    # extending the run resumes from the checkpoint (the buffer keeps the first 200 transitions)
+    more = train_run(_cfg("vlc", steps=300, critic=str(tmp_path / "critic")), tmp_path / "out", torch.device("cpu"))
+    assert [e["step"] for e in more] == [150, 200, 300]  # the old run's final evaluation is kept
+    buf2 = np.load(tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "buffer.npy")
+    np.testing.assert_array_equal(buf2[:200], buf)
+    state = json.loads((tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "state.json").read_text())
+    assert state["step"] == 300 and state["normalizer"]["count"] > 200
+
+
+def test_cli_sac_writes_summary_and_rejects_mistakes(tmp_path, one_thread):
+    from vlcmodel.cli import app
+
+    runner = CliRunner()
+    common = ["eval", "sac", "--task", "reach-v3", "--steps", "200", "--episode-steps", "100", "--eval-every", "100",
+              "--eval-episodes", "1", "--learning-starts", "100", "--batch-size", "16", "--out", str(tmp_path),
+              "--quiet"]
+    res = runner.invoke(app, common + ["--reward", "dense", "--seeds", "0,1"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["curves"]["dense"]["steps"] == [100, 200] and summary["curves"]["dense"]["seeds"] == [0, 1]
+    assert (tmp_path / "curves.png").stat().st_size > 1000
+    bad = runner.invoke(app, common + ["--reward", "shaped"])
+    assert bad.exit_code == 2 and "--reward" in bad.output
+    bad = runner.invoke(app, common + ["--reward", "vlc"])
+    assert bad.exit_code == 2 and "--critic" in bad.output
