@@ -53,10 +53,15 @@ def offline_metrics(critic: Any, videos: list[dict[str, Any]], task_captions: di
                     batch: int = 256) -> dict[str, Any]:
     if not videos:
         raise UserError("no episodes in the shards")
-    captions: dict[str, str] = dict(task_captions or {})
+    # caption of each task present: from its successes, else from the catalog (failures carry no caption);
+    # retrieval ranks the captions of the tasks in these shards only
+    captions: dict[str, str] = {}
     for v in videos:
         if v["caption"] and v["task"]:
             captions.setdefault(v["task"], v["caption"])
+    for task in {v["task"] for v in videos if v["task"]} - set(captions):
+        if task in (task_captions or {}):
+            captions[task] = task_captions[task]
     unique = sorted(set(captions.values()) | {v["caption"] for v in videos if v["caption"]})
     if not unique:
         raise UserError("no caption in the shards (and none known for their tasks)")
