@@ -318,20 +318,21 @@ def test_user_mistakes_are_one_line_errors(toy: Path, tmp_path: Path) -> None:
     assert "Traceback" not in res.output
 
 
-def test_video_repeated_frames_and_random_access(tmp_path: Path) -> None:
-    """Short episodes repeat stored frames; every frame must come back at its own timestamp."""
+@pytest.mark.parametrize("codec,gop", [("libsvtav1", 2), ("libx264", 5)])
+def test_video_repeated_frames_and_random_access(tmp_path: Path, codec: str, gop: int) -> None:
+    """Short episodes repeat stored frames; every frame must come back at its own timestamp, in any order."""
     from vlcdata.lerobot.video import VideoFile
 
     order = [0, 1, 1, 2, 2, 3, 3, 4, 5, 5, 5, 6]
     base = np.zeros((7, 64, 64, 3), np.uint8)
     for t in range(7):
         base[t] = (20 + 30 * t, 200 - 25 * t, 90)
-    enc = VideoEncoder(tmp_path / "v.mp4", 10)
+    enc = VideoEncoder(tmp_path / "v.mp4", 10, codec=codec, gop=gop)
     assert enc.add(base[order]) == 0
     enc.close()
-    assert enc.codec == "libsvtav1"
+    assert enc.codec == codec
     vf = VideoFile(tmp_path / "v.mp4")
-    for positions in (range(12), [11, 3, 0, 7, 7, 1], [5, 6, 8, 10]):
+    for positions in (range(12), [11, 3, 0, 7, 7, 1], [5, 6, 8, 10], [0, 2, 4, 6, 8, 10], [1, 9, 10, 11]):
         got = vf.frames_at([p / 10 for p in positions])
         want = base[[order[p] for p in positions]]
         assert np.abs(got.astype(int) - want.astype(int)).mean(axis=(1, 2, 3)).max() < 3

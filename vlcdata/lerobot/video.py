@@ -111,7 +111,13 @@ class VideoEncoder:
 
 
 class VideoFile:
-    """One open MP4 for random access by time; keeps the decode position between calls."""
+    """One open MP4 for random access by time; keeps the decode position between calls.
+
+    To reach a target frame it decodes forward from the current position unless seeking is cheaper:
+    once two keyframes have been seen, the keyframe spacing (GOP) is known and it seeks exactly when
+    a keyframe lies between the current frame and the target; before that, when the target is more
+    than `max_forward` frames ahead. Either way the frame returned is the one whose pts is nearest.
+    """
 
     def __init__(self, path: Path, max_forward: int = 2) -> None:
         self.path = Path(path)
@@ -125,22 +131,37 @@ class VideoFile:
         self.time_base = float(self.stream.time_base)
         rate = self.stream.average_rate or self.stream.guessed_rate
         self.frame_ticks = 1.0 / (float(rate) * self.time_base) if rate else 1.0  # pts ticks per frame
-        self.max_forward = max_forward  # decode forward instead of seeking when the gap is this small (frames)
+        self.max_forward = max_forward
+        self.gop: int | None = None  # keyframe spacing in frames, once observed
+        self._last_key: int | None = None
         self._iter = None
-        self._pts = None  # pts of the last decoded frame
+        self._frame: int | None = None  # frame number of the last decoded frame
 
-    def _seek(self, target: int) -> None:
-        self.container.seek(max(int(target), 0), stream=self.stream, backward=True, any_frame=False)
+    def _seek(self, target_pts: int) -> None:
+        self.container.seek(max(int(target_pts), 0), stream=self.stream, backward=True, any_frame=False)
         self._iter = self.container.decode(self.stream)
-        self._pts = None
+        self._frame = None
+        self._last_key = None
 
     def _next(self) -> av.VideoFrame | None:
         try:
             frame = next(self._iter)
         except StopIteration:
             return None
-        self._pts = frame.pts
+        self._frame = round(frame.pts / self.frame_ticks)
+        if frame.key_frame:
+            if self._last_key is not None and self._frame > self._last_key:
+                gap = self._frame - self._last_key
+                self.gop = gap if self.gop is None else min(self.gop, gap)
+            self._last_key = self._frame
         return frame
+
+    def _should_seek(self, target: int) -> bool:
+        if self._iter is None or self._frame is None or target <= self._frame:
+            return True
+        if self.gop is not None:
+            return (target // self.gop) * self.gop > self._frame  # a keyframe lies after us, at or before target
+        return target - self._frame > self.max_forward
 
     def frames_at(self, seconds: Sequence[float]) -> np.ndarray:
         """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame)."""
@@ -149,12 +170,12 @@ class VideoFile:
         found: dict[int, np.ndarray] = {}
         try:
             for t in sorted(set(targets)):
-                ahead = None if self._pts is None else (t - self._pts) / self.frame_ticks
-                if self._iter is None or ahead is None or ahead < 0.5 or ahead > self.max_forward + 0.5:
+                if self._should_seek(round(t / self.frame_ticks)):
                     self._seek(t)
                 while True:
                     frame = self._next()
                     if frame is None:
+                        self._iter = None
                         raise DataError(f"{self.path.name}: no frame at {t * self.time_base:.4f} s (past the end)")
                     if frame.pts >= t - half:
                         break
