@@ -85,9 +85,12 @@ def test_ingest_captions_counts_and_skips(ingested):
     assert m["totals"]["successes"] == m["totals"]["episodes"] == sum(expected.values())
     reasons = sorted((r["item"].split("/")[0], r["reason"]) for r in m["rejected"])
     assert reasons == [("fractal20220817_data", "no instruction"), ("language_table", "no instruction")]
+    assert {k: v.get("rejected", 0) for k, v in m["by_dataset"].items()} == \
+        {k: len(fx.BY_NAME[k].empty_instruction) for k in expected}
     assert set(m["sources"]) == set(expected) and all(v["citation"] for v in m["sources"].values())
     card = (ingested / "README.md").read_text()
-    assert "taco_play" in card and "open_x_embodiment_rt_x_2023" in card
+    assert "open_x_embodiment_rt_x_2023" in card and "embodiment: Franka" in card
+    assert "### fractal20220817_data\n\n- stored: 5 episodes, 40 frames; skipped: 1" in card
 
 
 def test_frames_come_from_the_primary_camera_in_step_order(ingested):

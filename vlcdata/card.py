@@ -135,6 +135,9 @@ def render_card(manifest: dict[str, Any], has_sheet: bool) -> str:
         out.append("## Sources and citations\n")
         for name, info in manifest["sources"].items():
             out.append(f"### {name}\n")
+            if name in manifest["by_dataset"]:
+                c = manifest["by_dataset"][name]
+                out.append(f"- stored: {c['episodes']} episodes, {c['frames']} frames; skipped: {c.get('rejected', 0)}")
             for k, v in info.items():
                 if k != "citation":
                     out.append(f"- {k}: {v}")

@@ -64,6 +64,10 @@ def build_manifest(
     for rec in records:
         shards.extend(rec["files"])
         rejected.extend(rec["rejected"])
+        for r in rec["rejected"]:  # sources that tag rejects with their dataset get per-dataset skip counts
+            if r.get("dataset"):
+                c = by["dataset"][r["dataset"]]
+                c["rejected"] = c.get("rejected", 0) + 1
         for ep in rec["episodes"]:
             _count(totals, ep)
             for k in by:

@@ -14,7 +14,9 @@ deterministic. TensorFlow is imported lazily, only by functions that need it (th
 
 from __future__ import annotations
 
+import glob as globlib
 import hashlib
+import importlib.util
 import io
 import os
 import re
@@ -95,13 +97,37 @@ def load_catalog(path: Path | None = None) -> dict[str, DatasetSpec]:
 # ------------------------------------------------------------------------------------------- tensorflow
 
 
-def import_tf() -> tuple[Any, Any]:
-    """(tensorflow, tensorflow_datasets), or a UserError with the install hint."""
+def _quiet_tf_env() -> None:
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
     os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # only parsing here; also silences a start-up notice
+
+
+def _tf_installed() -> bool:
+    try:
+        return importlib.util.find_spec("tensorflow") is not None
+    except (ImportError, ValueError):  # ValueError: a module set to None in sys.modules
+        return False
+
+
+def import_tfds() -> Any:
+    """tensorflow_datasets, or a UserError with the install hint. Planning needs only this: TFDS reads
+    dataset_info.json / features.json without importing TensorFlow (which takes seconds)."""
+    _quiet_tf_env()
+    try:
+        import tensorflow_datasets as tfds
+    except ImportError:
+        raise UserError(EXTRA_HINT) from None
+    if not _tf_installed():
+        raise UserError(EXTRA_HINT)
+    return tfds
+
+
+def import_tf() -> tuple[Any, Any]:
+    """(tensorflow, tensorflow_datasets) for reading records, or a UserError with the install hint."""
+    _quiet_tf_env()
+    tfds = import_tfds()
     try:
         import tensorflow as tf
-        import tensorflow_datasets as tfds
     except ImportError:
         raise UserError(EXTRA_HINT) from None
     try:  # this process only reads: keep TF off any GPU and quiet
@@ -117,8 +143,7 @@ def import_tf() -> tuple[Any, Any]:
 @lru_cache(maxsize=64)
 def open_builder(builder_dir: str) -> Any:
     """The TFDS builder of one prepared dataset version directory (cached per process)."""
-    _, tfds = import_tf()
-    return tfds.builder_from_directory(builder_dir)
+    return import_tfds().builder_from_directory(builder_dir)
 
 
 def _join(base: str, *parts: str) -> str:
@@ -139,11 +164,16 @@ def _version_key(v: str) -> tuple:
 def scan_data_dir(data_dir: str, prefer: dict[str, str] | None = None) -> dict[str, FoundDataset]:
     """Every `<name>/<version>/dataset_info.json` under data_dir: per name the preferred (catalog) version
     when present, else the newest."""
-    tf, _ = import_tf()
-    if not tf.io.gfile.isdir(data_dir):
+    import_tfds()
+    if "://" in data_dir:  # gs://... and other remote file systems: through TensorFlow's gfile
+        tf, _ = import_tf()
+        isdir, glob = tf.io.gfile.isdir, tf.io.gfile.glob
+    else:  # local: no TensorFlow import needed just to plan
+        isdir, glob = os.path.isdir, globlib.glob
+    if not isdir(data_dir):
         raise UserError(f"--data-dir {data_dir} is not a directory")
     versions: dict[str, dict[str, str]] = {}
-    for info in sorted(tf.io.gfile.glob(_join(data_dir, "*", "*", "dataset_info.json"))):
+    for info in sorted(glob(_join(data_dir, "*", "*", "dataset_info.json"))):
         version_dir = info.rsplit("/", 1)[0]
         name, version = version_dir.rsplit("/", 2)[-2:]
         versions.setdefault(name, {})[version] = version_dir
@@ -180,9 +210,23 @@ def select_datasets(
     return [(catalog[n], found[n]) for n in dict.fromkeys(names)]
 
 
+def feature_paths(features: Any, prefix: str = "") -> set[str]:
+    """Flattened feature paths (`steps/observation/image`, ...) of a TFDS FeaturesDict, without TensorFlow."""
+    tfds = import_tfds()
+    node = features
+    while isinstance(node, tfds.features.Sequence | tfds.features.Dataset):
+        node = node.feature
+    if not isinstance(node, tfds.features.FeaturesDict):
+        return {prefix.rstrip("/")}
+    out: set[str] = set()
+    for key in node.keys():
+        out |= feature_paths(node[key], f"{prefix}{key}/")
+    return out
+
+
 def check_keys(spec: DatasetSpec, builder: Any) -> None:
     """A dataset must have its configured camera and instruction features (else a UserError)."""
-    keys = builder.info.features.tf_example_spec
+    keys = feature_paths(builder.info.features)
     for path in (spec.image_path, spec.instruction_path):
         if path not in keys:
             raise UserError(f"{spec.name}: feature {path} (from manifests/openx.yaml) is not in its features.json; "
@@ -337,6 +381,12 @@ def parse_spec(builder: Any, p: dict[str, Any]) -> dict[str, Any]:
     return {k: full[k] for k in (f"steps/observation/{p['image_key']}", p["instruction_path"])}
 
 
+def _reject(writer: UnitWriter, dataset: str, item: str, reason: str) -> None:
+    """writer.reject, tagged with the dataset so the manifest counts skips per dataset."""
+    writer.reject(item, reason)
+    writer.rejected[-1]["dataset"] = dataset
+
+
 def ingest_file(unit: WorkUnit, writer: UnitWriter) -> None:
     """Unit function: every episode of one TFRecord file -> writer (bad ones -> writer.reject)."""
     tf, _ = import_tf()
@@ -353,17 +403,17 @@ def ingest_file(unit: WorkUnit, writer: UnitWriter) -> None:
         except StopIteration:
             break
         except tf.errors.OpError as exc:  # truncated or corrupt record: the rest of the file is unreadable
-            writer.reject(f"{p['dataset']}/{stem}#{i}+", f"corrupt record ({type(exc).__name__}); "
-                          f"rest of file skipped")
+            _reject(writer, p["dataset"], f"{p['dataset']}/{stem}#{i}+",
+                    f"corrupt record ({type(exc).__name__}); rest of file skipped")
             break
         item = f"{p['dataset']}/{stem}#{i}"
         try:
             ex = tf.io.parse_single_example(raw, spec)
             ep = episode_from_features(ex[image_path].numpy(), ex[p["instruction_path"]].numpy(), p, i)
         except tf.errors.OpError as exc:
-            writer.reject(item, f"unparseable episode ({type(exc).__name__}: {exc.message.splitlines()[0]})")
+            _reject(writer, p["dataset"], item, f"unparseable episode ({type(exc).__name__})")
         except DataError as exc:
-            writer.reject(item, str(exc))
+            _reject(writer, p["dataset"], item, str(exc))
         else:
             writer.add(ep)
         i += 1
