@@ -1,0 +1,165 @@
+"""The recipes. Each is a generator of Steps over settings `s` (defaults below, `--set key=value` overrides).
+
+- demo:     a few minutes on a 2-core CPU: small Meta-World set, tiny critic, offline metrics, 1-of-6 ranking,
+            reward curves, a short SAC run with the critic as reward.
+- mw50:     train on all 50 tasks; SAC with dense, sparse and VLC rewards on the tasks that the dense reward
+            solves (>= 98% within the step budget, the paper's selection), 5 seeds.
+- mw40:     train on MW40; offline metrics, the model-based table and SAC on the MW10 held-out tasks, 10 seeds.
+- openx:    ingest Open X-Embodiment, train, SAC on Meta-World with the Open X critic (cross-domain).
+- vlmbench: ingest VLMbench, train, offline metrics with group (1-of-N) accuracy on its test split.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from pipelines.runner import Step, tool
+
+VLCDATA, VLCMODEL = tool("vlcdata"), tool("vlcmodel")
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "demo": {"root": "runs/demo", "tasks": "reach-v3,drawer-open-v3,button-press-topdown-v3", "successes": 8,
+             "failures": 6, "resolution": 64, "frames": 16, "train_steps": 150, "batch_size": 8,
+             "sac_task": "reach-v3", "sac_steps": 1500, "rank_inits": 4, "curves_task": "drawer-open-v3",
+             "workers": 2},
+    "mw50": {"root": "runs/mw50", "data": "data/mw50", "clip": "openai/clip-vit-base-patch32", "train_steps": 20000,
+             "batch_size": 64, "seeds": "0,1,2,3,4", "sac_steps": 800000, "tasks": "all", "workers": 8,
+             "sac_tasks": ""},
+    "mw40": {"root": "runs/mw40", "data": "data", "clip": "openai/clip-vit-base-patch32", "train_steps": 20000,
+             "batch_size": 64, "seeds": "0,1,2,3,4,5,6,7,8,9", "sac_steps": 800000, "rank_inits": 50,
+             "workers": 8, "sac_tasks": ""},
+    "openx": {"root": "runs/openx", "data": "data/openx", "openx_dir": "/data/open_x", "datasets": "language",
+              "clip": "openai/clip-vit-base-patch32", "train_steps": 200000, "batch_size": 64, "seeds": "0,1,2,3,4",
+              "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8},
+    "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
+                 "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
+}
+
+
+def _seeds(s: dict[str, Any]) -> list[str]:
+    return [x for x in str(s["seeds"]).split(",") if x]
+
+
+def _solved_by_dense(root: Path, tasks: list[str]) -> list[str]:
+    """Tasks whose dense-reward SAC runs reached >= 98% mean success (their summary.json says where)."""
+    solved = []
+    for task in tasks:
+        path = root / "sac" / task / "summary.json"
+        if path.is_file() and json.loads(path.read_text()).get("converged_step") is not None:
+            solved.append(task)
+    return solved
+
+
+def _sac(s: dict[str, Any], root: Path, task: str, reward: str, critic: Path | None, seeds: str,
+         steps: int | None = None, out_root: Path | None = None) -> Step:
+    argv = VLCMODEL + ["eval", "sac", "--task", task, "--reward", reward, "--steps", str(steps or s["sac_steps"]),
+                       "--seeds", seeds, "--out", str((out_root or root) / "sac" / task), "--quiet"]
+    if critic is not None:
+        argv += ["--critic", str(critic)]
+    return Step(f"sac/{task}/{reward}", argv)
+
+
+def _train(s: dict[str, Any], root: Path, shards: str, val: str | None, extra: list[str] | None = None) -> Step:
+    argv = VLCMODEL + ["train", "--shards", shards, "--out", str(root / "critic"), "--clip", str(s["clip"]),
+                       "--steps", str(s["train_steps"]), "--batch-size", str(s["batch_size"]), "--resume",
+                       "--quiet"]
+    if val:
+        argv += ["--val-shards", val]
+    return Step("train", argv + (extra or []))
+
+
+def demo(s: dict[str, Any]) -> Iterator[Step]:
+    root = Path(s["root"])
+    data, critic = root / "data", root / "critic" / "best"
+    yield Step("data", VLCDATA + ["generate", "metaworld", "--tasks", s["tasks"], "--successes", str(s["successes"]),
+                                  "--failures", str(s["failures"]), "--resolution", str(s["resolution"]),
+                                  "--frames", str(s["frames"]), "--val-fraction", "0.25", "--workers",
+                                  str(s["workers"]), "--out", str(data), "--quiet"])
+    yield Step("train", VLCMODEL + ["train", "--shards", str(data / "train-*.tar"), "--out", str(root / "critic"),
+                                    "--clip", "tiny", "--image-size", str(s["resolution"]),
+                                    "--steps", str(s["train_steps"]), "--batch-size", str(s["batch_size"]),
+                                    "--workers", "0", "--save-every", "50", "--resume", "--quiet"])
+    yield Step("offline", VLCMODEL + ["eval", "offline", "--critic", str(critic), "--shards", str(data / "val-*.tar"),
+                                      "--out", str(root / "offline.json"), "--quiet"])
+    yield Step("rank", VLCMODEL + ["eval", "rank", "--critic", str(critic), "--tasks", s["tasks"],
+                                   "--inits", str(s["rank_inits"]), "--out", str(root / "rank.json"), "--quiet"])
+    yield Step("curves", VLCMODEL + ["eval", "curves", "--critic", str(critic), "--task", s["curves_task"],
+                                     "--out", str(root / "curves.png")])
+    yield Step("sac", VLCMODEL + ["eval", "sac", "--task", s["sac_task"], "--reward", "vlc", "--critic", str(critic),
+                                  "--steps", str(s["sac_steps"]), "--learning-starts", "500", "--batch-size", "64",
+                                  "--eval-every", "500", "--eval-episodes", "5", "--checkpoint-every", "500",
+                                  "--episode-steps", "100", "--out", str(root / "sac"), "--quiet"])
+
+
+def mw50(s: dict[str, Any]) -> Iterator[Step]:
+    root, data = Path(s["root"]), Path(s["data"])
+    yield Step("data", VLCDATA + ["generate", "metaworld", "--tasks", s["tasks"], "--successes", "40",
+                                  "--failures", "32", "--noise", "0.7", "--workers", str(s["workers"]),
+                                  "--out", str(data), "--quiet"])
+    yield _train(s, root, str(data / "train-*.tar"), str(data / "val-*.tar"))
+    from vlcmodel.eval.envs import resolve_tasks
+
+    candidates = resolve_tasks(s["sac_tasks"]) if s["sac_tasks"] else resolve_tasks("mw50")
+    seeds = ",".join(_seeds(s))
+    for task in candidates:
+        yield _sac(s, root, task, "dense", None, seeds)
+    for task in _solved_by_dense(root, candidates) if not s["sac_tasks"] else candidates:
+        yield _sac(s, root, task, "sparse", None, seeds)
+        yield _sac(s, root, task, "vlc", root / "critic" / "best", seeds)
+
+
+def mw40(s: dict[str, Any]) -> Iterator[Step]:
+    root, data = Path(s["root"]), Path(s["data"])
+    yield Step("data-mw40", VLCDATA + ["generate", "metaworld", "--split", "mw40", "--successes", "40",
+                                       "--failures", "32", "--noise", "0.7", "--workers", str(s["workers"]),
+                                       "--out", str(data / "mw40"), "--quiet"])
+    yield Step("data-mw10", VLCDATA + ["generate", "metaworld", "--split", "mw10", "--split-name", "test",
+                                       "--successes", "10", "--failures", "10", "--noise", "0.7", "--workers",
+                                       str(s["workers"]), "--out", str(data / "mw10"), "--quiet"])
+    yield _train(s, root, str(data / "mw40" / "train-*.tar"), str(data / "mw40" / "val-*.tar"))
+    critic = root / "critic" / "best"
+    yield Step("offline", VLCMODEL + ["eval", "offline", "--critic", str(critic), "--shards",
+                                      str(data / "mw10" / "test-*.tar"), "--out", str(root / "offline.json"),
+                                      "--quiet"])
+    yield Step("rank", VLCMODEL + ["eval", "rank", "--critic", str(critic), "--tasks", "mw10", "--inits",
+                                   str(s["rank_inits"]), "--out", str(root / "rank.json"), "--quiet"])
+    from vlcmodel.eval.envs import resolve_tasks
+
+    candidates = resolve_tasks(s["sac_tasks"] or "mw10")
+    seeds = ",".join(_seeds(s))
+    for task in candidates:
+        yield _sac(s, root, task, "dense", None, seeds)
+    for task in _solved_by_dense(root, candidates) if not s["sac_tasks"] else candidates:
+        yield _sac(s, root, task, "sparse", None, seeds)
+        yield _sac(s, root, task, "vlc", critic, seeds)
+
+
+def openx(s: dict[str, Any]) -> Iterator[Step]:
+    root, data = Path(s["root"]), Path(s["data"])
+    yield Step("data", VLCDATA + ["ingest", "openx", "--data-dir", s["openx_dir"], "--datasets", s["datasets"],
+                                  "--workers", str(s["workers"]), "--out", str(data), "--quiet"])
+    yield _train(s, root, str(data / "train-*.tar"), None)
+    from vlcmodel.eval.envs import resolve_tasks
+
+    # the tasks the dense reward solves, from the mw50 recipe's dense runs (or --set sac_tasks=...)
+    dense_root = Path(s["dense_root"])
+    tasks = resolve_tasks(s["sac_tasks"]) if s["sac_tasks"] else _solved_by_dense(dense_root, resolve_tasks("mw50"))
+    if not tasks:
+        print("[openx] no dense-solved tasks known yet: run `python -m pipelines mw50` first or --set sac_tasks=...")
+    for task in tasks:
+        yield _sac(s, root, task, "vlc", root / "critic" / "best", ",".join(_seeds(s)))
+
+
+def vlmbench(s: dict[str, Any]) -> Iterator[Step]:
+    root, data = Path(s["root"]), Path(s["data"])
+    yield Step("data", VLCDATA + ["ingest", "vlmbench", "--root", s["vlmbench_root"], "--workers",
+                                  str(s["workers"]), "--out", str(data), "--quiet"])
+    yield _train(s, root, str(data / "train-*.tar"), str(data / "val-*.tar"))
+    yield Step("offline", VLCMODEL + ["eval", "offline", "--critic", str(root / "critic" / "best"), "--shards",
+                                      str(data / "test-*.tar"), "--out", str(root / "offline.json"), "--quiet"])
+
+
+RECIPES = {"demo": demo, "mw50": mw50, "mw40": mw40, "openx": openx, "vlmbench": vlmbench}
