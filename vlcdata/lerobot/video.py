@@ -9,6 +9,7 @@ is only a frame or two ahead of the current decode position.
 
 from __future__ import annotations
 
+import bisect
 import os
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -113,10 +114,11 @@ class VideoEncoder:
 class VideoFile:
     """One open MP4 for random access by time; keeps the decode position between calls.
 
-    To reach a target frame it decodes forward from the current position unless seeking is cheaper:
-    once two keyframes have been seen, the keyframe spacing (GOP) is known and it seeks exactly when
-    a keyframe lies between the current frame and the target; before that, when the target is more
-    than `max_forward` frames ahead. Either way the frame returned is the one whose pts is nearest.
+    To reach a target frame it decodes forward from the current position unless seeking is cheaper: it
+    seeks when a keyframe already seen lies between the current frame and the target (the seek lands on
+    it or later), or when the target is further ahead than the typical keyframe spacing seen so far
+    (at least `max_forward`). Irregular GOPs (scene-cut keyframes) never cause a wasted seek.
+    Either way the frame returned is the one whose pts is nearest the requested time.
     """
 
     def __init__(self, path: Path, max_forward: int = 2) -> None:
@@ -132,8 +134,8 @@ class VideoFile:
         rate = self.stream.average_rate or self.stream.guessed_rate
         self.frame_ticks = 1.0 / (float(rate) * self.time_base) if rate else 1.0  # pts ticks per frame
         self.max_forward = max_forward
-        self.gop: int | None = None  # keyframe spacing in frames, once observed
-        self._last_key: int | None = None
+        self._keys: list[int] = []  # frame numbers of keyframes seen, sorted
+        self._spacing = max_forward  # median spacing of consecutive keyframes seen
         self._iter = None
         self._frame: int | None = None  # frame number of the last decoded frame
 
@@ -141,7 +143,6 @@ class VideoFile:
         self.container.seek(max(int(target_pts), 0), stream=self.stream, backward=True, any_frame=False)
         self._iter = self.container.decode(self.stream)
         self._frame = None
-        self._last_key = None
 
     def _next(self) -> av.VideoFrame | None:
         try:
@@ -150,18 +151,21 @@ class VideoFile:
             return None
         self._frame = round(frame.pts / self.frame_ticks)
         if frame.key_frame:
-            if self._last_key is not None and self._frame > self._last_key:
-                gap = self._frame - self._last_key
-                self.gop = gap if self.gop is None else min(self.gop, gap)
-            self._last_key = self._frame
+            j = bisect.bisect_left(self._keys, self._frame)
+            if j == len(self._keys) or self._keys[j] != self._frame:
+                self._keys.insert(j, self._frame)
+                if len(self._keys) <= 64:  # the spacing estimate settles quickly; keep lookups O(log n)
+                    gaps = np.diff(self._keys)
+                    self._spacing = max(self.max_forward, int(np.median(gaps))) if len(gaps) else self.max_forward
         return frame
 
     def _should_seek(self, target: int) -> bool:
         if self._iter is None or self._frame is None or target <= self._frame:
             return True
-        if self.gop is not None:
-            return (target // self.gop) * self.gop > self._frame  # a keyframe lies after us, at or before target
-        return target - self._frame > self.max_forward
+        j = bisect.bisect_right(self._keys, self._frame)
+        if j < len(self._keys) and self._keys[j] <= target:
+            return True  # a known keyframe after us, at or before the target
+        return target - self._frame > self._spacing
 
     def frames_at(self, seconds: Sequence[float]) -> np.ndarray:
         """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame)."""
