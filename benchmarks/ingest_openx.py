@@ -1,0 +1,166 @@
+"""Benchmark `vlcdata ingest openx` against a plain `tfds` read of the same RLDS files.
+
+Data: a fractal20220817_data-shaped RLDS dataset written here with tensorflow_datasets (256x320 JPEG
+primary camera, a second camera, a 512-float instruction embedding per step, as in the release), several
+TFRecord files, episode lengths 30-120 steps.
+
+Measured interleaved, best of --repeat 2, each from a cold Python process (TensorFlow import and process
+start-up included, as a user sees it):
+  ours-1 / ours-2   `vlcdata ingest openx --workers 1|2` (48 frames at 224x224 into WebDataset shards)
+  plain read        `builder.as_dataset(split="train")`, iterating every step of every episode (TFDS decodes
+                    every image of the episode): the read-only floor the conversion adds to.
+Prints episodes/s and frames/s of each, the 2-vs-1-worker scaling, and last `ratio: X` = ours-2 episodes/s
+over the plain read's.
+
+    python benchmarks/ingest_openx.py            # ~5 minutes on 2 cores
+    python benchmarks/ingest_openx.py --full     # 4x the data
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
+
+NAME = "fractal20220817_data"
+
+PLAIN_READ = """
+import os, sys, time
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3"); os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
+t0 = time.perf_counter()
+import tensorflow as tf, tensorflow_datasets as tfds
+tf.config.set_visible_devices([], "GPU")
+b = tfds.builder_from_directory(sys.argv[1])
+episodes = steps = 0
+for ep in b.as_dataset(split="train", shuffle_files=False):
+    for step in ep["steps"]:
+        step["observation"]["image"].numpy()
+        step["observation"]["natural_language_instruction"].numpy()
+        steps += 1
+    episodes += 1
+print(episodes, steps, time.perf_counter() - t0)
+"""
+
+
+def build(data_dir: Path, files: int, per_file: int, seed: int = 0) -> tuple[int, int]:
+    import tensorflow_datasets as tfds
+
+    rng = np.random.default_rng(seed)
+    T = tfds.features.Tensor
+    features = tfds.features.FeaturesDict({"steps": tfds.features.Dataset({
+        "observation": tfds.features.FeaturesDict({
+            "image": tfds.features.Image(shape=(256, 320, 3), encoding_format="jpeg"),
+            "hand_image": tfds.features.Image(shape=(128, 128, 3), encoding_format="jpeg"),
+            "natural_language_instruction": tfds.features.Text(),
+            "natural_language_embedding": T(shape=(512,), dtype=np.float32),
+            "base_pose_tool_reached": T(shape=(7,), dtype=np.float32),
+        }),
+        "action": tfds.features.FeaturesDict({"world_vector": T(shape=(3,), dtype=np.float32),
+                                              "terminate_episode": T(shape=(3,), dtype=np.int32)}),
+        "is_first": np.bool_, "is_last": np.bool_, "is_terminal": np.bool_, "reward": np.float32,
+    })})
+    # textured frames (a smooth gradient + noise) so JPEG sizes and decode cost are realistic
+    yy, xx = np.mgrid[0:256, 0:320]
+    base = np.stack([xx * 0.7, yy * 0.9, (xx + yy) * 0.4], -1)
+    lengths = rng.integers(30, 121, size=files * per_file)
+
+    def episode(i: int) -> dict:
+        steps = []
+        for t in range(int(lengths[i])):
+            img = np.clip(base + 3 * t + rng.normal(0, 12, base.shape), 0, 255).astype(np.uint8)
+            steps.append({"observation": {
+                "image": img, "hand_image": img[::2, ::2][:128, :128].copy(),
+                "natural_language_instruction": f"pick object {i % 17} and place it in the drawer",
+                "natural_language_embedding": np.zeros(512, np.float32),
+                "base_pose_tool_reached": np.zeros(7, np.float32)},
+                "action": {"world_vector": np.zeros(3, np.float32), "terminate_episode": np.zeros(3, np.int32)},
+                "is_first": t == 0, "is_last": t == lengths[i] - 1, "is_terminal": t == lengths[i] - 1,
+                "reward": 0.0})
+        return {"steps": steps}
+
+    tfds.dataset_builders.store_as_tfds_dataset(
+        name=NAME, version="0.1.0", features=features,
+        split_datasets={"train": ((i, episode(i)) for i in range(files * per_file))},
+        data_dir=str(data_dir), disable_shuffling=True,
+        download_config=tfds.download.DownloadConfig(num_shards=files))
+    return files * per_file, int(lengths.sum())
+
+
+def _cpu_children() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def timed(cmd: list[str]) -> tuple[subprocess.CompletedProcess, float, float]:
+    """(result, wall seconds, CPU seconds of the process tree): CPU time is robust to a busy machine."""
+    c0, t0 = _cpu_children(), time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    return res, time.perf_counter() - t0, _cpu_children() - c0
+
+
+def run_ours(data_dir: Path, out: Path, workers: int) -> tuple[float, float]:
+    cmd = [sys.executable, "-m", "vlcdata.cli", "ingest", "openx", "--data-dir", str(data_dir), "--datasets", NAME,
+           "--out", str(out), "--workers", str(workers), "--quiet"]
+    res, wall, cpu = timed(cmd)
+    if res.returncode != 0:
+        raise SystemExit(f"ingest failed: {res.stderr[-2000:]}")
+    return wall, cpu
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--full", action="store_true", help="4x the data")
+    ap.add_argument("--files", type=int, default=None)
+    ap.add_argument("--per-file", type=int, default=25)
+    ap.add_argument("--repeat", type=int, default=2, help="runs of each measurement; the fastest counts")
+    args = ap.parse_args()
+    files = args.files or (16 if args.full else 4)
+    per_file = args.per_file * (2 if args.full else 1)
+    with tempfile.TemporaryDirectory(prefix="vlc-bench-openx-") as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        episodes, steps = build(tmp / "data", files, per_file)
+        print(f"data: {episodes} episodes, {steps} steps, {files} files "
+              f"({sum(f.stat().st_size for f in (tmp / 'data').rglob('*.tfrecord*')) / 2**20:.0f} MiB), "
+              f"built in {time.perf_counter() - t0:.0f}s", flush=True)
+        version_dir = tmp / "data" / NAME / "0.1.0"
+        plain: list[tuple[float, float]] = []
+        ours: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+        for r in range(args.repeat):  # interleaved, best of N: a busy machine slows all three alike
+            res, wall, cpu = timed([sys.executable, "-c", PLAIN_READ, str(version_dir)])
+            if res.returncode != 0:
+                raise SystemExit(res.stderr[-2000:])
+            read_eps, read_steps, _ = res.stdout.split()
+            assert int(read_eps) == episodes and int(read_steps) == steps
+            plain.append((wall, cpu))
+            for w in (1, 2):
+                ours[w].append(run_ours(tmp / "data", tmp / f"out{w}-{r}", w))
+        plain_wall, plain_cpu = min(plain)
+        runs = {w: min(v) for w, v in ours.items()}
+        m = json.loads((tmp / "out2-0" / "manifest.json").read_text())
+        assert m["totals"]["episodes"] == episodes, m["totals"]
+        stored = m["totals"]["frames"]
+    print(f"plain tfds read  : {episodes / plain_wall:6.2f} episodes/s {steps / plain_wall:7.1f} steps/s "
+          f"(wall {plain_wall:.1f}s, cpu {plain_cpu:.1f}s)")
+    for w, (wall, cpu) in runs.items():
+        print(f"ours, {w} worker(s): {episodes / wall:6.2f} episodes/s {steps / wall:7.1f} source steps/s "
+              f"{stored / wall:7.1f} stored frames/s (wall {wall:.1f}s, cpu {cpu:.1f}s)")
+    print(f"scaling 2 vs 1 workers (wall): {runs[1][0] / runs[2][0]:.2f}x on {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"cpu seconds per episode: plain read {plain_cpu / episodes:.3f}, ours-1 {runs[1][1] / episodes:.3f}")
+    print(f"ratio: {plain_wall / runs[2][0]:.3f}")
+
+
+if __name__ == "__main__":
+    main()
