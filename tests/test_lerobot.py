@@ -117,6 +117,12 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
     stats = json.loads((toy / "meta/stats.json").read_text())
     assert set(stats["observation.image"]) >= {"min", "max", "mean", "std", "count", "q01", "q50", "q99"}
     assert np.asarray(stats["observation.image"]["mean"]).shape == (3, 1, 1)
+    pixels = np.concatenate([ep.frames for ep in want.values()]).reshape(-1, 3) / 255.0
+    assert np.allclose(np.ravel(stats["observation.image"]["mean"]), pixels.mean(axis=0), atol=1e-9)
+    assert np.allclose(np.ravel(stats["observation.image"]["std"]), pixels.std(axis=0), atol=1e-9)
+    assert np.allclose(np.ravel(stats["observation.image"]["max"]), pixels.max(axis=0))
+    assert stats["observation.image"]["count"] == [12 * NUM_FRAMES]
+    assert stats["frame_step"]["max"] == [2 * (NUM_FRAMES - 1)]
 
 
 def test_round_trip_through_the_reader(toy: Path) -> None:

@@ -5,7 +5,7 @@ Layout written (codebase v3.0, readable by LeRobot's `LeRobotDataset`):
     videos/<video_key>/chunk-CCC/file-FFF.mp4   one per work unit (file number = unit index), its episodes
                                                 concatenated; written by the unit, atomically
     .vlcdata/lerobot/unit-NNNNNN.json           the unit's episode records (metadata, place in the MP4,
-                                                pixel histograms for stats); written by the unit
+                                                pixel stats, the unit's pixel histogram); written by the unit
     data/chunk-CCC/file-FFF.parquet             per-frame rows in global order       } written by
     meta/episodes/chunk-CCC/file-FFF.parquet    one row per episode, episodes 0..N-1  } `finalize`
     meta/tasks.parquet, meta/stats.json         tasks (string = pandas index), stats  } from the unit
@@ -60,15 +60,18 @@ class LeRobotUnit:
         self.encoder = VideoEncoder(self.out_dir / self.video_rel, sink.fps, codec=sink.codec, gop=sink.gop,
                                     crf=sink.crf)
         self.episodes: list[dict[str, Any]] = []
+        self.hist = np.zeros((3, 256), np.int64)  # the unit's pixel histogram: exact dataset-wide stats
 
     def write(self, episode: Episode) -> None:
         first = self.encoder.add(episode.frames)
+        hist = frame_histogram(episode.frames)
         self.episodes.append({
             "meta": episode.metadata(),
             "from_frame": first,
             "length": episode.num_frames,
-            "hist": frame_histogram(episode.frames).tolist(),
+            "image_stats": histogram_stats(hist, episode.num_frames),
         })
+        self.hist += hist
 
     def commit(self) -> list[dict[str, Any]]:
         if not self.episodes:
@@ -85,6 +88,7 @@ class LeRobotUnit:
             "height": self.encoder.height,
             "width": self.encoder.width,
             "frames": self.encoder.frames,
+            "hist": self.hist.tolist(),
             "episodes": self.episodes,
         })
         splits = ",".join(sorted({e["meta"]["split"] for e in self.episodes}))
@@ -235,7 +239,7 @@ class LeRobotSink:
         _cleanup_stale(out_dir, fmt.EPISODES_DIR, keep_meta)
 
         _write_parquet(out_dir / fmt.TASKS, tasks_table(tasks))
-        atomic_write_json(out_dir / fmt.STATS, self._dataset_stats(eps, frame_cols, video_key))
+        atomic_write_json(out_dir / fmt.STATS, self._dataset_stats(units, eps, frame_cols, video_key))
         atomic_write_json(out_dir / fmt.INFO, self._info(eps, tasks, features, fps))
 
     def _features(self, video_key: str, height: int, width: int, fps: int, codec: str) -> dict[str, Any]:
@@ -277,7 +281,7 @@ class LeRobotSink:
     def _episode_stats(unit, e, row, frame_cols, video_key) -> dict[str, dict[str, Any]]:
         start, stop, _ = row
         stats = {k: array_stats(v[start:stop]) for k, v in frame_cols.items()}
-        stats[video_key] = histogram_stats(np.asarray(e["hist"]), e["length"])
+        stats[video_key] = e["image_stats"]
         return stats
 
     def _episode_row(self, ue, g, row, stats, video_key, fps, meta_file) -> dict[str, Any]:
@@ -323,9 +327,9 @@ class LeRobotSink:
         return out
 
     @staticmethod
-    def _dataset_stats(eps, frame_cols, video_key) -> dict[str, Any]:
+    def _dataset_stats(units, eps, frame_cols, video_key) -> dict[str, Any]:
         stats = {k: array_stats(v) for k, v in frame_cols.items()}
-        hist = np.sum([np.asarray(e["hist"]) for _, e in eps], axis=0)
+        hist = np.sum([np.asarray(u["hist"]) for u in units], axis=0)
         stats[video_key] = histogram_stats(hist, sum(e["length"] for _, e in eps))
         return stats
 
