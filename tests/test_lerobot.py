@@ -202,7 +202,7 @@ def _run(*args: str):
 def test_ingest_our_lerobot_output_back(toy: Path, tmp_path: Path) -> None:
     out = tmp_path / "wds"
     res = _run("ingest", "lerobot", "--root", str(toy), "--out", str(out), "--frames", str(NUM_FRAMES),
-               "--resolution", str(SIZE), "--workers", "0", "--episodes-per-unit", "5", "--quiet")
+               "--resolution", str(SIZE), "--workers", "2", "--episodes-per-unit", "5", "--quiet")
     assert res.exit_code == 0, res.output
     want = expected_episodes()
     got = {}

@@ -23,14 +23,15 @@ from vlcdata.errors import DataError
 from vlcdata.fsutil import tmp_path_for
 
 # AV1 (SVT-AV1 encoder, dav1d decoder) with a keyframe every 2 frames, CRF 30: LeRobot's own default
-# encoding. Measured here (benchmarks/loader_formats.py --codecs; 2 CPU cores, 24 Meta-World episodes,
-# 48 stored 224x224 frames each, 12 random frames decoded per episode, one decode thread), ms per
-# sampled frame, ours (PyAV) / real LeRobot reader (torchcodec), and total MP4 size:
-#   av1  g=2  crf 30: 0.7-0.8 / 1.0 ms, 3.6 MB  <- chosen: fastest for both readers, half of all-intra h264
-#   av1  g=12 crf 30: 1.6 / 1.0 ms, 1.4 MB
-#   h264 g=1  crf 18: 0.7-0.9 / 6.7 ms, 7.0 MB  (torchcodec's h264 path is slow here)
-#   h264 g=2  crf 18: 0.9-2.0 / 9.9 ms, 5.9 MB
-#   h264 g=48 crf 18: 4.3 / 9.3 ms, 1.9 MB
+# encoding. Measured with benchmarks/loader_formats.py --codecs (2 shared CPU cores, 80 Meta-World
+# episodes of 48 stored 224x224 frames, 240 samples of 12 random frames, one decode thread): ms per
+# sampled frame, ours (PyAV, `VideoFile`) / the real LeRobot reader (torchcodec), and total MP4 size:
+#   av1  g=2  crf 30: 0.79 / 0.91 ms, 12.4 MB  <- chosen: ~all-intra speed for both readers at half its size
+#   av1  g=12 crf 30: 1.24 / 0.96 ms,  5.0 MB
+#   h264 g=1  crf 18: 0.71 / 0.82 ms, 23.5 MB
+#   h264 g=2  crf 18: 0.97 / 1.14 ms, 20.2 MB
+#   h264 g=12 crf 18: 1.30 / 1.08 ms,  8.8 MB
+#   h264 g=48 crf 18: 3.83 / 0.95 ms,  6.5 MB  (ours before the keyframe-aware seek rule; ~1.7 ms after)
 # Mean absolute pixel error against the source frames: 2.7 (av1 crf 30) vs 2.4-2.6 (h264 crf 18) grey levels.
 CODEC = "libsvtav1"  # reported as "av1" in info.json
 GOP = 2
