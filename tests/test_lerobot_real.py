@@ -147,3 +147,37 @@ def test_ingest_a_dataset_written_by_real_lerobot(tmp_path: Path) -> None:
         colour = eps.frames(i).reshape(8, -1, 3).mean(axis=1)
         want = 255 - np.stack([(40 + 60 * e, 20 + 5 * t, 200 - 5 * t) for t in steps])
         assert np.abs(colour - want).max() < 8
+
+
+MAKE_IMAGES = r"""
+import sys
+import numpy as np
+from ledataset.datasets.lerobot_dataset import LeRobotDataset
+ds = LeRobotDataset.create("local/img", fps=5, root=sys.argv[1], robot_type="toy", use_videos=False, features={
+    "observation.images.cam": {"dtype": "image", "shape": (32, 48, 3), "names": ["height", "width", "channels"]},
+    "is_success": {"dtype": "bool", "shape": (1,), "names": None}})
+for e in range(2):
+    for t in range(7):
+        img = np.zeros((32, 48, 3), np.uint8); img[:] = (50 + 80 * e, 10 * t, 100)
+        ds.add_frame({"observation.images.cam": img, "is_success": np.array([e == 0 and t > 4]), "task": f"task {e}"})
+    ds.save_episode()
+ds.finalize()
+"""
+
+
+def test_reader_handles_real_image_feature_datasets(tmp_path: Path) -> None:
+    """Image (PNG-in-parquet) cameras and a per-frame `is_success` field, as LeRobot writes them."""
+    from vlcdata.lerobot.reader import LeRobotEpisodes
+
+    root = tmp_path / "img"
+    script = tmp_path / "make.py"
+    script.write_text(MAKE_IMAGES)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root)], capture_output=True, text=True,
+                         env=_env(), timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    eps = LeRobotEpisodes(root)
+    assert len(eps) == 2 and eps.camera == "observation.images.cam"
+    assert [eps.meta(i)["caption"] for i in range(2)] == ["task 0", None]
+    assert [eps.meta(i)["success"] for i in range(2)] == [True, False]
+    frames = eps.frames(1, [6, 0])
+    assert frames.shape == (2, 32, 48, 3) and frames[:, 0, 0].tolist() == [[130, 60, 100], [130, 0, 100]]
