@@ -279,3 +279,13 @@ def test_ray_engine_on_local_ray(oxe_dir, ingested, tmp_path):
 def test_help_has_examples():
     res = run("--help")
     assert res.exit_code == 0 and "Examples" in res.output and "--engine" in res.output
+
+
+def test_lerobot_format_passes_through(oxe_dir, tmp_path):
+    out = tmp_path / "lr"
+    res = run("--data-dir", str(oxe_dir), "--datasets", "taco_play", "--out", str(out), "--workers", "0",
+              "--format", "lerobot", *COMMON)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "manifest.json").read_text())["storage"] == "lerobot"
+    res = CliRunner().invoke(app, ["validate", str(out), "--quiet"])
+    assert res.exit_code == 0, res.output

@@ -224,13 +224,27 @@ def feature_paths(features: Any, prefix: str = "") -> set[str]:
     return out
 
 
+def feature_at(features: Any, path: str) -> Any:
+    """The feature connector at a flattened path (looking through the steps Dataset)."""
+    tfds = import_tfds()
+    node = features
+    for part in path.split("/"):
+        while isinstance(node, tfds.features.Sequence | tfds.features.Dataset):
+            node = node.feature
+        node = node[part]
+    return node
+
+
 def check_keys(spec: DatasetSpec, builder: Any) -> None:
-    """A dataset must have its configured camera and instruction features (else a UserError)."""
+    """A dataset must have its configured camera (an encoded image) and instruction (else a UserError)."""
     keys = feature_paths(builder.info.features)
     for path in (spec.image_path, spec.instruction_path):
         if path not in keys:
             raise UserError(f"{spec.name}: feature {path} (from manifests/openx.yaml) is not in its features.json; "
                             f"it has: {', '.join(sorted(k for k in keys if k.startswith('steps/')))}")
+    image = feature_at(builder.info.features, spec.image_path)
+    if not isinstance(image, import_tfds().features.Image) or image.shape[-1] not in (1, 3, None):
+        raise UserError(f"{spec.name}: {spec.image_path} is not an RGB image feature ({type(image).__name__})")
 
 
 @dataclass(frozen=True)
