@@ -55,8 +55,8 @@ def ingest_openx(
     listed), the primary third-person camera's frames (key from manifests/openx.yaml) are subsampled to
     --frames steps, and only those images are decoded, resized to --resolution (square; --aspect crop or
     pad). Episodes are demonstrations: success = true. One work unit per input TFRecord file, on a local
-    process pool or on Ray (`--engine ray`, needs `pip install '.[ray]'`); an interrupted run resumes.
-    Needs `pip install '.[openx]'` (TensorFlow + tensorflow-datasets).
+    process pool or on Ray (`--engine ray`, needs the ray extra: pip install '.\\[ray]'); an interrupted run
+    resumes. Needs the openx extra (TensorFlow + tensorflow-datasets): pip install '.\\[openx]'.
 
     Examples:
 
