@@ -51,6 +51,6 @@ def array_stats(values: np.ndarray) -> dict[str, Any]:
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     stats = {"min": [float(v.min())], "max": [float(v.max())], "mean": [float(v.mean())],
              "std": [float(v.std())], "count": [int(v.size)]}
-    for key, q in zip(QUANTILE_KEYS, QUANTILES, strict=True):
-        stats[key] = [float(np.quantile(v, q))]
+    for key, q in zip(QUANTILE_KEYS, np.quantile(v, QUANTILES), strict=True):
+        stats[key] = [float(q)]
     return stats
