@@ -170,6 +170,18 @@ def test_validate_accepts_output_and_catches_damage(toy: Path, tmp_path: Path) -
     assert any("file-001.mp4: sha256 mismatch" in p for p in problems)
     assert any("info.json: missing" in p for p in problems)
 
+    shifted = tmp_path / "shifted"  # an episode boundary off by half a frame: files intact, lookups wrong
+    shutil.copytree(toy, shifted)
+    path = shifted / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    col = "videos/observation.image/from_timestamp"
+    values = table.column(col).to_pylist()
+    values[3] += 0.05
+    table = table.set_column(table.column_names.index(col), col, pa.array(values, pa.float64()))
+    pq.write_table(table, path)
+    problems = validate_dataset(shifted, quiet=True)
+    assert any(p.startswith("episode 3: observation.image spans") for p in problems), problems
+
 
 def test_parallel_write_equals_inline_write(toy: Path, tmp_path: Path) -> None:
     out = tmp_path / "parallel"

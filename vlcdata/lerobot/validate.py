@@ -14,6 +14,7 @@ from typing import Any
 
 import av
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
@@ -85,9 +86,10 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
     if info.get("total_frames") != totals["frames"]:
         problems.append(f"{fmt.INFO}: {info.get('total_frames')} frames, manifest says {totals['frames']}")
     episodes = _read_dir(directory, fmt.EPISODES_DIR)
-    data = _read_dir(directory, "data")
-    if episodes is None or data is None:
+    data_paths = sorted((directory / "data").glob("*/*.parquet"))
+    if episodes is None or not data_paths:
         return [*problems, "meta/episodes or data parquet files missing"]
+    data = pa.concat_tables([pq.read_table(p, columns=["index", "frame_index", "timestamp"]) for p in data_paths])
     fps = int(info["fps"])
     stored = manifest.get("frames", {}).get("stored_frames")
     video_keys = [k for k, ft in info["features"].items() if ft["dtype"] == "video"]
@@ -123,17 +125,21 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
         for k in video_keys:
             rel = info["video_path"].format(video_key=k, chunk_index=ep[f"videos/{k}/chunk_index"],
                                             file_index=ep[f"videos/{k}/file_index"])
-            start = round(ep[f"videos/{k}/from_timestamp"] * fps)
+            from_ts, to_ts = ep[f"videos/{k}/from_timestamp"], ep[f"videos/{k}/to_timestamp"]
+            start = round(from_ts * fps)
+            if abs(from_ts * fps - start) > 1e-3 or abs(to_ts - from_ts - ep["length"] / fps) > 1e-4:
+                problems.append(f"{name}: {k} spans {from_ts:.4f}-{to_ts:.4f} s, not {ep['length']} whole frames "
+                                f"at {fps} fps (the reader would return wrong frames)")
             videos.setdefault(rel, []).append((i, start, start + ep["length"]))
     if len(episodes) != totals["episodes"]:
         problems.append(f"meta/episodes holds {len(episodes)} episodes, manifest says {totals['episodes']}")
     if len(data) != info.get("total_frames"):
         problems.append(f"data parquet holds {len(data)} rows, info.json says {info.get('total_frames')}")
-    index = np.array([r["index"] for r in data])
+    index = np.asarray(data.column("index"))
     if not np.array_equal(index, np.arange(len(data))):
         problems.append("data parquet: `index` is not 0..N-1 in file order")
-    frame_index = np.array([r["frame_index"] for r in data], dtype=np.float64)
-    ts = np.array([r["timestamp"] for r in data], dtype=np.float64)
+    frame_index = np.asarray(data.column("frame_index"), dtype=np.float64)
+    ts = np.asarray(data.column("timestamp"), dtype=np.float64)
     if np.abs(ts - frame_index / fps).max(initial=0) > 1e-4:
         problems.append("data parquet: timestamps are not frame_index / fps")
     for rel, spans in tqdm(sorted(videos.items()), desc="videos", unit="file", disable=quiet):
@@ -141,5 +147,9 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
         if not path.is_file():
             problems.append(f"{rel}: missing")
             continue
+        ordered = sorted(spans, key=lambda sp: sp[1])
+        for (a, _, a_stop), (b, b_start, _) in zip(ordered, ordered[1:], strict=False):
+            if b_start < a_stop:
+                problems.append(f"{rel}: episodes {a} and {b} overlap in the video")
         problems.extend(_check_video(path, fps, spans))
     return problems

@@ -36,6 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from vlcdata.episode import Episode
+from vlcdata.errors import UserError
 from vlcdata.fsutil import atomic_write_json, sha256_file, tmp_path_for
 from vlcdata.lerobot import format as fmt
 from vlcdata.lerobot.stats import array_stats, frame_histogram, histogram_stats
@@ -190,7 +191,8 @@ class LeRobotSink:
         eps = [(u, e) for u in units for e in u["episodes"]]
         eps.sort(key=lambda ue: _split_rank(ue[1]["meta"]["split"]))  # stable: unit order kept within a split
         if not eps:
-            raise ValueError("no episodes to write: a LeRobot dataset needs at least one")
+            raise UserError("no episodes to write (all were rejected or none were found): "
+                            "a LeRobot dataset needs at least one")
         sizes = {(u["height"], u["width"]) for u, _ in eps}
         if len(sizes) > 1:
             raise ValueError(f"episodes have different frame sizes {sorted(sizes)}: a LeRobot dataset needs one")
