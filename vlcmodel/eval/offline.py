@@ -75,7 +75,21 @@ def offline_metrics(critic: Any, videos: list[dict[str, Any]], task_captions: di
                           for i in range(0, len(videos), batch)], dim=1)
     final = per_time.gather(2, last.cpu()[None, :, None].expand(len(unique), -1, 1)).squeeze(-1)  # [C, V]
 
-    own = [col.get(v["caption"] or captions.get(v["task"] or "", ""), -1) for v in videos]
+    # a failure is scored with its group's caption when it has one (VLMbench: captions differ per variation),
+    # else with its task's caption
+    group_caption: dict[str, str] = {}
+    for v in videos:
+        if v["caption"] and v["group"] is not None:
+            group_caption.setdefault(str(v["group"]), v["caption"])
+
+    def caption_of(v: dict[str, Any]) -> str:
+        if v["caption"]:
+            return v["caption"]
+        if v["group"] is not None and str(v["group"]) in group_caption:
+            return group_caption[str(v["group"])]
+        return captions.get(v["task"] or "", "")
+
+    own = [col.get(caption_of(v), -1) for v in videos]
     result: dict[str, Any] = {"episodes": len(videos), "successes": int(sum(v["success"] for v in videos)),
                               "captions": len(unique)}
     # AUROC of final scores with the task's caption
