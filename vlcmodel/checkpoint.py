@@ -50,6 +50,14 @@ def _resolve_text_tower(text_tower: str | None) -> Path | None:
     return path
 
 
+def _quiet_hf() -> None:
+    """transformers' per-load progress bars and load reports would drown the trainer's own progress bar."""
+    from transformers.utils import logging as hf_logging
+
+    hf_logging.set_verbosity_error()
+    hf_logging.disable_progress_bar()
+
+
 def _auto_tokenizer(path: Path | str) -> Any:
     from transformers import AutoTokenizer
 
@@ -111,6 +119,7 @@ def build_critic(clip: str = TINY, **overrides: Any) -> VideoLanguageCritic:
     """
     from transformers import CLIPTextModelWithProjection, CLIPVisionConfig, CLIPVisionModelWithProjection
 
+    _quiet_hf()
     torch.manual_seed(int(overrides.pop("seed", 0)))
     text_tower = overrides.pop("text_tower", None)
     tower_dir = _resolve_text_tower(text_tower)
@@ -152,11 +161,17 @@ def _load_hf_tower(tower_dir: Path, embed_dim: int) -> HFTextTower:
 
 def _build_pretrained(clip: str, tower_dir: Path | None, text_tower: str | None,
                       overrides: dict[str, Any]) -> VideoLanguageCritic:
-    from transformers import CLIPTextModelWithProjection, CLIPVisionModelWithProjection
+    from transformers import AutoConfig, CLIPConfig, CLIPTextModelWithProjection, CLIPVisionModelWithProjection
 
     try:
-        vision = CLIPVisionModelWithProjection.from_pretrained(clip)
-        clip_text = CLIPTextModelWithProjection.from_pretrained(clip)
+        full = AutoConfig.from_pretrained(clip)
+        kw: dict[str, Any] = {}
+        if isinstance(full, CLIPConfig):  # sub-configs may not carry the shared projection width
+            vcfg, tcfg = full.vision_config, full.text_config
+            vcfg.projection_dim = tcfg.projection_dim = full.projection_dim
+            kw = {"vision": {"config": vcfg}, "text": {"config": tcfg}}
+        vision = CLIPVisionModelWithProjection.from_pretrained(clip, **kw.get("vision", {}))
+        clip_text = CLIPTextModelWithProjection.from_pretrained(clip, **kw.get("text", {}))
     except (OSError, ValueError) as exc:
         raise UserError(f"--clip {clip}: cannot load CLIP weights ({str(exc).splitlines()[0]})") from None
     embed_dim = int(vision.config.projection_dim)
@@ -224,6 +239,7 @@ def read_config(directory: str | Path) -> dict[str, Any]:
 
 def load_critic(directory: str | Path, device: str | torch.device = "cpu") -> VideoLanguageCritic:
     """Rebuild the architecture from config.json and load the safetensors weights (no pickle, no hub)."""
+    _quiet_hf()
     directory = Path(directory)
     doc = read_config(directory)
     config = CriticConfig.from_dict(doc["critic"])

@@ -113,7 +113,7 @@ class VideoLanguageCritic(nn.Module):
         self.blocks = nn.ModuleList(TemporalBlock(d, config.temporal_heads) for _ in range(config.temporal_layers))
         self.final_norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, 1)
-        nn.init.normal_(self.head.weight, std=0.02)
+        nn.init.zeros_(self.head.weight)  # scores start equal: the ranking term cannot collapse them early
         nn.init.zeros_(self.head.bias)
         self.logit_scale = nn.Parameter(torch.tensor(float(config.init_logit_scale)))
 

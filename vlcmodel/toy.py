@@ -29,7 +29,8 @@ def toy_episode(index: int, task: str, success: bool, split: str, *, num_steps: 
     caption, (dy, dx) = TASKS[task]
     rng = np.random.default_rng([seed, index, int(success)])
     c = size // 2
-    reach = size // 2 - 8
+    reach = size // 2 - size // 8
+    b, g = size // 10, size // 8  # half-sizes of block and target
     if success:
         end = np.array([c + dy * reach, c + dx * reach], dtype=float)
     elif rng.random() < 0.5:  # stall halfway
@@ -46,10 +47,10 @@ def toy_episode(index: int, task: str, success: bool, split: str, *, num_steps: 
     for i, s in enumerate(steps):
         f = np.empty((size, size, 3), dtype=np.uint8)
         f[:] = background
-        f[max(ty - 6, 0):ty + 6, max(tx - 6, 0):tx + 6] = (40, 200, 40)  # target
+        f[max(ty - g, 0):ty + g, max(tx - g, 0):tx + g] = (40, 200, 40)  # target
         p = start + (end - start) * min(1.0, s / (0.8 * (num_steps - 1)))
         y, x = int(round(p[0])), int(round(p[1]))
-        f[max(y - 4, 0):y + 4, max(x - 4, 0):x + 4] = (220, 60, 60)  # block
+        f[max(y - b, 0):y + b, max(x - b, 0):x + b] = (220, 60, 60)  # block
         frames[i] = f
     return Episode(
         key=make_key("toy", "push", split, f"{task}-{index:05d}-{'s' if success else 'f'}"), source="toy",

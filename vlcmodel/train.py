@@ -434,12 +434,27 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 save_checkpoint(out, critic, opt, state, cfg.keep)
             d.barrier()
     bar.close()
+    if d.world > 1:
+        last["replica_max_abs_diff"] = replica_difference(critic)
+        if d.main:
+            _append_metrics(metrics_path, {"step": step, "replica_max_abs_diff": last["replica_max_abs_diff"]})
     if keys_file:
         keys_file.close()
     if val_loader is None and d.main and step == cfg.steps:
         _save_best(out, critic, step, {})  # no validation: the final critic is the one to use
     d.barrier()
     return last
+
+
+def replica_difference(critic: nn.Module) -> float:
+    """Largest |parameter difference| between any rank and rank 0 (0.0 when DDP kept replicas in sync)."""
+    worst = torch.zeros((), device=critic.logit_scale.device)
+    for p in critic.parameters():
+        ref = p.detach().clone()
+        dist.broadcast(ref, 0)
+        worst = torch.maximum(worst, (p.detach() - ref).abs().max())
+    dist.all_reduce(worst, op=dist.ReduceOp.MAX)
+    return float(worst)
 
 
 def _save_best(out: Path, critic: VideoLanguageCritic, step: int, metrics: dict[str, float]) -> None:

@@ -1,0 +1,119 @@
+"""Streaming loader: distinct-frame masks, selective decoding, per-video augmentation, splits, resume."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+import torch
+
+import vlcmodel.data as data
+from vlcdata.executor import DatasetJob, WorkUnit, write_dataset
+from vlcmodel.data import ShardStream, StreamSettings, expand_shards, make_loader
+from vlcmodel.toy import toy_episode, write_toy_dataset
+
+
+def _static_unit(unit: WorkUnit, writer) -> None:
+    ep = toy_episode(unit.index, "push-left", True, "train", num_steps=30, stored=16, size=48)
+    ep.frames[:] = ep.frames[-1]  # every frame identical: shows whether augmentation differs per frame
+    writer.add(ep)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    root = tmp_path_factory.mktemp("toy")
+    return [str(p) for p in write_toy_dataset(root / "train", episodes=16, shards=4, num_steps=40, stored=16)]
+
+
+def test_expand_shards_globs_and_brace_lists(shards):
+    root = shards[0].rsplit("/", 1)[0]
+    assert expand_shards(f"{root}/train-*.tar") == shards
+    assert expand_shards(f"{root}/train-{{000000..000003}}.tar") == shards
+    assert expand_shards(f"{root}/train-000000.tar::{root}/train-000003.tar") == [shards[0], shards[3]]
+
+
+def test_short_episodes_are_masked_by_distinct_stored_frames(tmp_path):
+    # 7 original steps stored as 16 frames (steps repeat): only 7 distinct frames, so 5 padded positions
+    paths = write_toy_dataset(tmp_path / "short", episodes=2, shards=1, num_steps=7, stored=16, failures=False)
+    batch = next(iter(ShardStream([str(p) for p in paths], StreamSettings(image_size=32), 2)))
+    assert batch["pixels"].shape == (2, 12, 3, 32, 32)
+    assert batch["mask"].sum(1).tolist() == [7, 7]
+    assert batch["steps"][0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6]
+    val = next(iter(ShardStream([str(p) for p in paths], StreamSettings(image_size=32, train=False), 2,
+                                repeat=False)))
+    assert val["steps"][0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6]
+
+
+def test_only_selected_jpegs_are_decoded(shards, monkeypatch):
+    calls = []
+    real = data.decode_jpeg
+    monkeypatch.setattr(data, "decode_jpeg", lambda b: calls.append(1) or real(b))
+    batch = next(iter(ShardStream(shards, StreamSettings(image_size=32), 4)))
+    assert batch["mask"].all()  # 16 distinct stored frames -> 12 picked
+    assert len(calls) == 4 * 12  # of 4 x 16 stored JPEGs
+
+
+def test_train_sampling_is_random_per_epoch_but_deterministic_per_seed(shards):
+    s = StreamSettings(image_size=32, seed=3)
+    a = [next(iter(ShardStream(shards, s, 4, shuffle_buffer=8))) for _ in range(2)]
+    assert a[0]["key"] == a[1]["key"] and torch.equal(a[0]["pixels"], a[1]["pixels"])
+    other = next(iter(ShardStream(shards, StreamSettings(image_size=32, seed=4), 4, shuffle_buffer=8)))
+    assert other["key"] != a[0]["key"] or not torch.equal(other["steps"], a[0]["steps"])
+    steps = a[0]["steps"][0]
+    assert (steps[1:] > steps[:-1]).all()  # one frame per interval, in order
+
+
+def test_augmentation_shares_parameters_across_frames_of_a_video(tmp_path):
+    write_dataset(DatasetJob(out_dir=tmp_path / "static", units=[WorkUnit(i, str(i)) for i in range(2)],
+                             unit_fn=_static_unit, fingerprint={"static": 1}, command="test", workers=0, quiet=True,
+                             card=False))
+    paths = sorted(str(p) for p in (tmp_path / "static").glob("train-*.tar"))
+    batch = next(iter(ShardStream(paths, StreamSettings(image_size=32), 2)))
+    px = batch["pixels"]
+    for v in range(2):  # identical stored frames stay identical after augmentation
+        assert torch.allclose(px[v], px[v, :1].expand_as(px[v]), atol=1e-5)
+    plain = next(iter(ShardStream(paths, StreamSettings(image_size=32, augment=False), 2)))["pixels"]
+    assert not torch.allclose(px, plain)  # ... but they are augmented
+    assert px.mean().abs() < 3  # CLIP-normalised range
+
+
+def test_ranks_read_disjoint_shards(shards, monkeypatch):
+    seen = []
+    for rank in range(2):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        stream = ShardStream(shards, StreamSettings(image_size=32, augment=False), 4, repeat=False)
+        seen.append({k for b in stream for k in b["key"]})
+    assert seen[0] and seen[1] and not seen[0] & seen[1]
+    assert len(seen[0] | seen[1]) == 16
+
+
+def test_spawned_workers_resume_exactly_where_a_run_stopped(shards):
+    settings = StreamSettings(image_size=32)
+    it = iter(make_loader(ShardStream(shards, settings, 2), 2))
+    first = [next(it)["key"] for _ in range(7)]
+    resumed = iter(make_loader(ShardStream(shards, settings, 2, start_batches=3), 2))
+    assert [next(resumed)["key"] for _ in range(4)] == first[3:]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("vlcdata.lerobot.reader") is None if
+                    importlib.util.find_spec("vlcdata.lerobot") else True,
+                    reason="vlcdata.lerobot.reader (LeRobot v3.0 reader, another component) is not in the tree yet")
+def test_lerobot_stream_reads_episodes_through_the_reader(tmp_path, make_episode):
+    from vlcdata.sinks import make_sink
+
+    def unit_fn(unit, writer):
+        for i in range(4):
+            writer.add(make_episode(unit.index * 4 + i, success=i % 2 == 0, num_frames=8))
+
+    write_dataset(DatasetJob(out_dir=tmp_path / "lr", units=[WorkUnit(0, "0")], unit_fn=unit_fn,
+                             fingerprint={"lr": 1}, command="test", storage="lerobot", workers=0, quiet=True,
+                             card=False))
+    assert make_sink  # the LeRobot sink wrote the dataset
+    stream = data.LeRobotStream(str(tmp_path / "lr"), StreamSettings(image_size=32), 2, repeat=False)
+    batches = list(stream)
+    assert sum(len(b["key"]) for b in batches) == 4
+    assert batches[0]["pixels"].shape == (2, 12, 3, 32, 32)
+    assert all(int(m.sum()) == 8 for b in batches for m in b["mask"])
+    assert np.isfinite(batches[0]["pixels"].numpy()).all()
