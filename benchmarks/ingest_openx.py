@@ -13,7 +13,7 @@ Prints episodes/s and frames/s of each, the 2-vs-1-worker scaling, and last `rat
 over the plain read's.
 
     python benchmarks/ingest_openx.py            # ~5 minutes on 2 cores
-    python benchmarks/ingest_openx.py --full     # 4x the data
+    python benchmarks/ingest_openx.py --full     # about 5x the data
 """
 
 from __future__ import annotations
@@ -70,17 +70,30 @@ def build(data_dir: Path, files: int, per_file: int, seed: int = 0) -> tuple[int
                                               "terminate_episode": T(shape=(3,), dtype=np.int32)}),
         "is_first": np.bool_, "is_last": np.bool_, "is_terminal": np.bool_, "reward": np.float32,
     })})
-    # textured frames (a smooth gradient + noise) so JPEG sizes and decode cost are realistic
+    # textured frames (a smooth gradient + noise) so JPEG sizes and decode cost are realistic (~30 KB a frame,
+    # as in the release); encoded once per step index and reused across episodes to keep building fast
     yy, xx = np.mgrid[0:256, 0:320]
     base = np.stack([xx * 0.7, yy * 0.9, (xx + yy) * 0.4], -1)
     lengths = rng.integers(30, 121, size=files * per_file)
 
+    def jpeg(a: np.ndarray) -> bytes:
+        import io
+
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(a).save(buf, "JPEG", quality=90)
+        return buf.getvalue()
+
+    frames = [np.clip(base + 2 * t + rng.normal(0, 6, base.shape), 0, 255).astype(np.uint8)
+              for t in range(int(lengths.max()))]
+    pool = [(jpeg(f), jpeg(f[::2, ::2][:128, :128].copy())) for f in frames]
+
     def episode(i: int) -> dict:
         steps = []
         for t in range(int(lengths[i])):
-            img = np.clip(base + 3 * t + rng.normal(0, 12, base.shape), 0, 255).astype(np.uint8)
             steps.append({"observation": {
-                "image": img, "hand_image": img[::2, ::2][:128, :128].copy(),
+                "image": pool[t][0], "hand_image": pool[t][1],
                 "natural_language_instruction": f"pick object {i % 17} and place it in the drawer",
                 "natural_language_embedding": np.zeros(512, np.float32),
                 "base_pose_tool_reached": np.zeros(7, np.float32)},
@@ -120,12 +133,12 @@ def run_ours(data_dir: Path, out: Path, workers: int) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--full", action="store_true", help="4x the data")
+    ap.add_argument("--full", action="store_true", help="about 5x the data")
     ap.add_argument("--files", type=int, default=None)
-    ap.add_argument("--per-file", type=int, default=25)
+    ap.add_argument("--per-file", type=int, default=40)
     ap.add_argument("--repeat", type=int, default=2, help="runs of each measurement; the fastest counts")
     args = ap.parse_args()
-    files = args.files or (16 if args.full else 4)
+    files = args.files or (16 if args.full else 6)
     per_file = args.per_file * (2 if args.full else 1)
     with tempfile.TemporaryDirectory(prefix="vlc-bench-openx-") as tmp:
         tmp = Path(tmp)

@@ -321,7 +321,10 @@ def _draft_size(w: int, h: int, res: int, aspect: str) -> tuple[int, int]:
 
 
 def decode_frame(data: bytes, res: int, aspect: str, bgr: bool) -> np.ndarray:
-    """Encoded JPEG/PNG -> res x res RGB: centre crop of the short side (crop) or black borders (pad)."""
+    """Encoded JPEG/PNG -> res x res RGB: centre crop of the short side (crop) or black borders (pad).
+
+    Bilinear (antialiased when shrinking, as PIL does) rather than bicubic: a third cheaper per frame, and
+    these are mild downscales (the JPEG decoder already shrinks large frames by powers of two)."""
     try:
         with Image.open(io.BytesIO(data)) as im:
             if im.format == "JPEG":
@@ -333,12 +336,12 @@ def decode_frame(data: bytes, res: int, aspect: str, bgr: bool) -> np.ndarray:
     if aspect == "crop":
         side = min(w, h)
         left, top = (w - side) // 2, (h - side) // 2
-        im = im.resize((res, res), Image.BICUBIC, box=(left, top, left + side, top + side))
+        im = im.resize((res, res), Image.BILINEAR, box=(left, top, left + side, top + side))
     else:
         scale = res / max(w, h)
         nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
         canvas = Image.new("RGB", (res, res))
-        canvas.paste(im.resize((nw, nh), Image.BICUBIC), ((res - nw) // 2, (res - nh) // 2))
+        canvas.paste(im.resize((nw, nh), Image.BILINEAR), ((res - nw) // 2, (res - nh) // 2))
         im = canvas
     arr = np.asarray(im, dtype=np.uint8)
     return arr[..., ::-1].copy() if bgr else arr
