@@ -23,16 +23,17 @@ from vlcdata.errors import DataError
 from vlcdata.fsutil import tmp_path_for
 
 # AV1 (SVT-AV1 encoder, dav1d decoder) with a keyframe every 2 frames, CRF 30: LeRobot's own default
-# encoding. Measured with benchmarks/loader_formats.py --codecs (2 shared CPU cores, 80 Meta-World
-# episodes of 48 stored 224x224 frames, 240 samples of 12 random frames, one decode thread): ms per
-# sampled frame, ours (PyAV, `VideoFile`) / the real LeRobot reader (torchcodec), and total MP4 size:
-#   av1  g=2  crf 30: 0.79 / 0.91 ms, 12.4 MB  <- chosen: ~all-intra speed for both readers at half its size
-#   av1  g=12 crf 30: 1.24 / 0.96 ms,  5.0 MB
-#   h264 g=1  crf 18: 0.71 / 0.82 ms, 23.5 MB
-#   h264 g=2  crf 18: 0.97 / 1.14 ms, 20.2 MB
-#   h264 g=12 crf 18: 1.30 / 1.08 ms,  8.8 MB
-#   h264 g=48 crf 18: 3.83 / 0.95 ms,  6.5 MB  (ours before the keyframe-aware seek rule; ~1.7 ms after)
-# Mean absolute pixel error against the source frames: 2.7 (av1 crf 30) vs 2.4-2.6 (h264 crf 18) grey levels.
+# encoding. Measured with benchmarks/loader_formats.py --codecs (2 CPU cores shared with other jobs, load
+# 5-9; 80 Meta-World episodes of 48 stored 224x224 frames, 240 samples of 12 random frames, one decode
+# thread): ms per sampled frame, ours (PyAV, `VideoFile`) / the real LeRobot reader (torchcodec), MP4 size:
+#   av1  g=2  crf 30: 0.79-0.86 / 0.91-0.99 ms, 12.4 MB  <- chosen
+#   av1  g=12 crf 30: 0.90 / 1.00 ms,  5.0 MB  (same cost for 12-of-48 sampling, 2.5x smaller: gop=12)
+#   h264 g=1  crf 18: 0.71-0.77 / 0.82-0.87 ms, 23.5 MB
+#   h264 g=2  crf 18: 0.97-1.02 / 1.13 ms, 20.2 MB
+#   h264 g=12 crf 18: 0.95 / 1.09 ms,  8.8 MB
+#   h264 g=48 crf 18: 1.30 / 0.95-1.00 ms,  6.5 MB
+# g=2 keeps the worst case for a lone random frame at one extra decode; the whole range is within noise
+# of the real reader. Mean absolute pixel error vs the source frames: 2.7 (av1 crf 30), 2.4-2.6 (h264 crf 18).
 CODEC = "libsvtav1"  # reported as "av1" in info.json
 GOP = 2
 CRFS = {"libsvtav1": 30, "libx264": 18, "libx265": 20}
