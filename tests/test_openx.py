@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -11,19 +12,27 @@ import time
 from pathlib import Path
 
 import numpy as np
+import openx_fixtures as fx  # tests/ is on sys.path (rootdir conftest); TF is imported lazily there
 import pytest
 import yaml
 from typer.testing import CliRunner
 
-pytest.importorskip("tensorflow", reason="needs the openx extra: pip install '.[openx]'")
-tfds = pytest.importorskip("tensorflow_datasets", reason="needs the openx extra: pip install '.[openx]'")
+from vlcdata.cli import app
+from vlcdata.readers import iter_stored
+from vlcdata.sampling import storage_indices
+from vlcdata.sources import openx as src
 
-import openx_fixtures as fx  # noqa: E402  (tests/ is on sys.path: rootdir conftest)
 
-from vlcdata.cli import app  # noqa: E402
-from vlcdata.readers import iter_stored  # noqa: E402
-from vlcdata.sampling import storage_indices  # noqa: E402
-from vlcdata.sources import openx as src  # noqa: E402
+def _installed(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+# Decided without importing TensorFlow, so collecting the suite stays cheap (TF loads only when these run).
+pytestmark = pytest.mark.skipif(not (_installed("tensorflow") and _installed("tensorflow_datasets")),
+                                reason="needs the openx extra: pip install '.[openx]'")
 
 REPO = Path(__file__).resolve().parents[1]
 FRAMES, RES = 8, 32
@@ -119,6 +128,8 @@ def test_frames_come_from_the_primary_camera_in_step_order(ingested):
 
 def test_reading_matches_tfds_as_dataset(oxe_dir):
     """Our per-file record parse yields tfds's own episodes, in tfds's order, with its pixels."""
+    import tensorflow_datasets as tfds
+
     name = "fractal20220817_data"
     builder = tfds.builder_from_directory(str(oxe_dir / name / "0.1.0"))
     theirs = []
