@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from vlcdata import sampling
 from vlcmodel.data import ShardStream, StreamSettings, build_augment, make_loader
-from vlcmodel.preprocess import normalize
+from vlcmodel.preprocess import normalize_uint8
 from vlcmodel.toy import TASKS, toy_episode, write_toy_dataset
 
 SIZE, STEPS, STORED, IMAGE = 256, 150, 48, 224
@@ -80,8 +80,7 @@ class ReferenceStyleDataset(Dataset):
             self._augment = build_augment(IMAGE, 12)
         self._augment.set_random_seed(i)
         out = self._augment(image=picked[0], **{f"image{k}": picked[k] for k in range(1, 12)})
-        stack = np.stack([out["image"]] + [out[f"image{k}"] for k in range(1, 12)])
-        return normalize(torch.from_numpy(stack).permute(0, 3, 1, 2).float().div_(255.0))
+        return normalize_uint8(np.stack([out["image"]] + [out[f"image{k}"] for k in range(1, 12)]))
 
 
 def rate(loader, samples: int, batch: int) -> float:
@@ -92,7 +91,11 @@ def rate(loader, samples: int, batch: int) -> float:
     while n < samples:
         b = next(it)
         n += (b["pixels"] if isinstance(b, dict) else b).shape[0]
-    return n / (time.perf_counter() - t0)
+    elapsed = time.perf_counter() - t0
+    shutdown = getattr(it, "_shutdown_workers", None)  # stop the (infinite) stream's workers now, quietly
+    if shutdown:
+        shutdown()
+    return n / elapsed
 
 
 def step_time(clip: str, batch: int, repeats: int = 2) -> float:

@@ -28,7 +28,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--clip", default="vit-b32-random")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     steps = args.steps or (200 if args.full else 30)
     critic = build_critic(args.clip).eval().to(args.device)
     caption = "Open the drawer"
@@ -45,27 +48,25 @@ def main() -> None:
         warm.add_frame(f)
     score_video_from_scratch(critic, caption, frames[:3])
 
+    # interleaved per step (ours, then the baseline on the same history) so both see the same machine load
     scorer = EpisodeScorer(critic, caption, max_steps=steps)
-    ours, inc_scores = [], []
+    ours, base, inc_scores, ref_scores = [], [], [], []
     for t in range(steps):
         sync()
         t0 = time.perf_counter()
         inc_scores.append(scorer.add_frame(frames[t]))
         sync()
-        ours.append(time.perf_counter() - t0)
-    base, ref_scores = [], []
-    for t in range(steps):
-        sync()
-        t0 = time.perf_counter()
+        t1 = time.perf_counter()
         ref_scores.append(score_video_from_scratch(critic, caption, frames[: t + 1]))
         sync()
-        base.append(time.perf_counter() - t0)
+        ours.append(t1 - t0)
+        base.append(time.perf_counter() - t1)
     err = float(np.max(np.abs(np.array(inc_scores) - np.array(ref_scores))))
-    ms_ours, ms_base = 1000 * float(np.mean(ours)), 1000 * float(np.mean(base))
+    ms_ours, ms_base = 1000 * float(np.median(ours)), 1000 * float(np.median(base))
     print(f"critic: {args.clip} (image {critic.image_size}px, embed {critic.config.embed_dim}), device {args.device}, "
           f"torch threads {torch.get_num_threads()}, episode of {steps} steps")
-    print(f"incremental (encode 1 new frame + temporal transformer): {ms_ours:.1f} ms/step")
-    print(f"re-encode 12 frames every step (reference implementation): {ms_base:.1f} ms/step")
+    print(f"incremental (encode 1 new frame + temporal transformer): {ms_ours:.1f} ms/step (median)")
+    print(f"re-encode 12 frames every step (reference implementation): {ms_base:.1f} ms/step (median)")
     print(f"max |score difference| between the two: {err:.2e}")
     print(f"ratio: {ms_base / ms_ours:.2f}")
 
