@@ -112,6 +112,15 @@ class Actor(nn.Module):
         return action, log_prob.sum(-1), torch.tanh(mean) * self.action_scale + self.action_bias
 
 
+def _adam(params: Any, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (one kernel for all tensors) where this torch has it for the device."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(params, lr=lr)
+
+
 class SACAgent:
     """Networks, optimisers and the update step; `state_tensors`/`load_state_tensors` for safetensors."""
 
@@ -124,14 +133,13 @@ class SACAgent:
         self.qf_target = QEnsemble(obs_dim, act_dim, cfg.hidden, cfg.layers).to(self.device)
         self.qf_target.load_state_dict(self.qf.state_dict())
         self.qf_target.requires_grad_(False)
-        fused = {"fused": True}
-        self.q_opt = torch.optim.Adam(self.qf.parameters(), lr=cfg.q_lr, **fused)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.policy_lr, **fused)
+        self.q_opt = _adam(self.qf.parameters(), cfg.q_lr)
+        self.actor_opt = _adam(self.actor.parameters(), cfg.policy_lr)
         self.target_entropy = -float(act_dim)
         self.log_alpha = torch.zeros(1, device=self.device, requires_grad=cfg.autotune)
         if not cfg.autotune:
             self.log_alpha.data.fill_(math.log(cfg.alpha))
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.q_lr, **fused)
+        self.alpha_opt = _adam([self.log_alpha], cfg.q_lr)
         self._q_params = list(self.qf.parameters())
         self._target_params = list(self.qf_target.parameters())
         self.num_updates = 0
