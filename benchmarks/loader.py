@@ -94,7 +94,10 @@ def rate(loader, samples: int, batch: int) -> float:
     elapsed = time.perf_counter() - t0
     shutdown = getattr(it, "_shutdown_workers", None)  # stop the (infinite) stream's workers now, quietly
     if shutdown:
-        shutdown()
+        try:
+            shutdown()
+        except RuntimeError as exc:  # a worker killed mid-batch at shutdown; the measurement is complete
+            print(f"(shutdown: {exc})")
     return n / elapsed
 
 

@@ -17,7 +17,9 @@ CAPTIONS = ["Open the drawer", "Push the block to the left target"]
 
 @pytest.fixture(scope="module")
 def critic():
-    return build_critic("tiny", image_size=32).eval()
+    critic = build_critic("tiny", image_size=32).eval()
+    torch.nn.init.normal_(critic.head.weight, std=0.5)  # the head starts at zero; give it a trained-like state
+    return critic
 
 
 @torch.no_grad()

@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from vlcmodel.cli import app
-from vlcmodel.toy import write_toy_dataset
+from vlcmodel.toy import toy_episode, write_toy_dataset
 from vlcmodel.train import TrainConfig, checkpoint_dirs, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,6 +55,27 @@ def test_training_lowers_the_loss_and_ranks_successes_above_failures(toy, tmp_pa
                                    "--limit", "2", "--plot", str(tmp_path / "scores.png")])
     assert res.exit_code == 0, res.output
     assert res.output.count("score ") == 2 and (tmp_path / "scores.png").read_bytes()[:4] == b"\x89PNG"
+    episode = toy_episode(0, "push-left", True, "val", num_steps=20, stored=20)
+    video = _write_mp4(tmp_path / "episode.mp4", episode.frames)
+    res = CliRunner().invoke(app, ["score", "--critic", str(out / "best"), "--video", str(video), "--caption",
+                                   "Push the block to the left target", "--json"])
+    assert res.exit_code == 0, res.output
+    row = json.loads(res.output.strip().splitlines()[-1])
+    assert len(row["scores"]) == 12 and row["steps"][0] == 0 and row["steps"][-1] == 19
+
+
+def _write_mp4(path: Path, frames: np.ndarray) -> Path:
+    import av
+
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=10)
+        stream.width, stream.height, stream.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+        for f in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return path
 
 
 def test_resume_after_interruption_matches_an_uninterrupted_run(toy, tmp_path):

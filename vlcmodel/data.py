@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from vlcdata import sampling
 from vlcdata.errors import UserError
 from vlcdata.readers import decode_jpeg
-from vlcmodel.preprocess import frames_to_pixels, normalize
+from vlcmodel.preprocess import frames_to_pixels, normalize_uint8
 
 
 def expand_shards(spec: str | list[str]) -> list[str]:
@@ -112,9 +112,7 @@ class SampleMaker:
             self._augment = build_augment(s, self.s.num_frames)
         self._augment.set_random_seed(seed)
         out = self._augment(image=frames[0], **{f"image{i}": frames[i] for i in range(1, len(frames))})
-        stack = np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))])
-        x = torch.from_numpy(stack).permute(0, 3, 1, 2).float().div_(255.0)
-        return normalize(x)
+        return normalize_uint8(np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))]))
 
     def make(self, meta: dict[str, Any], num_stored: int, fetch: Any, epoch: int) -> dict[str, Any]:
         positions, mask = self.choose(meta, num_stored, epoch)

@@ -17,17 +17,29 @@ def normalize(pixels: torch.Tensor) -> torch.Tensor:
     return (pixels - mean) / std
 
 
+_LUT = ((np.arange(256, dtype=np.float32)[:, None] / 255.0 - np.array(CLIP_MEAN, np.float32))
+        / np.array(CLIP_STD, np.float32)).astype(np.float32)  # [256, 3]: uint8 value -> normalised, per channel
+
+
+def normalize_uint8(frames: np.ndarray) -> torch.Tensor:
+    """uint8 [T, S, S, 3] -> CLIP-normalised float [T, 3, S, S] by table look-up (~10x faster than float maths)."""
+    out = np.empty((frames.shape[0], 3, *frames.shape[1:3]), dtype=np.float32)
+    for c in range(3):
+        out[:, c] = _LUT[:, c][frames[..., c]]
+    return torch.from_numpy(out)
+
+
 def frames_to_pixels(frames: np.ndarray, image_size: int) -> torch.Tensor:
     """uint8 [T, H, W, 3] -> float [T, 3, S, S]: short side resized to S (bicubic, antialiased), centre crop."""
     if frames.ndim != 4 or frames.shape[-1] != 3:
         raise ValueError(f"frames must be T x H x W x 3, got {frames.shape}")
+    h, w = frames.shape[1:3]
+    if (h, w) == (image_size, image_size):
+        return normalize_uint8(frames)
     x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
-    h, w = x.shape[-2:]
-    if (h, w) != (image_size, image_size):
-        scale = image_size / min(h, w)
-        nh, nw = max(image_size, round(h * scale)), max(image_size, round(w * scale))
-        if (nh, nw) != (h, w):
-            x = F.interpolate(x, size=(nh, nw), mode="bicubic", align_corners=False, antialias=True).clamp_(0, 1)
-        top, left = (nh - image_size) // 2, (nw - image_size) // 2
-        x = x[..., top : top + image_size, left : left + image_size]
-    return normalize(x.contiguous())
+    scale = image_size / min(h, w)
+    nh, nw = max(image_size, round(h * scale)), max(image_size, round(w * scale))
+    if (nh, nw) != (h, w):
+        x = F.interpolate(x, size=(nh, nw), mode="bicubic", align_corners=False, antialias=True).clamp_(0, 1)
+    top, left = (nh - image_size) // 2, (nw - image_size) // 2
+    return normalize(x[..., top : top + image_size, left : left + image_size].contiguous())
