@@ -34,6 +34,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     steps = args.steps or (200 if args.full else 30)
     critic = build_critic(args.clip).eval().to(args.device)
+    torch.nn.init.normal_(critic.head.weight, std=0.05)  # a new head is zero: nonzero scores make the check real
     caption = "Open the drawer"
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(steps, 224, 224, 3), dtype=np.uint8)

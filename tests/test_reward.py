@@ -14,7 +14,9 @@ from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, VLCRewardWrapper, s
 @pytest.fixture(scope="module")
 def critic():
     torch.manual_seed(0)
-    return build_critic("tiny", image_size=32).eval()
+    critic = build_critic("tiny", image_size=32).eval()
+    torch.nn.init.normal_(critic.head.weight, std=1.0)  # a new critic's score head is zero: make scores vary
+    return critic
 
 
 def _frames(n: int, size: int = 40, seed: int = 0) -> np.ndarray:

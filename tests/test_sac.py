@@ -89,7 +89,9 @@ def test_sac_smoke_state_rewards(tmp_path, reward, one_thread):
 def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     from vlcmodel.checkpoint import build_critic, save_critic
 
-    save_critic(build_critic("tiny", image_size=32), tmp_path / "critic")
+    critic = build_critic("tiny", image_size=32)
+    torch.nn.init.normal_(critic.head.weight, std=1.0)  # a new critic's score head is zero: make rewards vary
+    save_critic(critic, tmp_path / "critic")
     cfg = _cfg("vlc", steps=200, critic=str(tmp_path / "critic"))
     evals = train_run(cfg, tmp_path / "out", torch.device("cpu"))
     assert [e["step"] for e in evals] == [150, 200]
