@@ -130,9 +130,11 @@ def import_tf() -> tuple[Any, Any]:
         import tensorflow as tf
     except ImportError:
         raise UserError(EXTRA_HINT) from None
-    try:  # this process only reads: keep TF off any GPU and quiet
+    try:  # this process only reads, one record at a time: no GPU, one thread (a worker is one core of the pool)
         tf.config.set_visible_devices([], "GPU")
-    except (RuntimeError, ValueError):
+        tf.config.threading.set_inter_op_parallelism_threads(1)
+        tf.config.threading.set_intra_op_parallelism_threads(1)
+    except (RuntimeError, ValueError):  # TF already initialised in this process (e.g. inline in a test): keep it
         pass
     import absl.logging
 
