@@ -196,12 +196,12 @@ def select_datasets(
     names = [n.strip() for n in requested.split(",") if n.strip()]
     if not names:
         raise UserError("--datasets is empty; give `language` or comma-separated dataset names")
-    if names == [LANGUAGE]:
-        wanted = [n for n, s in catalog.items() if s.language_subset and n in found]
-        if not wanted:
+    if LANGUAGE in names:  # `language` expands to the subset's datasets that the data dir holds
+        subset = [n for n, s in catalog.items() if s.language_subset and n in found]
+        if not subset and names == [LANGUAGE]:
             raise UserError(f"the data dir holds none of the {sum(s.language_subset for s in catalog.values())} "
                             f"language-annotated Open X datasets (found: {', '.join(sorted(found))})")
-        return [(catalog[n], found[n]) for n in wanted]
+        names = [m for n in names for m in (subset if n == LANGUAGE else [n])]
     unknown = [n for n in names if n not in catalog]
     if unknown:
         raise UserError(f"unknown Open X dataset(s): {', '.join(unknown)} (see manifests/openx.yaml; "
