@@ -30,7 +30,8 @@ from vlcmodel.data import ShardStream, StreamSettings, build_augment, make_loade
 from vlcmodel.preprocess import normalize_uint8
 from vlcmodel.toy import TASKS, toy_episode, write_toy_dataset
 
-SIZE, STEPS, STORED, IMAGE = 256, 150, 48, 224
+# 200 steps: the length of a Meta-World failure run of `vlcdata generate metaworld` (successes run up to 500)
+SIZE, STEPS, STORED, IMAGE = 256, 200, 48, 224
 
 
 def write_videos(out: Path, episodes: int) -> list[str]:
