@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from vlcdata.commands import dataset_tools
+from vlcdata.commands import dataset_tools, lerobot, metaworld, openx, vlmbench
 
 app = typer.Typer(
     name="vlcdata",
@@ -23,12 +23,11 @@ app.add_typer(generate_app, name="generate")
 app.add_typer(ingest_app, name="ingest")
 
 dataset_tools.register(app)
-# Each source registers its own command (one line per source):
-# generate_app.command("metaworld")(...), ingest_app.command("openx")(...), ...
-generate_app.command("metaworld")(__import__("vlcdata.commands.metaworld", fromlist=["_"]).generate)
-ingest_app.command("vlmbench")(__import__("vlcdata.commands.vlmbench", fromlist=["_"]).ingest_vlmbench)
-ingest_app.command("openx")(__import__("vlcdata.commands.openx", fromlist=["_"]).ingest_openx)
-ingest_app.command("lerobot")(__import__("vlcdata.commands.lerobot", fromlist=["_"]).ingest_lerobot)
+# Command modules import their heavy dependencies (MuJoCo, TensorFlow, PyAV) inside the command, so --help is fast.
+generate_app.command("metaworld")(metaworld.generate)
+ingest_app.command("openx")(openx.ingest_openx)
+ingest_app.command("vlmbench")(vlmbench.ingest_vlmbench)
+ingest_app.command("lerobot")(lerobot.ingest_lerobot)
 
 
 def main() -> None:
