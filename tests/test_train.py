@@ -120,3 +120,12 @@ def test_cli_errors_are_one_line(tmp_path):
     assert res.exit_code == 2 and "no shard matched" in res.output
     res = CliRunner().invoke(app, ["score", "--critic", str(tmp_path), "--video", "v.mp4"])
     assert res.exit_code == 2 and "--caption" in res.output
+
+
+def test_lorel_objective_trains_and_ablation_alpha_zero_has_no_ranking_term(toy, tmp_path):
+    last = train(_cfg(toy, tmp_path / "lorel", objective="lorel", steps=2, save_every=2))
+    assert np.isfinite(last["loss"]) and last["loss"] > 0
+    state = json.loads((checkpoint_dirs(tmp_path / "lorel")[-1] / "critic" / "config.json").read_text())
+    assert state["objective"] == "lorel"
+    ablation = train(_cfg(toy, tmp_path / "a0", alpha=0.0, steps=2, save_every=2))
+    assert ablation["rank"] == 0.0 and ablation["loss"] == pytest.approx(ablation["ce"])
