@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_tiny_critic_on_generated_metaworld(tmp_path):
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    cmd = [sys.executable, "-m", "vlcdata", "generate", "metaworld", "--tasks", "reach-v3,button-press-v3",
+    cmd = [str(Path(sys.executable).with_name("vlcdata")), "generate", "metaworld",
+           "--tasks", "reach-v3,button-press-v3",
            "--successes", "12", "--failures", "12", "--failure-steps", "80", "--expert-max-steps", "200",
            "--frames", "16", "--resolution", "64", "--val-fraction", "0.25", "--workers", "2", "--quiet",
            "--out", str(tmp_path / "mw")]
