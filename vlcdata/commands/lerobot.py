@@ -51,7 +51,8 @@ def ingest_lerobot(
 
       vlcdata ingest lerobot --root data/mw-lerobot --format webdataset --out data/mw-wds
     """
-    from vlcdata.executor import DatasetJob, RunFailed, write_dataset
+    from vlcdata.commands.common import run_job
+    from vlcdata.executor import DatasetJob
     from vlcdata.lerobot.reader import LeRobotEpisodes
     from vlcdata.sources import lerobot as src
     from vlcdata.summary import summary_text
@@ -94,11 +95,7 @@ def ingest_lerobot(
         sources={f"lerobot/{name}": src.source_info(eps, origin)}, workers=workers, max_bad=max_bad,
         overwrite=overwrite, quiet=quiet, desc="lerobot units",
     )
-    try:
-        manifest = write_dataset(job)
-    except RunFailed as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+    manifest = run_job(job)
     if not quiet:
         typer.echo(summary_text(manifest))
     typer.echo(f"wrote {out}")

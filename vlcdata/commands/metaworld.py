@@ -60,7 +60,8 @@ def generate(
 
       vlcdata generate metaworld --tasks reach-v3 --successes 4 --failures 4 --format lerobot --out data/mw-lerobot
     """
-    from vlcdata.executor import DatasetJob, RunFailed, write_dataset
+    from vlcdata.commands.common import run_job
+    from vlcdata.executor import DatasetJob
     from vlcdata.sources import metaworld as mw
     from vlcdata.summary import summary_text
 
@@ -105,11 +106,7 @@ def generate(
         sources={"metaworld": mw.SOURCE_INFO}, workers=workers, overwrite=overwrite, quiet=quiet,
         desc="metaworld units",
     )
-    try:
-        manifest = write_dataset(job)
-    except RunFailed as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+    manifest = run_job(job)
     missing = Counter(r["item"].split("/slot")[0] for r in manifest["rejected"])
     for item, n in sorted(missing.items()):
         task, kind = item.split("/")

@@ -102,7 +102,8 @@ def ingest_openx(
                    "format": fmt}
     command = (f"vlcdata ingest openx --data-dir {root} --datasets {datasets} --out {out} --frames {frames} "
                f"--resolution {resolution} --aspect {aspect} --val-fraction {val_fraction:g} --format {fmt}")
-    from vlcdata.executor import DatasetJob, RunFailed, write_dataset
+    from vlcdata.commands.common import run_job
+    from vlcdata.executor import DatasetJob
 
     job = DatasetJob(
         out_dir=out, units=units, unit_fn=src.ingest_file, fingerprint=fingerprint, command=command, storage=fmt,
@@ -110,11 +111,7 @@ def ingest_openx(
         sources={s.name: s.source_info() for s, _ in chosen}, workers=workers, engine=engine,
         ray_address=ray_address, max_bad=max_bad, overwrite=overwrite, quiet=quiet, desc="openx files",
     )
-    try:
-        manifest = write_dataset(job)
-    except RunFailed as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+    manifest = run_job(job)
     t = manifest["totals"]
     per = ", ".join(f"{k} {v['episodes']}" for k, v in manifest["by_dataset"].items())
     typer.echo(f"wrote {out}: {t['episodes']} episodes, {t['frames']} frames ({per}); {t['rejected']} skipped")

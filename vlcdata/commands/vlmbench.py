@@ -58,7 +58,8 @@ def ingest_vlmbench(
 
       vlcdata ingest vlmbench --root /data/vlmbench --out data/vlmbench-lr --format lerobot --workers 8
     """
-    from vlcdata.executor import DatasetJob, RunFailed, write_dataset
+    from vlcdata.commands.common import run_job
+    from vlcdata.executor import DatasetJob
     from vlcdata.sources.vlmbench import CITATION, SOURCE, discover_units, ingest_variation
 
     if fmt not in FORMATS:
@@ -77,11 +78,7 @@ def ingest_vlmbench(
         sources={SOURCE: CITATION}, workers=workers, engine=engine, ray_address=ray_address, max_bad=max_bad,
         overwrite=overwrite, quiet=quiet, desc="vlmbench variations",
     )
-    try:
-        manifest = write_dataset(job)
-    except RunFailed as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+    manifest = run_job(job)
     t = manifest["totals"]
     typer.echo(f"wrote {out}: {t['episodes']} episodes ({t['successes']} successes, {t['failures']} failures) "
                f"in {t['groups']} groups, {t['rejected']} rejected")
