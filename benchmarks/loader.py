@@ -6,6 +6,10 @@ Baseline (the reference implementation's style): every item decodes the WHOLE ep
 steps) with OpenCV, then picks 12 frames, then the same augmentation and normalisation.
 Same episodes, same number of DataLoader workers (spawned), same batch size, one run each.
 
+Episodes (`--source`): `metaworld` (default) renders real Meta-World episodes with `vlcdata generate metaworld`
+(the same seeds twice: once storing 48 frames for ours, once storing every step for the baseline's MP4, h264 as
+the reference data); `toy` uses flat-coloured synthetic videos, which flatter the baseline (near-free decode).
+
 Also prints the critic's training step time (tiny, and ViT-B/32 shapes with random weights), to show
 whether training is data-bound.
 
@@ -27,11 +31,47 @@ from torch.utils.data import DataLoader, Dataset
 
 from vlcdata import sampling
 from vlcmodel.data import ShardStream, StreamSettings, build_augment, make_loader
-from vlcmodel.preprocess import normalize_uint8
+from vlcmodel.preprocess import normalize_uint8, pixels_from_uint8
 from vlcmodel.toy import TASKS, toy_episode, write_toy_dataset
 
 # 200 steps: the length of a Meta-World failure run of `vlcdata generate metaworld` (successes run up to 500)
 SIZE, STEPS, STORED, IMAGE = 256, 200, 48, 224
+
+
+def generate_metaworld(out: Path, frames: int, per_task: int) -> list[Path]:
+    """Real Meta-World episodes via the CLI (same seeds for every call: the same episodes)."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "vlcdata.cli", "generate", "metaworld", "--tasks", "reach-v3,drawer-open-v3",
+           "--successes", str(per_task), "--failures", str(per_task), "--frames", str(frames), "--resolution",
+           str(IMAGE), "--episodes-per-unit", "2", "--val-fraction", "0", "--out", str(out), "--quiet"]
+    subprocess.run(cmd, check=True)
+    return sorted(out.glob("train-*.tar"))
+
+
+def write_metaworld_videos(shards: list[Path], out: Path) -> list[str]:
+    """Every step of each episode as an h264 MP4 (one frame per original step, stored repeats dropped)."""
+    import av
+
+    from vlcdata.readers import iter_stored
+
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for shard in shards:
+        for ep in iter_stored(shard):
+            steps = ep.meta["frame_steps"]
+            keep = [i for i in range(len(steps)) if i == 0 or steps[i] != steps[i - 1]]
+            path = out / f"{ep.key}.mp4"
+            with av.open(str(path), "w") as container:
+                stream = container.add_stream("libx264", rate=30)
+                stream.width = stream.height = IMAGE
+                stream.pix_fmt = "yuv420p"
+                for frame in ep.frames(keep):
+                    container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+                container.mux(stream.encode())
+            paths.append(str(path))
+    return paths
 
 
 def write_videos(out: Path, episodes: int) -> list[str]:
@@ -91,7 +131,9 @@ def rate(loader, samples: int, batch: int) -> float:
     t0, n = time.perf_counter(), 0
     while n < samples:
         b = next(it)
-        n += (b["pixels"] if isinstance(b, dict) else b).shape[0]
+        if isinstance(b, dict):  # ours ships uint8 frames; the trainer normalises them (counted here, on the CPU)
+            b = pixels_from_uint8(b["frames"])
+        n += b.shape[0]
     elapsed = time.perf_counter() - t0
     shutdown = getattr(it, "_shutdown_workers", None)  # stop the (infinite) stream's workers now, quietly
     if shutdown:
@@ -128,13 +170,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--source", choices=("metaworld", "toy"), default="metaworld")
     args = ap.parse_args()
     episodes, samples, batch = (64, 512, 8) if args.full else (16, 96, 8)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        shards = write_toy_dataset(root / "shards", episodes=episodes, shards=max(args.workers, 4), num_steps=STEPS,
-                                   stored=STORED, size=SIZE)
-        videos = write_videos(root / "videos", episodes)
+        if args.source == "metaworld":
+            per_task = episodes // 4
+            shards = generate_metaworld(root / "shards", STORED, per_task)
+            every_step = generate_metaworld(root / "every-step", 500, per_task)  # >= any episode's length
+            videos = write_metaworld_videos(every_step, root / "videos")
+            print(f"{len(videos)} Meta-World episodes, {IMAGE}px")
+        else:
+            shards = write_toy_dataset(root / "shards", episodes=episodes, shards=max(args.workers, 4),
+                                       num_steps=STEPS, stored=STORED, size=SIZE)
+            videos = write_videos(root / "videos", episodes)
         ours_stream = ShardStream([str(p) for p in shards], StreamSettings(image_size=IMAGE), batch,
                                   shuffle_buffer=16)
         ours = rate(make_loader(ours_stream, args.workers), samples, batch)
@@ -142,7 +192,7 @@ def main() -> None:
         ref = DataLoader(ReferenceStyleDataset(videos, samples + batch * 4), batch_size=batch,
                          num_workers=args.workers, multiprocessing_context="spawn" if args.workers else None)
         base = rate(ref, samples, batch)
-        print(f"reference-style (OpenCV decodes the whole {STEPS}-step MP4 per item): {base:.1f} samples/s")
+        print(f"reference-style (OpenCV decodes the whole every-step MP4 per item): {base:.1f} samples/s")
     for clip, b in (("tiny", 16), ("vit-b32-random", 4)):
         t = step_time(clip, b)
         print(f"critic train step ({clip}, batch {b} x 12 frames, CPU): {t:.3f} s = {b / t:.1f} samples/s")

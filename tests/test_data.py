@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import importlib.util
 
-import numpy as np
 import pytest
 import torch
 
 import vlcmodel.data as data
 from vlcdata.executor import DatasetJob, WorkUnit, write_dataset
 from vlcmodel.data import ShardStream, StreamSettings, expand_shards, make_loader
+from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.toy import toy_episode, write_toy_dataset
 
 
@@ -37,7 +37,7 @@ def test_short_episodes_are_masked_by_distinct_stored_frames(tmp_path):
     # 7 original steps stored as 16 frames (steps repeat): only 7 distinct frames, so 5 padded positions
     paths = write_toy_dataset(tmp_path / "short", episodes=2, shards=1, num_steps=7, stored=16, failures=False)
     batch = next(iter(ShardStream([str(p) for p in paths], StreamSettings(image_size=32), 2)))
-    assert batch["pixels"].shape == (2, 12, 3, 32, 32)
+    assert batch["frames"].shape == (2, 12, 32, 32, 3) and batch["frames"].dtype == torch.uint8
     assert batch["mask"].sum(1).tolist() == [7, 7]
     assert batch["steps"][0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6]
     val = next(iter(ShardStream([str(p) for p in paths], StreamSettings(image_size=32, train=False), 2,
@@ -57,7 +57,7 @@ def test_only_selected_jpegs_are_decoded(shards, monkeypatch):
 def test_train_sampling_is_random_per_epoch_but_deterministic_per_seed(shards):
     s = StreamSettings(image_size=32, seed=3)
     a = [next(iter(ShardStream(shards, s, 4, shuffle_buffer=8))) for _ in range(2)]
-    assert a[0]["key"] == a[1]["key"] and torch.equal(a[0]["pixels"], a[1]["pixels"])
+    assert a[0]["key"] == a[1]["key"] and torch.equal(a[0]["frames"], a[1]["frames"])
     other = next(iter(ShardStream(shards, StreamSettings(image_size=32, seed=4), 4, shuffle_buffer=8)))
     assert other["key"] != a[0]["key"] or not torch.equal(other["steps"], a[0]["steps"])
     steps = a[0]["steps"][0]
@@ -70,12 +70,13 @@ def test_augmentation_shares_parameters_across_frames_of_a_video(tmp_path):
                              card=False))
     paths = sorted(str(p) for p in (tmp_path / "static").glob("train-*.tar"))
     batch = next(iter(ShardStream(paths, StreamSettings(image_size=32), 2)))
-    px = batch["pixels"]
+    px = batch["frames"]
     for v in range(2):  # identical stored frames stay identical after augmentation
-        assert torch.allclose(px[v], px[v, :1].expand_as(px[v]), atol=1e-5)
-    plain = next(iter(ShardStream(paths, StreamSettings(image_size=32, augment=False), 2)))["pixels"]
-    assert not torch.allclose(px, plain)  # ... but they are augmented
-    assert px.mean().abs() < 3  # CLIP-normalised range
+        assert torch.equal(px[v], px[v, :1].expand_as(px[v]))
+    plain = next(iter(ShardStream(paths, StreamSettings(image_size=32, augment=False), 2)))["frames"]
+    assert not torch.equal(px, plain)  # ... but they are augmented
+    pixels = pixels_from_uint8(px)  # what the trainer feeds the critic
+    assert pixels.shape == (2, 12, 3, 32, 32) and pixels.mean().abs() < 3  # CLIP-normalised range
 
 
 def test_ranks_read_disjoint_shards(shards, monkeypatch):
@@ -114,6 +115,6 @@ def test_lerobot_stream_reads_episodes_through_the_reader(tmp_path, make_episode
     stream = data.LeRobotStream(str(tmp_path / "lr"), StreamSettings(image_size=32), 2, repeat=False)
     batches = list(stream)
     assert sum(len(b["key"]) for b in batches) == 4
-    assert batches[0]["pixels"].shape == (2, 12, 3, 32, 32)
+    assert batches[0]["frames"].shape == (2, 12, 32, 32, 3)
     assert all(int(m.sum()) == 8 for b in batches for m in b["mask"])
-    assert np.isfinite(batches[0]["pixels"].numpy()).all()
+    assert batches[0]["frames"].dtype == torch.uint8

@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from vlcdata import sampling
 from vlcdata.errors import UserError
 from vlcdata.readers import decode_jpeg
-from vlcmodel.preprocess import frames_to_pixels, normalize_uint8
+from vlcmodel.preprocess import resize_crop_uint8
 
 
 def expand_shards(spec: str | list[str]) -> list[str]:
@@ -106,15 +106,16 @@ class SampleMaker:
             idx, mask = sampling.eval_indices(len(distinct), self.s.num_frames)
         return distinct[idx], mask
 
-    def pixels(self, frames: np.ndarray, seed: int) -> torch.Tensor:
+    def frames(self, frames: np.ndarray, seed: int) -> torch.Tensor:
+        """uint8 [T, S, S, 3]; the trainer normalises on its device (`vlcmodel.preprocess.pixels_from_uint8`)."""
         s = self.s.image_size
         if not (self.s.train and self.s.augment):
-            return frames_to_pixels(frames, s)
+            return torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, s)))
         if self._augment is None:
             self._augment = build_augment(s, self.s.num_frames)
         self._augment.set_random_seed(seed)
         out = self._augment(image=frames[0], **{f"image{i}": frames[i] for i in range(1, len(frames))})
-        return normalize_uint8(np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))]))
+        return torch.from_numpy(np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))]))
 
     def make(self, meta: dict[str, Any], num_stored: int, fetch: Any, epoch: int) -> dict[str, Any]:
         positions, mask = self.choose(meta, num_stored, epoch)
@@ -123,7 +124,7 @@ class SampleMaker:
         steps = meta.get("frame_steps") or list(range(num_stored))
         caption = meta.get("caption")
         return {
-            "pixels": self.pixels(frames, sample_seed(self.s.seed + 1, epoch, str(meta.get("key")))),
+            "frames": self.frames(frames, sample_seed(self.s.seed + 1, epoch, str(meta.get("key")))),
             "mask": torch.from_numpy(mask),
             "caption": caption if caption else None,
             "success": bool(meta.get("success", False)),
@@ -135,7 +136,7 @@ class SampleMaker:
 
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
     return {
-        "pixels": torch.stack([s["pixels"] for s in samples]),
+        "frames": torch.stack([s["frames"] for s in samples]),  # uint8 [B, T, S, S, 3]
         "mask": torch.stack([s["mask"] for s in samples]),
         "caption": [s["caption"] for s in samples],
         "success": torch.tensor([s["success"] for s in samples]),

@@ -35,6 +35,7 @@ from vlcmodel.checkpoint import build_critic, load_critic, replace_dir, write_cr
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.metrics import auroc
 from vlcmodel.model import VideoLanguageCritic
+from vlcmodel.preprocess import pixels_from_uint8
 
 CKPT_DIR = "checkpoints"
 STATE_FILE = "trainer_state.json"
@@ -256,7 +257,7 @@ def validate(critic: VideoLanguageCritic, loader: Any, device: torch.device, lim
     feats, masks, captions, success, tasks = [], [], [], [], []
     for batch in loader:
         with autocast():
-            feats.append(critic.encode_frames(batch["pixels"].to(device)).float())
+            feats.append(critic.encode_frames(pixels_from_uint8(batch["frames"].to(device))).float())
         masks.append(batch["mask"].to(device))
         captions += batch["caption"]
         success += batch["success"].tolist()
@@ -394,7 +395,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
-            res = model(batch["pixels"].to(d.device, non_blocking=True), batch["mask"].to(d.device),
+            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)), batch["mask"].to(d.device),
                         batch["caption"], batch["success"])
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
