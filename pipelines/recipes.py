@@ -78,9 +78,12 @@ def demo(s: dict[str, Any]) -> Iterator[Step]:
                                   "--failures", str(s["failures"]), "--resolution", str(s["resolution"]),
                                   "--frames", str(s["frames"]), "--val-fraction", "0.25", "--workers",
                                   str(s["workers"]), "--out", str(data), "--quiet"])
+    yield Step("validate", VLCDATA + ["validate", str(data), "--quiet"])
+    yield Step("summary", VLCDATA + ["stats", str(data)])
     yield Step("train", VLCMODEL + ["train", "--shards", str(data / "train-*.tar"), "--out", str(root / "critic"),
                                     "--clip", "tiny", "--image-size", str(s["resolution"]),
                                     "--steps", str(s["train_steps"]), "--batch-size", str(s["batch_size"]),
+                                    "--val-shards", str(data / "val-*.tar"), "--val-every", "50",
                                     "--workers", "0", "--save-every", "50", "--resume", "--quiet"])
     yield Step("offline", VLCMODEL + ["eval", "offline", "--critic", str(critic), "--shards", str(data / "val-*.tar"),
                                       "--out", str(root / "offline.json"), "--quiet"])
