@@ -22,7 +22,10 @@ VLCDATA, VLCMODEL = tool("vlcdata"), tool("vlcmodel")
 
 DEFAULTS: dict[str, dict[str, Any]] = {
     "demo": {"root": "runs/demo", "tasks": "reach-v3,drawer-open-v3,button-press-topdown-v3", "successes": 8,
-             "failures": 6, "resolution": 64, "frames": 16, "train_steps": 150, "batch_size": 8,
+             "failures": 6, "resolution": 64, "frames": 16, "train_steps": 600, "batch_size": 8,
+             # the tiny critic trains from random weights: lr 1e-3, not the 1e-4 meant for layers on pretrained
+             # CLIP (measured on this demo set: val AUROC 0.89 at 600 steps with 1e-3, 0.44-0.56 with 1e-4)
+             "train_lr": 1e-3,
              "sac_task": "reach-v3", "sac_steps": 1500, "rank_inits": 4, "curves_task": "drawer-open-v3",
              "workers": 2},
     "mw50": {"root": "runs/mw50", "data": "data/mw50", "clip": "openai/clip-vit-base-patch32", "train_steps": 20000,
@@ -83,8 +86,9 @@ def demo(s: dict[str, Any]) -> Iterator[Step]:
     yield Step("train", VLCMODEL + ["train", "--shards", str(data / "train-*.tar"), "--out", str(root / "critic"),
                                     "--clip", "tiny", "--image-size", str(s["resolution"]),
                                     "--steps", str(s["train_steps"]), "--batch-size", str(s["batch_size"]),
-                                    "--val-shards", str(data / "val-*.tar"), "--val-every", "50",
-                                    "--workers", "0", "--save-every", "50", "--resume", "--quiet"])
+                                    "--lr", str(s["train_lr"]), "--val-shards", str(data / "val-*.tar"),
+                                    "--val-every", "100", "--workers", "0", "--save-every", "100", "--resume",
+                                    "--quiet"])
     yield Step("offline", VLCMODEL + ["eval", "offline", "--critic", str(critic), "--shards", str(data / "val-*.tar"),
                                       "--out", str(root / "offline.json"), "--quiet"])
     yield Step("rank", VLCMODEL + ["eval", "rank", "--critic", str(critic), "--tasks", s["tasks"],
