@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from vlcmodel.commands import score_cmd, train_cmd
+from vlcmodel.eval.cli import eval_app
 
 app = typer.Typer(
     name="vlcmodel",
@@ -19,8 +20,7 @@ app = typer.Typer(
 )
 app.command("train")(train_cmd.train)
 app.command("score")(score_cmd.score)
-# Other sub-apps register here with one line each, e.g. app.add_typer(eval_app, name="eval").
-app.add_typer(__import__("vlcmodel.eval.cli", fromlist=["_"]).eval_app, name="eval")
+app.add_typer(eval_app, name="eval")
 
 
 def main() -> None:

@@ -188,9 +188,7 @@ class VideoLanguageCritic(nn.Module):
             ids |= {id(p) for p in self.vision.parameters()}
         if self.config.pretrained_text:
             tower = self.text.encoder if isinstance(self.text, HFTextTower) else self.text
-            ids |= {id(p) for p in tower.parameters()}
-            if self.config.text_kind == "clip":
-                pass  # CLIP's text projection is pretrained too (part of self.text)
+            ids |= {id(p) for p in tower.parameters()}  # with CLIP this includes its (pretrained) text projection
         return ids
 
 
