@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 import torch
+from bench_common import add_threads_option, apply_threads
 
 from vlcmodel.checkpoint import build_critic
 from vlcmodel.reward import EpisodeScorer, score_video_from_scratch
@@ -28,12 +29,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--clip", default="vit-b32-random")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch CPU threads for both (default 1: on a shared 2-core machine, multi-threaded timings of "
-                         "these small GEMMs swing by 10x with OpenMP contention; 0 = torch's default)")
+    add_threads_option(ap)
     args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     steps = args.steps or (200 if args.full else 30)
     critic = build_critic(args.clip).eval().to(args.device)
     torch.nn.init.normal_(critic.head.weight, std=0.05)  # a new head is zero: nonzero scores make the check real

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from bench_common import add_threads_option, apply_threads
 
 from vlcmodel.eval.sac import SACAgent, SACConfig
 
@@ -135,12 +136,9 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=None)
     ap.add_argument("--device", default=None)
     ap.add_argument("--compile", action="store_true", help="also torch.compile our losses")
-    ap.add_argument("--threads", type=int, default=1,
-                    help="torch CPU threads for both (default 1: on a shared 2-core machine, multi-threaded timings of "
-                         "these small GEMMs swing by 10x with OpenMP contention; 0 = torch's default)")
+    add_threads_option(ap)
     args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    apply_threads(args)
     device = args.device or ("cuda" if args.full and torch.cuda.is_available() else "cpu")
     n = args.updates or (2000 if args.full else 200)
     torch.manual_seed(0)
