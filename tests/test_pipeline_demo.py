@@ -63,4 +63,4 @@ def test_demo_recipe_end_to_end(tmp_path):
     summary = json.loads((root / "sac" / "summary.json").read_text())
     assert summary["curves"]["vlc"]["steps"][-1] == 1500
     again = subprocess.run(cmd, cwd=REPO, check=True, capture_output=True, text=True, timeout=600)
-    assert again.stdout.count("(complete)") == 6  # a rerun skips every step
+    assert again.stdout.count("(complete)") == 8  # a rerun skips every step (data, validate, summary, train, 4 evals)
