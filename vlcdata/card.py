@@ -37,11 +37,20 @@ def _sample_episodes(directory: Path, manifest: dict[str, Any], n: int) -> Itera
 
 
 def contact_sheet(episodes: list[StoredEpisode], thumb: int = 112) -> np.ndarray:
-    """Rows of (first, middle, last) frames, one row per episode."""
+    """Rows of (first, middle, last) frames, one row per episode, labelled with its task and outcome."""
+    from PIL import ImageDraw
+
     rows = []
     for ep in episodes:
         frames = ep.frames([0, ep.num_frames // 2, ep.num_frames - 1])
-        rows.append(np.concatenate([np.asarray(Image.fromarray(f).resize((thumb, thumb))) for f in frames], axis=1))
+        row = Image.fromarray(np.concatenate([np.asarray(Image.fromarray(f).resize((thumb, thumb))) for f in frames],
+                                             axis=1))
+        label = f"{ep.meta.get('task', '')} - {'success' if ep.meta.get('success') else 'failure'}"
+        draw = ImageDraw.Draw(row)
+        box = draw.textbbox((3, 3), label)
+        draw.rectangle((box[0] - 2, box[1] - 2, box[2] + 2, box[3] + 2), fill=(0, 0, 0))
+        draw.text((3, 3), label, fill=(255, 255, 255))
+        rows.append(np.asarray(row))
     return np.concatenate(rows, axis=0)
 
 
