@@ -1,8 +1,8 @@
 """Our LeRobot v3.0 output read by the REAL LeRobot reader (`lerobot-dataset` 0.4.4) and lerobot-doctor.
 
 The reader cannot live in this project's environment (lerobot pins torch < 2.11), so it runs in a venv of
-its own, built by `bash /work/shared/tools/lerobot-reader-venv.sh /tmp/lrenv/venv` (set VLC_LEROBOT_VENV
-for another location). Without that venv the test is skipped.
+its own, built by `bash ../shared/tools/lerobot-reader-venv.sh /tmp/lrenv/venv` (`.ci/run` builds one and
+sets VLC_LEROBOT_VENV to it; set it yourself for another location). Without that venv the tests are skipped.
 """
 
 from __future__ import annotations
@@ -18,10 +18,9 @@ from test_lerobot import NUM_FRAMES, SIZE, expected_episodes, write_toy
 
 VENV = Path(os.environ.get("VLC_LEROBOT_VENV", "/tmp/lrenv/venv"))
 pytestmark = [
-    pytest.mark.slow,
     pytest.mark.skipif(not (VENV / "bin/python").is_file(),
                        reason=f"no real LeRobot reader venv at {VENV} (build: bash "
-                              "/work/shared/tools/lerobot-reader-venv.sh VENV; or set VLC_LEROBOT_VENV)"),
+                              "../shared/tools/lerobot-reader-venv.sh VENV; or set VLC_LEROBOT_VENV)"),
 ]
 
 READ = r"""
