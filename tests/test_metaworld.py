@@ -148,6 +148,19 @@ def test_same_arguments_give_identical_shards_inline(dataset: Path, tmp_path: Pa
     assert _shards(out) == _shards(dataset) and len(_shards(out)) >= 4
 
 
+def test_ray_engine_gives_the_same_shards(dataset: Path, tmp_path: Path) -> None:
+    """The same work units on a local Ray instance (one render context per Ray worker process)."""
+    ray = pytest.importorskip("ray", reason="needs the ray extra: pip install '.[ray]'")
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "ray"
+        res = _run([*ARGS, "--engine", "ray", "--out", str(out)])
+        assert res.exit_code == 0, res.output
+    finally:
+        ray.shutdown()
+    assert _shards(out) == _shards(dataset)
+
+
 def test_killed_run_resumes_to_the_same_dataset(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "vlcdata.cli", *ARGS, "--workers", "1", "--out", str(out)]

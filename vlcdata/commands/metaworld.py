@@ -42,6 +42,8 @@ def generate(
     episodes_per_unit: int = typer.Option(4, "--episodes-per-unit", help="Episodes per work unit (resume grain)."),
     fmt: str = typer.Option("webdataset", "--format", help="Output format: webdataset or lerobot."),
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Worker processes (0: run inline)."),
+    engine: str = typer.Option("local", "--engine", help="local (process pool) or ray (the same units on Ray)."),
+    ray_address: str = typer.Option(None, "--ray-address", help="Ray cluster address (with --engine ray)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing different dataset at --out."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
 ) -> None:
@@ -103,7 +105,8 @@ def generate(
     job = DatasetJob(
         out_dir=out, units=units, unit_fn=mw.unit_fn, fingerprint=fingerprint, command=command, storage=fmt,
         frame_info={"stored_frames": frames, "height": resolution, "width": resolution},
-        sources={"metaworld": mw.SOURCE_INFO}, workers=workers, overwrite=overwrite, quiet=quiet,
+        sources={"metaworld": mw.SOURCE_INFO}, workers=workers, engine=engine, ray_address=ray_address,
+        overwrite=overwrite, quiet=quiet,
         desc="metaworld units",
     )
     manifest = run_job(job)
