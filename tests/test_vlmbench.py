@@ -30,10 +30,10 @@ from vlmbench_fixture import (
 
 from vlcdata.cli import app
 from vlcdata.errors import DataError
+from vlcdata.frames import to_square
 from vlcdata.manifest import read_manifest
 from vlcdata.readers import iter_stored
 from vlcdata.safe_pickle import Demo, Observation, UnsafePickleError, load_demo, loads_restricted
-from vlcdata.sources.vlmbench import resize_square
 from vlcdata.validate import validate_dataset
 
 RES = 16
@@ -280,11 +280,11 @@ def test_episode_without_instruction_or_with_mismatched_frames_is_rejected(tmp_p
 def test_resize_keeps_aspect_by_centre_crop():
     img = np.zeros((40, 60, 3), dtype=np.uint8)
     img[:, 10:50] = 255  # the central 40x40 square is white, the sides black
-    out = resize_square(Image.fromarray(img), 16)
+    out = to_square(Image.fromarray(img), 16)
     assert out.shape == (16, 16, 3) and out.min() >= 250
     buf = io.BytesIO()
     Image.fromarray(img).convert("L").save(buf, format="PNG")
-    assert resize_square(Image.open(buf), 8).shape == (8, 8, 3)  # greyscale PNG -> RGB
+    assert to_square(Image.open(buf), 8).shape == (8, 8, 3)  # greyscale PNG -> RGB
 
 
 def test_help_has_examples():

@@ -19,6 +19,7 @@ from PIL import Image
 from vlcdata.episode import Episode, make_key
 from vlcdata.errors import DataError, UserError
 from vlcdata.executor import UnitWriter, WorkUnit
+from vlcdata.frames import to_square
 from vlcdata.lerobot import format as fmt
 from vlcdata.lerobot.reader import LeRobotEpisodes, choose_camera
 from vlcdata.sampling import storage_indices
@@ -69,23 +70,10 @@ def download(repo_id: str, revision: str | None = None, cache_dir: Path | None =
 
 
 def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:
-    """T x H x W x 3 -> T x res x res x 3: centre crop of the short side (crop) or black borders (pad)."""
-    h, w = frames.shape[1:3]
-    if (h, w) == (res, res):
+    """T x H x W x 3 -> T x res x res x 3 (`vlcdata.frames.to_square`: crop or pad)."""
+    if frames.shape[1:3] == (res, res):
         return frames
-    out = np.zeros((len(frames), res, res, 3), dtype=np.uint8)
-    for i, f in enumerate(frames):
-        im = Image.fromarray(f)
-        if aspect == "crop":
-            side = min(w, h)
-            left, top = (w - side) // 2, (h - side) // 2
-            out[i] = np.asarray(im.resize((res, res), Image.BICUBIC, box=(left, top, left + side, top + side)))
-        else:
-            scale = res / max(w, h)
-            nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
-            top, left = (res - nh) // 2, (res - nw) // 2
-            out[i, top:top + nh, left:left + nw] = np.asarray(im.resize((nw, nh), Image.BICUBIC))
-    return out
+    return np.stack([to_square(Image.fromarray(f), res, aspect) for f in frames])
 
 
 def output_split(split: str, key: str, val_fraction: float) -> str:

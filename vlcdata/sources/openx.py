@@ -32,6 +32,7 @@ from PIL import Image
 from vlcdata.episode import Episode, make_key
 from vlcdata.errors import DataError, UserError
 from vlcdata.executor import UnitWriter, WorkUnit
+from vlcdata.frames import to_square
 from vlcdata.sampling import storage_indices
 
 SOURCE = "openx"
@@ -334,18 +335,7 @@ def decode_frame(data: bytes, res: int, aspect: str, bgr: bool) -> np.ndarray:
             im = im.convert("RGB")
     except Exception as exc:  # PIL raises many types on bad data
         raise DataError(f"undecodable image ({type(exc).__name__})") from None  # no object repr: stable manifest
-    w, h = im.size
-    if aspect == "crop":
-        side = min(w, h)
-        left, top = (w - side) // 2, (h - side) // 2
-        im = im.resize((res, res), Image.BILINEAR, box=(left, top, left + side, top + side))
-    else:
-        scale = res / max(w, h)
-        nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
-        canvas = Image.new("RGB", (res, res))
-        canvas.paste(im.resize((nw, nh), Image.BILINEAR), ((res - nw) // 2, (res - nh) // 2))
-        im = canvas
-    arr = np.asarray(im, dtype=np.uint8)
+    arr = to_square(im, res, aspect, Image.Resampling.BILINEAR)
     return arr[..., ::-1].copy() if bgr else arr
 
 

@@ -38,6 +38,7 @@ from PIL import Image
 from vlcdata.episode import Episode, make_key
 from vlcdata.errors import DataError, UserError
 from vlcdata.executor import UnitWriter, WorkUnit
+from vlcdata.frames import to_square
 from vlcdata.safe_pickle import Demo, load_demo
 from vlcdata.sampling import storage_indices
 
@@ -143,24 +144,11 @@ def discover_units(root: Path, splits: list[str] | None, *, camera: str, frames:
     return units
 
 
-def resize_square(image: Image.Image, size: int) -> np.ndarray:
-    """Shorter side to `size`, centre crop to size x size, as uint8 RGB."""
-    image = image.convert("RGB")
-    w, h = image.size
-    side = min(w, h)
-    if w != h:  # crop first: the result equals resize-then-crop without resampling the discarded margins
-        left, top = (w - side) // 2, (h - side) // 2
-        image = image.crop((left, top, left + side, top + side))
-    if side != size:
-        image = image.resize((size, size), Image.BICUBIC)
-    return np.asarray(image, dtype=np.uint8)
-
-
 def read_png(path: Path, size: int) -> np.ndarray:
     try:
         with Image.open(path) as im:
             im.load()
-            return resize_square(im, size)
+            return to_square(im, size, "crop")
     except Exception as exc:  # PIL raises many types for bad files (OSError, SyntaxError, DecompressionBomb...)
         raise DataError(f"{path.parent.name}/{path.name}: undecodable PNG ({exc})") from None
 
