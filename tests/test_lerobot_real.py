@@ -113,6 +113,16 @@ ds.finalize()
 """
 
 
+def write_with_real_lerobot(script_text: str, root: Path) -> Path:
+    """Run a dataset-writing script (argv[1] = root) with LeRobot's own writer in the reader venv."""
+    script = root.with_name(f"make-{root.name}.py")
+    script.write_text(script_text)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root)], capture_output=True, text=True,
+                         env=_env(), timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return root
+
+
 def test_ingest_a_dataset_written_by_real_lerobot(tmp_path: Path) -> None:
     """A v3.0 dataset written by LeRobot's own writer (AV1 via its defaults), ingested with --camera."""
     from typer.testing import CliRunner
@@ -120,12 +130,7 @@ def test_ingest_a_dataset_written_by_real_lerobot(tmp_path: Path) -> None:
     from vlcdata.cli import app
     from vlcdata.lerobot.reader import LeRobotEpisodes
 
-    root = tmp_path / "real"
-    script = tmp_path / "make.py"
-    script.write_text(MAKE_REAL)
-    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root)], capture_output=True, text=True,
-                         env=_env(), timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    root = write_with_real_lerobot(MAKE_REAL, tmp_path / "real")
     out = tmp_path / "out"
     res = CliRunner().invoke(app, ["ingest", "lerobot", "--root", str(root), "--camera", "observation.images.wrist",
                                    "--frames", "8", "--resolution", "32", "--format", "lerobot", "--workers", "0",
@@ -168,12 +173,7 @@ def test_reader_handles_real_image_feature_datasets(tmp_path: Path) -> None:
     """Image (PNG-in-parquet) cameras and a per-frame `is_success` field, as LeRobot writes them."""
     from vlcdata.lerobot.reader import LeRobotEpisodes
 
-    root = tmp_path / "img"
-    script = tmp_path / "make.py"
-    script.write_text(MAKE_IMAGES)
-    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root)], capture_output=True, text=True,
-                         env=_env(), timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    root = write_with_real_lerobot(MAKE_IMAGES, tmp_path / "img")
     eps = LeRobotEpisodes(root)
     assert len(eps) == 2 and eps.camera == "observation.images.cam"
     assert [eps.meta(i)["caption"] for i in range(2)] == ["task 0", None]
