@@ -10,6 +10,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from vlcmodel.model import last_valid_index
+
 MAX_LOGIT_SCALE = 100.0
 
 
@@ -20,8 +22,7 @@ def temperature(logit_scale: Tensor) -> Tensor:
 
 def final_scores(scores: Tensor, mask: Tensor) -> Tensor:
     """scores [C, V, T], mask [V, T] -> [C, V]: each video's score at its last valid frame."""
-    last = (mask.long().sum(-1) - 1).clamp(min=0)  # [V]
-    idx = last.view(1, -1, 1).expand(scores.shape[0], -1, 1)
+    idx = last_valid_index(mask).view(1, -1, 1).expand(scores.shape[0], -1, 1)
     return scores.gather(2, idx).squeeze(2)
 
 
@@ -72,7 +73,7 @@ def vlc_loss(scores: Tensor, logit_scale: Tensor, mask: Tensor, positive: Tensor
 
 def lorel_pairs(mask: Tensor) -> tuple[Tensor, Tensor]:
     """2-frame conditioning: positions (first, last valid) and the reversed pair (last, first), each [V, 2]."""
-    last = (mask.long().sum(-1) - 1).clamp(min=0)
+    last = last_valid_index(mask)
     first = torch.zeros_like(last)
     return torch.stack([first, last], 1), torch.stack([last, first], 1)
 

@@ -23,6 +23,7 @@ from scipy.stats import spearmanr
 from vlcdata import sampling
 from vlcdata.errors import UserError
 from vlcmodel.data import distinct_positions
+from vlcmodel.losses import final_scores
 from vlcmodel.metrics import auroc
 from vlcmodel.preprocess import frames_to_pixels
 
@@ -69,11 +70,10 @@ def offline_metrics(critic: Any, videos: list[dict[str, Any]], task_captions: di
     text = critic.encode_text(unique)  # [C, D]
     feats = torch.stack([v["features"] for v in videos])  # [V, n, D]
     masks = torch.stack([v["mask"] for v in videos])
-    last = masks.long().sum(-1) - 1  # [V]
     # all captions x all videos, in chunks of videos: [C, V, n] -> per-time and final scores
     per_time = torch.cat([critic.score_matrix(text, feats[i:i + batch], masks[i:i + batch]).float().cpu()
                           for i in range(0, len(videos), batch)], dim=1)
-    final = per_time.gather(2, last.cpu()[None, :, None].expand(len(unique), -1, 1)).squeeze(-1)  # [C, V]
+    final = final_scores(per_time, masks.cpu())  # [C, V]
 
     # a failure is scored with its group's caption when it has one (VLMbench: captions differ per variation),
     # else with its task's caption
@@ -111,7 +111,7 @@ def offline_metrics(critic: Any, videos: list[dict[str, Any]], task_captions: di
     # monotonicity on successes
     rhos = []
     for i in succ:
-        n_valid = int(last[i]) + 1
+        n_valid = int(masks[i].sum())
         if n_valid >= 3:
             rho = spearmanr(np.arange(n_valid), per_time[own[i], i, :n_valid].numpy()).statistic
             if np.isfinite(rho):
