@@ -11,6 +11,7 @@ import torch
 
 from vlcdata import sampling
 from vlcdata.errors import UserError
+from vlcmodel.captions import ScoringCaptions
 from vlcmodel.data import distinct_positions, expand_shards
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.preprocess import frames_to_pixels
@@ -39,19 +40,22 @@ def iter_shard_episodes(spec: str) -> Iterator[Any]:
 
 def score_stored(critic: VideoLanguageCritic, episodes: Iterator[Any], limit: int,
                  caption: str | None = None) -> list[dict[str, Any]]:
-    """Score up to `limit` stored episodes with their caption (or `caption`; failures: their task's caption)."""
+    """Score up to `limit` stored episodes with `caption`, else the caption `ScoringCaptions` picks for each.
+
+    Reads on past the first `limit` episodes only until no later episode can change a picked one's caption
+    (or the shards end).
+    """
     picked = []
-    task_caption: dict[str, str] = {}
+    captions = ScoringCaptions()
     for ep in episodes:
-        if ep.meta.get("caption"):
-            task_caption.setdefault(ep.meta.get("task", ""), ep.meta["caption"])
+        captions.add(ep.meta)
         if len(picked) < limit:
             picked.append(ep)
-        elif all(e.meta.get("caption") or e.meta.get("task") in task_caption for e in picked):
+        elif caption or all(captions.settled(e.meta) for e in picked):
             break
     results = []
     for ep in picked:
-        text = caption or ep.meta.get("caption") or task_caption.get(ep.meta.get("task", ""))
+        text = caption or captions.lookup(ep.meta)
         if not text:
             raise UserError(f"{ep.key}: no caption known for task {ep.meta.get('task')!r}; pass --caption")
         distinct = distinct_positions(ep.meta, ep.num_frames)

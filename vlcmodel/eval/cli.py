@@ -150,7 +150,9 @@ def rank(
     """The paper's model-based experiment: accuracy of scoring the successful run highest out of 1 + 5.
 
     Per task and initialisation: the scripted expert's successful run vs. 5 runs of the expert driven to
-    random wrong targets (object / goal positions). Prints the per-task table with the mean.
+    random wrong targets (object / goal positions). Prints one markdown table, tasks as columns and the mean
+    last: the critic, the motion rule (the run whose last frame differs most from its first, on the same
+    frames), chance, and for the paper's MW10 columns its reported VLC, RoboCLIP and LOReL rows.
 
     Examples:
 
@@ -158,24 +160,29 @@ def rank(
 
       vlcmodel eval rank --critic runs/demo/critic/best --tasks reach-v3,faucet-open-v3 --inits 5 --out rank.json
     """
-    import numpy as np
     from tqdm import tqdm
 
+    from vlcmodel.eval.baselines import paper_rows
     from vlcmodel.eval.envs import resolve_tasks
-    from vlcmodel.eval.rank import columns_for, evaluate_column, format_table
+    from vlcmodel.eval.rank import columns_for, evaluate_column, format_table, mean_accuracy
 
     model = _load_critic(critic, _device(device))
     cols = columns_for(resolve_tasks(tasks))
     bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
-    rows = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
-                            failures=failures, seed=seed, progress=bar) for c in cols]
+    pairs = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
+                             failures=failures, seed=seed, progress=bar) for c in cols]
     bar.close()
-    table = format_table(rows, name)
+    rows, motion = [p[0] for p in pairs], [p[1] for p in pairs]
+    chance = 1 / (1 + failures)
+    paper = paper_rows([(c.task, c.mode, c.label) for c in cols]) if failures == 5 else None
+    table = format_table(rows, motion, chance, paper, name)
     print(table)
-    accs = [r["accuracy"] for r in rows if r["accuracy"] is not None]
     if out is not None:
-        atomic_write_json(out, {"critic": critic, "inits": inits, "failures": failures, "rows": rows,
-                                "mean": float(np.mean(accs)) if accs else None})
+        result = {"critic": critic, "inits": inits, "failures": failures, "rows": rows, "mean": mean_accuracy(rows),
+                  "baselines": {"motion": {"rows": motion, "mean": mean_accuracy(motion)}, "chance": chance}}
+        if paper is not None:
+            result["paper"] = paper
+        atomic_write_json(out, result)
         atomic_write_text(out.with_suffix(".md"), table + "\n")
 
 
@@ -186,10 +193,16 @@ def offline(
     shards: str = typer.Option(..., "--shards", help="Held-out shards, e.g. 'data/mw10/test-*.tar'."),
     out: Path = typer.Option(None, "--out", help="Write the metrics as JSON here."),
     limit: int = typer.Option(None, "--limit", min=1, help="At most this many episodes."),
+    name: str = typer.Option("VLC", "--name", help="Column label of the critic in the table."),
     device: str = typer.Option("auto", "--device"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Offline metrics: success-vs-failure AUROC, caption retrieval R@1, monotonicity, group accuracy.
+
+    Prints one markdown table with the critic, the motion rule (the video whose last frame differs most
+    from its first, on the same 12 frames) and chance side by side. Failures are scored with the caption
+    of a success of their group, else of their task, in the same shards (Meta-World episodes: else the
+    catalog's); those left without a caption are left out and counted.
 
     Examples:
 
@@ -203,19 +216,12 @@ def offline(
     from vlcmodel.score import iter_shard_episodes
 
     model = _load_critic(critic, _device(device))
-    captions = {}
-    try:
-        from vlcdata.sources.metaworld import task_catalog
-
-        captions = {t: v["caption"] for t, v in task_catalog()["tasks"].items()}
-    except ImportError:  # pragma: no cover - the catalog ships with the package
-        pass
     bar = tqdm(desc="encode", disable=quiet, unit="episode")
     videos = encode_episodes(model, iter_shard_episodes(shards), limit=limit, progress=bar)
     bar.close()
-    result = offline_metrics(model, videos, captions)
+    result = offline_metrics(model, videos)
     result["critic"], result["shards"] = critic, shards
-    print(format_table(result))
+    print(format_table(result, name))
     if out is not None:
         atomic_write_json(out, result)
 

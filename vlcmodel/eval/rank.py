@@ -22,7 +22,8 @@ import torch
 
 from vlcdata import sampling
 from vlcdata.sources import metaworld as mw
-from vlcmodel.preprocess import frames_to_pixels
+from vlcmodel.eval.baselines import MOTION_NAME, motion_score
+from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
 
 OBJECT = (slice(4, 7), slice(22, 25))  # current and previous-frame position of the first object
 GOAL = (slice(36, 39),)
@@ -91,67 +92,101 @@ def rollout(env: Any, policy: Any, task: str, seed: int, steps: int | None, max_
     return states, first is not None, len(states)
 
 
+def scene_seed(seed: int, init: int) -> int:
+    """The scene initialisation seed of init `init` of a run with `seed`."""
+    return seed * 100_000 + init
+
+
 @torch.inference_mode()
-def _final_scores(critic: Any, caption: str, videos: list[np.ndarray]) -> np.ndarray:
-    pixels = torch.stack([frames_to_pixels(v, critic.image_size) for v in videos]).to(critic.device)
+def _final_scores(critic: Any, caption: str, videos: list[np.ndarray], mask: np.ndarray) -> np.ndarray:
+    """Critic's final score of each (already resized) uint8 video, at its last valid frame."""
+    pixels = torch.stack([pixels_from_uint8(torch.from_numpy(v)) for v in videos]).to(critic.device)
     feats = critic.encode_frames(pixels)  # [6, n, D]
     text = critic.encode_text([caption]).expand(len(videos), -1)
-    return critic.score_features(text, feats)[:, -1].float().cpu().numpy()
+    valid = torch.from_numpy(mask)[None].expand(len(videos), -1).to(critic.device)
+    scores = critic.score_features(text, feats, valid)
+    return scores[:, int(mask.sum()) - 1].float().cpu().numpy()
+
+
+def _row(col: Column, used: int, skipped: int, correct: int, margins: list[float]) -> dict[str, Any]:
+    return {"task": col.task, "mode": col.mode, "label": col.label, "inits": used, "skipped": skipped,
+            "accuracy": correct / used if used else None, "mean_margin": float(np.mean(margins)) if margins else None}
 
 
 def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, max_steps: int = 200,
-                    failures: int = 5, max_draws: int = 20, seed: int = 0, progress: Any = None) -> dict[str, Any]:
-    """Accuracy of one column over `inits` scene initialisations (inits whose expert fails are skipped)."""
+                    failures: int = 5, max_draws: int = 20, seed: int = 0,
+                    progress: Any = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Rows of the critic and of the motion rule for one column, over `inits` scene initialisations.
+
+    Inits whose expert fails (or with too few failing draws) are skipped. Both scorers judge the same
+    rendered videos; a scorer is right when the success scores strictly highest.
+    """
     env = mw.make_env(col.task, seed)
     policy = mw.expert_policy(col.task)
     caption = mw.caption(col.task)
     rng = np.random.default_rng([seed, inits, *col.task.encode(), len(col.mode)])
-    correct, used, skipped, margins = 0, 0, 0, []
+    used, skipped = 0, 0
+    correct = {"critic": 0, "motion": 0}
+    margins: dict[str, list[float]] = {"critic": [], "motion": []}
     n = critic.config.max_frames
     with mw.FrameRenderer(env, camera="corner", size=resolution) as renderer:
         for init in range(inits):
-            scene_seed = seed * 100_000 + init
-            states, ok, length = rollout(env, policy, col.task, scene_seed, None, max_steps)
+            if progress is not None:
+                progress.update(1)
+            states, ok, length = rollout(env, policy, col.task, scene_seed(seed, init), None, max_steps)
             if not ok:
                 skipped += 1
-                if progress is not None:
-                    progress.update(1)
                 continue
-            idx, _ = sampling.eval_indices(length, n)
+            idx, mask = sampling.eval_indices(length, n)
             runs = [states]
             for _ in range(failures):
                 for _draw in range(max_draws):
                     point = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH)
                     fail_states, fail_ok, _ = rollout(env, WrongTarget(policy, col.mode, point), col.task,
-                                                       scene_seed, length - 1, max_steps)
+                                                       scene_seed(seed, init), length - 1, max_steps)
                     if not fail_ok:
                         runs.append(fail_states)
                         break
             if len(runs) < failures + 1:
                 skipped += 1
-                if progress is not None:
-                    progress.update(1)
                 continue
-            videos = [np.stack([renderer.render_state(r[i]) for i in idx]) for r in runs]
-            scores = _final_scores(critic, caption, videos)
+            # rendered once, at the critic's input size: the critic and the motion rule see the same frames
+            videos = [resize_crop_uint8(np.stack([renderer.render_state(r[i]) for i in idx]), critic.image_size)
+                      for r in runs]
+            scores = {"critic": _final_scores(critic, caption, videos, mask),
+                      "motion": np.array([motion_score(v, mask) for v in videos])}
             used += 1
-            correct += int(scores[0] > scores[1:].max())
-            margins.append(float(scores[0] - scores[1:].max()))
-            if progress is not None:
-                progress.update(1)
-    return {"task": col.task, "mode": col.mode, "label": col.label, "inits": used, "skipped": skipped,
-            "accuracy": correct / used if used else None, "mean_margin": float(np.mean(margins)) if margins else None}
+            for name, s in scores.items():
+                correct[name] += int(s[0] > s[1:].max())
+                margins[name].append(float(s[0] - s[1:].max()))
+    return (_row(col, used, skipped, correct["critic"], margins["critic"]),
+            _row(col, used, skipped, correct["motion"], margins["motion"]))
 
 
-def format_table(rows: list[dict[str, Any]], name: str = "VLC") -> str:
-    """Tasks as columns, one row for the critic, mean last (the paper's layout)."""
+def mean_accuracy(rows: list[dict[str, Any]]) -> float | None:
     accs = [r["accuracy"] for r in rows if r["accuracy"] is not None]
-    mean = float(np.mean(accs)) if accs else None
+    return float(np.mean(accs)) if accs else None
 
-    def pct(x: float | None) -> str:
-        return "-" if x is None else f"{100 * x:.0f}"
 
-    head = "| | " + " | ".join(r["label"] for r in rows) + " | Mean |"
-    sep = "| --- |" + " ---: |" * (len(rows) + 1)
-    body = f"| {name} | " + " | ".join(pct(r["accuracy"]) for r in rows) + f" | **{pct(mean)}** |"
-    return "\n".join([head, sep, body])
+def _pct(x: float | None) -> str:
+    return "" if x is None else f"{100 * x:.0f}"
+
+
+def format_table(rows: list[dict[str, Any]], motion_rows: list[dict[str, Any]], chance: float,
+                 paper: dict[str, Any] | None = None, name: str = "VLC") -> str:
+    """Tasks as columns, mean last (the paper's layout): the critic, the motion rule, chance, the paper's rows."""
+    def line(label: str, cells: list[float | None], mean: float | None, bold: bool = False) -> str:
+        m = _pct(mean)
+        return f"| {label} | " + " | ".join(_pct(c) for c in cells) + f" | {f'**{m}**' if bold and m else m} |"
+
+    lines = ["| | " + " | ".join(r["label"] for r in rows) + " | Mean |", "| --- |" + " ---: |" * (len(rows) + 1),
+             line(name, [r["accuracy"] for r in rows], mean_accuracy(rows), bold=True),
+             line(MOTION_NAME, [r["accuracy"] for r in motion_rows], mean_accuracy(motion_rows)),
+             line(f"chance (1 of {round(1 / chance)})", [chance] * len(rows), chance)]
+    for p in (paper or {}).get("rows", []):
+        lines.append(line(f"{p['name']} (paper)", [p["accuracy"][r["label"]] for r in rows], p["mean"]))
+    notes = [f"inits used per column: {', '.join(str(r['inits']) for r in rows)}"]
+    if paper:
+        tail = "" if all(p["mean_is_reported"] for p in paper["rows"]) else "; their Mean is over the columns shown"
+        notes.append(f"(paper) rows: {paper['source']}{tail}.")
+    return "\n".join(lines + [""] + notes)
