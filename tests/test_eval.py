@@ -211,6 +211,7 @@ def test_offline_group_accuracy_with_oracle_and_motion(trained):
     for sign, expected in ((1.0, 1.0), (-1.0, 0.0)):
         oracle = ToyOracle(32, sign)
         videos = encode_episodes(oracle, iter(episodes))
+        assert [v["motion"] for v in videos] == pytest.approx([hand_motion(ep) for ep in episodes])
         for v, g in zip(videos, groups, strict=True):
             v["group"] = g
         result = offline_metrics(oracle, videos)
@@ -334,7 +335,6 @@ def expert_videos(task: str, inits: int, size: int) -> list[np.ndarray]:
 def test_rank_table(trained, tmp_path, monkeypatch):
     """The oracle is right on every init through the CLI, its reverse on none; motion rule and chance by hand."""
     import vlcmodel.eval.cli as eval_cli
-    from vlcmodel.eval.baselines import motion_score
     from vlcmodel.eval.rank import Column, evaluate_column
 
     oracle = KnownSuccessOracle(expert_videos("reach-v3", 2, 32), 32)
@@ -348,7 +348,7 @@ def test_rank_table(trained, tmp_path, monkeypatch):
     assert (row["task"], row["inits"], row["skipped"], row["accuracy"], data["mean"]) == ("reach-v3", 2, 0, 1.0, 1.0)
     # the motion rule on the very videos the critic saw (one batch of 1 + 5 per init, success first)
     assert len(oracle.seen) == 2 and all(v.shape == (6, 12, 32, 32, 3) for v in oracle.seen)
-    motion = [np.array([motion_score(v) for v in batch]) for batch in oracle.seen]
+    motion = [np.abs(batch[:, -1].astype(float) - batch[:, 0]).mean((1, 2, 3)) for batch in oracle.seen]
     right = [float(m[0] > m[1:].max()) for m in motion]
     margin = [float(m[0] - m[1:].max()) for m in motion]
     mrow = data["baselines"]["motion"]["rows"][0]
@@ -372,7 +372,6 @@ def test_rank_table(trained, tmp_path, monkeypatch):
 
 def test_rank_real_critic(trained, tmp_path):
     """The trained tiny critic through the CLI; its motion row is the oracle's (same frames, same rule)."""
-    from vlcmodel.eval.baselines import motion_score
     from vlcmodel.eval.rank import Column, evaluate_column
 
     _, critic = trained
@@ -386,7 +385,7 @@ def test_rank_real_critic(trained, tmp_path):
     oracle = KnownSuccessOracle(expert_videos("reach-v3", 1, 32), 32)
     _, mrow = evaluate_column(oracle, Column("reach-v3", "both"), inits=1, resolution=32)
     assert data["baselines"]["motion"]["rows"][0] == mrow
-    m = np.array([motion_score(v) for v in oracle.seen[0]])
+    m = np.abs(oracle.seen[0][:, -1].astype(float) - oracle.seen[0][:, 0]).mean((1, 2, 3))
     assert mrow["mean_margin"] == pytest.approx(m[0] - m[1:].max())
 
 
