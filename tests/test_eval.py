@@ -297,6 +297,21 @@ def test_failure_captions_come_from_the_shards(tmp_path):
     assert mw.lookup({**metas["vlmbench_f4"], "source": "metaworld"}) == caption("push-v3")
 
 
+def test_score_uses_the_same_caption_rule(trained, tmp_path):
+    """`vlcmodel score`'s episodes get the captions `eval offline` uses; a failure with none is an error."""
+    from vlcdata.errors import UserError
+    from vlcmodel.checkpoint import load_critic
+    from vlcmodel.score import iter_shard_episodes, score_stored
+
+    critic = load_critic(trained[1]).eval()
+    spec = _vlmbench_like_shards(tmp_path / "v", "vlmbench")
+    results = score_stored(critic, iter_shard_episodes(spec), limit=5)
+    assert [r["caption"] for r in results] == ["Grasp the red block", "Grasp the red block", "Grasp the blue block",
+                                               "Grasp the blue block", "Grasp the red block"]
+    with pytest.raises(UserError, match="vlmbench_f4: no caption known"):
+        score_stored(critic, iter_shard_episodes(spec), limit=6)
+
+
 def test_offline_on_other_sources_never_imports_mujoco(trained, tmp_path):
     """VLMbench-like shards: the failure without a caption is left out and counted; MuJoCo is never imported."""
     _, critic = trained
