@@ -5,7 +5,8 @@ runs in which the expert's primitives are driven to randomly sampled wrong targe
 targets (object and goal positions) from the observation, so we overwrite them with a random point of the
 workspace, fixed for the run. All six runs have the same length (the success run's: until its success flag
 plus a short tail). The critic scores the 12-frame linspace of each run with the task's caption; the
-initialisation counts as correct when the success scores strictly highest.
+initialisation counts as correct when the success scores strictly highest (a tie is wrong). The motion rule
+(`vlcmodel.eval.baselines`) scores the same rendered frames, so the two rows see identical videos.
 
 Tasks needing two primitives get two columns, as in the paper: "(Grasp)" perturbs only the object the
 expert grasps, "(Goal)" only the place it moves the object to. Other tasks perturb both.
