@@ -23,7 +23,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
 
-from vlcdata.sampling import storage_indices  # noqa: E402
+from vlcdata.core.sampling import storage_indices  # noqa: E402
+from vlcdata.sim import metaworld as sim  # noqa: E402
 from vlcdata.sources import metaworld as mw  # noqa: E402
 
 CFG = {"seed": 0, "noise": 0.7, "expert_max_steps": 500, "failure_steps": 200, "success_tail": 5, "max_draws": 50}
@@ -57,9 +58,9 @@ def naive(made: list[dict], frames: int, size: int) -> tuple[int, float, int]:
             envs[task] = ALL_V3_ENVIRONMENTS[task](render_mode="rgb_array", camera_name="corner",
                                                    width=size, height=size)
         env = envs[task]
-        env.set_task(mw.seeded_task(env, task, ep["seed"]))
+        env.set_task(sim.seeded_task(env, task, ep["seed"]))
         _, rng = mw.draw_seeds(CFG["seed"], task, ep["kind"], ep["slot"], ep["attempt"])
-        policy = mw.expert_policy(task)
+        policy = sim.expert_policy(task)
         obs, _ = env.reset()
         video = [env.render()[::-1, ::-1]]
         for _ in range(ep["num_steps"] - 1):
@@ -83,7 +84,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=48)
     parser.add_argument("--resolution", type=int, default=224)
     args = parser.parse_args()
-    tasks = mw.resolve_tasks(None, "mw10") if args.full else mw.resolve_tasks(args.tasks, None)
+    tasks = sim.resolve_tasks(None, "mw10") if args.full else sim.resolve_tasks(args.tasks, None)
     per_kind = 2 if args.full else args.per_kind
     print(f"tasks {','.join(tasks)}; {per_kind} success + {per_kind} failure each; K={args.frames}; "
           f"{args.resolution}px; corner camera; one process")

@@ -29,10 +29,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from vlcdata import sampling
+from vlcdata.core import sampling
+from vlcdata.sources.toy import TASKS, toy_episode, write_toy_dataset
 from vlcmodel.data import ShardStream, StreamSettings, build_augment, make_loader
 from vlcmodel.preprocess import normalize_uint8, pixels_from_uint8
-from vlcmodel.toy import TASKS, toy_episode, write_toy_dataset
 
 # 200 steps: the length of a Meta-World failure run of `vlcdata generate metaworld` (successes run up to 500)
 SIZE, STEPS, STORED, IMAGE = 256, 200, 48, 224
@@ -54,7 +54,7 @@ def write_metaworld_videos(shards: list[Path], out: Path) -> list[str]:
     """Every step of each episode as an h264 MP4 (one frame per original step, stored repeats dropped)."""
     import av
 
-    from vlcdata.readers import iter_stored
+    from vlcdata.formats.webdataset.reader import iter_stored
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -4,9 +4,9 @@ A training sample = one episode with 12 frames chosen by `train_indices` (one ra
 the stored frames), decoded to uint8 RGB. Measured in one run on the same episodes (Meta-World, rendered
 here), single process, single decode thread each:
 
-- ours, LeRobot:    `vlcdata.lerobot.reader.LeRobotEpisodes.frames` (PyAV, seeks only when cheaper), random
+- ours, LeRobot:    `vlcdata.formats.lerobot.reader.LeRobotEpisodes.frames` (PyAV, seeks only when cheaper), random
                     episode order;
-- ours, WebDataset: `vlcdata.readers.iter_stored` streaming the tars + `StoredEpisode.frames` (PIL JPEG);
+- ours, WebDataset: `vlcdata.formats.webdataset.reader.iter_stored` streaming the tars + `TarEpisode.frames` (PIL JPEG);
 - baseline, the real reader (PyPI `lerobot-dataset` 0.4.4, in its own venv, see
   /work/shared/tools/lerobot-reader-venv.sh): `LeRobotDataset(root)` metadata + its `decode_video_frames`
   (torchcodec, cached decoders) for the 12 timestamps of each episode, same episode order; also reported:
@@ -35,10 +35,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vlcdata.episode import Episode  # noqa: E402
-from vlcdata.executor import DatasetJob, WorkUnit, write_dataset  # noqa: E402
-from vlcdata.readers import iter_stored  # noqa: E402
-from vlcdata.sampling import train_indices  # noqa: E402
+from vlcdata.core.episode import Episode  # noqa: E402
+from vlcdata.core.sampling import train_indices  # noqa: E402
+from vlcdata.formats.webdataset.reader import iter_stored  # noqa: E402
+from vlcdata.pipeline.job import DatasetJob, write_dataset  # noqa: E402
+from vlcdata.pipeline.units import WorkUnit  # noqa: E402
 
 TASKS = "reach-v3,push-v3,drawer-open-v3,button-press-v3,window-open-v3"
 SAMPLE_FRAMES = 12
@@ -52,25 +53,35 @@ def episode_from_stored(stored) -> Episode:
     return Episode(frames=stored.frames(), **meta)
 
 
-def copy_unit_fn(unit: WorkUnit, writer) -> None:
-    """Work unit = one WebDataset shard: its episodes, re-written through another sink."""
-    for stored in iter_stored(Path(unit.payload["tar"])):
-        writer.add(episode_from_stored(stored))
+class ShardCopy:
+    """A source whose units are the shards of a WebDataset: their episodes, re-written through another sink."""
+
+    name = "copy"
+
+    def __init__(self, wds: Path) -> None:
+        self.wds = wds
+
+    def plan(self) -> list[WorkUnit]:
+        manifest = json.loads((self.wds / "manifest.json").read_text())
+        return [WorkUnit(i, s["file"], {"tar": str(self.wds / s["file"])}) for i, s in enumerate(manifest["shards"])]
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        for stored in iter_stored(Path(unit.payload["tar"])):
+            writer.add(episode_from_stored(stored))
 
 
 def to_lerobot(wds: Path, out: Path, **sink_options) -> float:
     """Write the WebDataset's episodes as a LeRobot dataset; returns seconds spent."""
-    manifest = json.loads((wds / "manifest.json").read_text())
-    units = [WorkUnit(i, s["file"], {"tar": str(wds / s["file"])}) for i, s in enumerate(manifest["shards"])]
+    source = ShardCopy(wds)
     t0 = time.perf_counter()
-    write_dataset(DatasetJob(out_dir=out, units=units, unit_fn=copy_unit_fn, fingerprint={"copy_of": str(wds),
+    write_dataset(DatasetJob(out_dir=out, source=source, units=source.plan(), fingerprint={"copy_of": str(wds),
                   **sink_options}, command="benchmark copy", storage="lerobot", sink_options=sink_options,
-                  workers=0, quiet=True, overwrite=True, card=False))
+                  workers=0, quiet=True, overwrite=True))
     return time.perf_counter() - t0
 
 
 def bench_lerobot_ours(root: Path, order: list[int], seed: int) -> tuple[float, int]:
-    from vlcdata.lerobot.reader import LeRobotEpisodes
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
 
     rng = np.random.default_rng(seed)
     eps = LeRobotEpisodes(root)
@@ -148,7 +159,7 @@ def codec_table(wds: Path, work: Path, venv: Path | None, order: list[int], seed
         s, n = bench_lerobot_ours(out, order, seed)
         real = ""
         if venv is not None:
-            from vlcdata.lerobot.reader import LeRobotEpisodes
+            from vlcdata.formats.lerobot.reader import LeRobotEpisodes
 
             lengths = [LeRobotEpisodes(out).length(i) for i in range(max(order) + 1)]
             rs, rn = bench_real(venv, out, order, lengths, seed, "decode")
@@ -187,7 +198,7 @@ def main() -> None:
             print(f"generated Meta-World WebDataset: {time.perf_counter() - t0:.1f} s")
         lr = work / "lerobot"
         print(f"wrote the LeRobot copy in {to_lerobot(wds, lr):.1f} s")
-        from vlcdata.lerobot.reader import LeRobotEpisodes
+        from vlcdata.formats.lerobot.reader import LeRobotEpisodes
 
         eps = LeRobotEpisodes(lr)
         lengths = [eps.length(i) for i in range(len(eps))]

@@ -11,7 +11,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from vlcdata.episode import Episode, make_key  # noqa: E402
+from vlcdata.core.episode import Episode, make_key  # noqa: E402
 
 
 def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num_frames: int = 8,

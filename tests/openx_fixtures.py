@@ -189,8 +189,8 @@ def build_all(data_dir: Path) -> Path:
     return data_dir
 
 
-def killing_ingest(unit, writer) -> None:
-    """ingest_file that SIGKILLs its own process in the middle of unit KILL_AT (a crash mid-write)."""
+def killing_read_unit(source, unit, writer) -> None:
+    """OpenXSource.read_unit that SIGKILLs its own process in the middle of unit KILL_AT (a crash mid-write)."""
     from vlcdata.sources import openx
 
     if unit.index == int(os.environ["VLC_TEST_KILL_AT"]):
@@ -204,8 +204,8 @@ def killing_ingest(unit, writer) -> None:
                 if self.n == 1:
                     os.kill(os.getpid(), signal.SIGKILL)
 
-            def reject(self, item, reason) -> None:
-                writer.reject(item, reason)
+            def reject(self, item, reason, **tags) -> None:
+                writer.reject(item, reason, **tags)
 
-        return openx._ORIGINAL_INGEST(unit, Once())
-    return openx._ORIGINAL_INGEST(unit, writer)
+        return openx._ORIGINAL_READ(source, unit, Once())
+    return openx._ORIGINAL_READ(source, unit, writer)

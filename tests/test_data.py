@@ -2,22 +2,29 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import pytest
 import torch
 
 import vlcmodel.data as data
-from vlcdata.executor import DatasetJob, WorkUnit, write_dataset
+from vlcdata.pipeline.job import DatasetJob, write_dataset
+from vlcdata.pipeline.units import WorkUnit
+from vlcdata.sources.toy import toy_episode, write_toy_dataset
 from vlcmodel.data import ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.preprocess import pixels_from_uint8
-from vlcmodel.toy import toy_episode, write_toy_dataset
 
 
-def _static_unit(unit: WorkUnit, writer) -> None:
-    ep = toy_episode(unit.index, "push-left", True, "train", num_steps=30, stored=16, size=48)
-    ep.frames[:] = ep.frames[-1]  # every frame identical: shows whether augmentation differs per frame
-    writer.add(ep)
+class StaticEpisodes:
+    """One toy episode per unit whose frames are all identical: shows whether augmentation differs per frame."""
+
+    name = "static"
+
+    def plan(self) -> list[WorkUnit]:
+        return [WorkUnit(i, str(i)) for i in range(2)]
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        ep = toy_episode(unit.index, "push-left", True, "train", num_steps=30, stored=16, size=48)
+        ep.frames[:] = ep.frames[-1]
+        writer.add(ep)
 
 
 @pytest.fixture(scope="module")
@@ -65,9 +72,9 @@ def test_train_sampling_is_random_per_epoch_but_deterministic_per_seed(shards):
 
 
 def test_augmentation_shares_parameters_across_frames_of_a_video(tmp_path):
-    write_dataset(DatasetJob(out_dir=tmp_path / "static", units=[WorkUnit(i, str(i)) for i in range(2)],
-                             unit_fn=_static_unit, fingerprint={"static": 1}, command="test", workers=0, quiet=True,
-                             card=False))
+    source = StaticEpisodes()
+    write_dataset(DatasetJob(out_dir=tmp_path / "static", source=source, units=source.plan(),
+                             fingerprint={"static": 1}, command="test", workers=0, quiet=True))
     paths = sorted(str(p) for p in (tmp_path / "static").glob("train-*.tar"))
     batch = next(iter(ShardStream(paths, StreamSettings(image_size=32), 2)))
     px = batch["frames"]
@@ -90,6 +97,23 @@ def test_ranks_read_disjoint_shards(shards, monkeypatch):
     assert len(seen[0] | seen[1]) == 16
 
 
+def test_shuffle_buffer_gives_webdataset_shuffle_orders():
+    """Our buffer keeps the sample order runs had when the trainer read through webdataset (its public
+    `shuffle` stage is the oracle), so the switch to the project's tar reader changed no training run."""
+    import webdataset as wds
+
+    for size, initial, seed, n in [(16, 16, 3, 100), (256, 64, 7, 1000), (8, 2, 0, 5), (4, 4, 1, 0)]:
+        theirs = list(wds.shuffle(size, initial, seed=seed)(iter(range(n))))
+        assert list(data.shuffle_buffer(range(n), size, initial, seed)) == theirs
+
+
+def test_pipe_urls_stream_through_the_same_reader(shards):
+    settings = StreamSettings(image_size=32, train=False)
+    local = [b["key"] for b in ShardStream(shards, settings, 4, repeat=False)]
+    piped = [b["key"] for b in ShardStream([f"pipe:cat {s}" for s in shards], settings, 4, repeat=False)]
+    assert piped == local and sum(len(k) for k in local) == 16
+
+
 def test_spawned_workers_resume_exactly_where_a_run_stopped(shards):
     settings = StreamSettings(image_size=32)
     it = iter(make_loader(ShardStream(shards, settings, 2), 2))
@@ -98,20 +122,23 @@ def test_spawned_workers_resume_exactly_where_a_run_stopped(shards):
     assert [next(resumed)["key"] for _ in range(4)] == first[3:]
 
 
-@pytest.mark.skipif(importlib.util.find_spec("vlcdata.lerobot.reader") is None if
-                    importlib.util.find_spec("vlcdata.lerobot") else True,
-                    reason="vlcdata.lerobot.reader (LeRobot v3.0 reader, another component) is not in the tree yet")
-def test_lerobot_stream_reads_episodes_through_the_reader(tmp_path, make_episode):
-    from vlcdata.sinks import make_sink
+class FourEpisodes:
+    name = "four"
 
-    def unit_fn(unit, writer):
+    def plan(self) -> list[WorkUnit]:
+        return [WorkUnit(0, "0")]
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        from conftest import synthetic_episode
+
         for i in range(4):
-            writer.add(make_episode(unit.index * 4 + i, success=i % 2 == 0, num_frames=8))
+            writer.add(synthetic_episode(unit.index * 4 + i, success=i % 2 == 0, num_frames=8))
 
-    write_dataset(DatasetJob(out_dir=tmp_path / "lr", units=[WorkUnit(0, "0")], unit_fn=unit_fn,
-                             fingerprint={"lr": 1}, command="test", storage="lerobot", workers=0, quiet=True,
-                             card=False))
-    assert make_sink  # the LeRobot sink wrote the dataset
+
+def test_lerobot_stream_reads_episodes_through_the_reader(tmp_path):
+    source = FourEpisodes()
+    write_dataset(DatasetJob(out_dir=tmp_path / "lr", source=source, units=source.plan(), fingerprint={"lr": 1},
+                             command="test", storage="lerobot", workers=0, quiet=True))
     stream = data.LeRobotStream(str(tmp_path / "lr"), StreamSettings(image_size=32), 2, repeat=False)
     batches = list(stream)
     assert sum(len(b["key"]) for b in batches) == 4

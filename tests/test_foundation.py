@@ -1,4 +1,4 @@
-"""The shared dataset machinery on synthetic episodes: sampling, sink, executor, manifest, validate, card."""
+"""The shared dataset machinery on synthetic episodes: sampling, sink, pipeline, manifest, validate, card."""
 
 from __future__ import annotations
 
@@ -11,31 +11,43 @@ import webdataset as wds
 from conftest import synthetic_episode
 from typer.testing import CliRunner
 
-from vlcdata import sampling
 from vlcdata.cli import app
-from vlcdata.errors import UserError
-from vlcdata.executor import DatasetJob, RunFailed, WorkUnit, write_dataset
-from vlcdata.manifest import read_manifest
-from vlcdata.readers import iter_stored
-from vlcdata.validate import validate_dataset
+from vlcdata.core import sampling
+from vlcdata.core.errors import UserError
+from vlcdata.dataset.card import write_card
+from vlcdata.dataset.manifest import read_manifest
+from vlcdata.dataset.validate import validate_dataset
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
+from vlcdata.pipeline.units import WorkUnit
 
 
-def toy_unit(unit: WorkUnit, writer) -> None:
-    """Episodes i in [lo, hi): every third a failure, every fifth goes to val; `bad` ids are rejected."""
-    lo, hi = unit.payload["range"]
-    for i in range(lo, hi):
-        if i in unit.payload.get("bad", []):
-            writer.reject(f"episode {i}", "synthetic corruption")
-            continue
-        writer.add(synthetic_episode(i, split="val" if i % 5 == 0 else "train", success=i % 3 != 0))
+class ToyUnits:
+    """Units of episodes i in [lo, hi): every third a failure, every fifth goes to val; `bad` ids are rejected."""
+
+    name = "toy"
+
+    def __init__(self, units: list[WorkUnit]) -> None:
+        self.units = units
+
+    def plan(self) -> list[WorkUnit]:
+        return self.units
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        lo, hi = unit.payload["range"]
+        for i in range(lo, hi):
+            if i in unit.payload.get("bad", []):
+                writer.reject(f"episode {i}", "synthetic corruption")
+                continue
+            writer.add(synthetic_episode(i, split="val" if i % 5 == 0 else "train", success=i % 3 != 0))
 
 
 def toy_job(out, n_units=3, per=4, **kw) -> DatasetJob:
     units = [WorkUnit(u, f"toy/{u}", {"range": [u * per, (u + 1) * per], **kw.pop("payload", {})})
              for u in range(n_units)]
-    return DatasetJob(out_dir=out, units=units, unit_fn=toy_unit, fingerprint={"name": "toy", "n": n_units},
+    return DatasetJob(out_dir=out, source=ToyUnits(units), units=units, fingerprint={"name": "toy", "n": n_units},
                       command="test", frame_info={"stored_frames": 8, "height": 32, "width": 32},
-                      workers=kw.pop("workers", 0), quiet=True, **kw)
+                      workers=kw.pop("workers", 0), quiet=True, post_steps=(write_card,), **kw)
 
 
 # ---- sampling -------------------------------------------------------------------------------------------------
@@ -201,3 +213,82 @@ def test_hugging_face_datasets_loads_the_shards_through_the_card(tmp_path):
     row = ds["train"][0]
     assert row["json"]["key"].startswith("synthetic_toy_") and row["f007.jpg"].size == (32, 32)
     assert any(r["caption"] is None for r in ds["train"]["json"])  # failures keep a null caption
+
+
+# ---- pipeline layer -------------------------------------------------------------------------------------------
+
+class CrashingUnits(ToyUnits):
+    """ToyUnits whose unit 1 raises after writing an episode (a bug or a dying reader)."""
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        if unit.index == 1:
+            writer.add(synthetic_episode(99))
+            raise RuntimeError("boom")
+        super().read_unit(unit, writer)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_every_engine_reports_a_crashed_unit_keeps_the_others_and_resumes(tmp_path, workers):
+    out = tmp_path / "ds"
+    job = toy_job(out, workers=workers)
+    job.source = CrashingUnits(job.units)
+    with pytest.raises(RunFailed, match=r"^1 of 3 units failed \(rerun to resume\); first: toy/1: RuntimeError: boom$"):
+        write_dataset(job)
+    assert sorted(p.name for p in (out / ".vlcdata" / "done").iterdir()) == ["000000.json", "000002.json"]
+    assert not list(out.glob("*-000001.tar")) and not (out / "manifest.json").exists()
+    resumed = write_dataset(toy_job(out, workers=workers))
+    assert [s["sha256"] for s in resumed["shards"]] == [s["sha256"] for s in write_dataset(toy_job(tmp_path / "b"))
+                                                       ["shards"]]
+
+
+class TaggedRejects(ToyUnits):
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        writer.reject(f"item {unit.index}", "unreadable", dataset="toy", shard=unit.index)
+        super().read_unit(unit, writer)
+
+
+def test_reject_tags_reach_the_manifest(tmp_path):
+    job = toy_job(tmp_path / "ds")
+    job.source = TaggedRejects(job.units)
+    m = write_dataset(job)
+    assert m["rejected"][1] == {"unit": "toy/1", "item": "item 1", "reason": "unreadable", "dataset": "toy",
+                                "shard": 1}
+    assert m["by_dataset"]["toy"]["rejected"] == 3 and m["by_dataset"]["toy"]["episodes"] == 12
+
+
+def test_card_declares_every_metadata_field_but_extra(make_episode):
+    from vlcdata.formats.webdataset import metadata_features
+
+    meta = make_episode(0).metadata()
+    assert [f["name"] for f in metadata_features()] == [k for k in meta if k != "extra"]
+    by_name = {f["name"]: f for f in metadata_features()}
+    assert by_name["caption"] == {"name": "caption", "dtype": "string"}  # `str | None`
+    assert by_name["frame_steps"] == {"name": "frame_steps", "sequence": "int64"}
+    assert by_name["fps"]["dtype"] == "float64" and by_name["success"]["dtype"] == "bool"
+
+
+def test_a_manifest_naming_an_unknown_storage_is_a_one_line_error(tmp_path):
+    out = tmp_path / "ds"
+    write_dataset(toy_job(out))
+    m = json.loads((out / "manifest.json").read_text())
+    (out / "manifest.json").write_text(json.dumps({**m, "storage": "parquet-v9"}))
+    res = CliRunner().invoke(app, ["validate", str(out)])
+    assert res.exit_code == 2 and res.output.strip() == ("error: unknown storage format 'parquet-v9'; this vlcdata "
+                                                         "knows webdataset, lerobot")
+
+
+def test_sources_and_formats_do_not_import_the_job_engines_or_manifest():
+    """Layering: sources read and formats write through `pipeline.units` only; how a job runs (engines, the job,
+    the manifest, the card) is not theirs to know, so a new engine or post-step never touches them."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nimport vlcdata.sources.metaworld, vlcdata.sources.openx, vlcdata.sources.vlmbench\n"
+            "import vlcdata.sources.lerobot, vlcdata.sources.toy, vlcdata.formats.webdataset.writer\n"
+            "import vlcdata.formats.lerobot.writer, vlcdata.formats.webdataset.validate\n"
+            "import vlcdata.formats.lerobot.validate\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('vlcdata.pipeline', 'vlcdata.dataset', "
+            "'vlcdata.commands'))))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "['vlcdata.pipeline', 'vlcdata.pipeline.units']"

@@ -14,13 +14,15 @@ from conftest import synthetic_episode
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
-from vlcdata.executor import DatasetJob, RunFailed, WorkUnit, write_dataset
-from vlcdata.fsutil import sha256_file
-from vlcdata.lerobot.reader import LeRobotEpisodes, iter_stored_lerobot
-from vlcdata.lerobot.video import VideoEncoder
-from vlcdata.manifest import read_manifest
-from vlcdata.readers import iter_stored
-from vlcdata.validate import validate_dataset
+from vlcdata.core.fsutil import sha256_file
+from vlcdata.dataset.card import write_card
+from vlcdata.dataset.manifest import read_manifest
+from vlcdata.dataset.validate import validate_dataset
+from vlcdata.formats.lerobot.reader import LeRobotEpisodes, iter_stored_lerobot
+from vlcdata.formats.lerobot.video import VideoEncoder
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
+from vlcdata.pipeline.units import WorkUnit
 
 NUM_FRAMES = 8
 SIZE = 64  # AV1 (the default codec) needs >= 64 pixels a side; smaller frames fall back to h264
@@ -36,13 +38,23 @@ def toy_episode(i: int):
                              task="reach-v3" if i % 3 else "push-v3", caption=caption)
 
 
-def unit_fn(unit: WorkUnit, writer) -> None:
-    """Top-level (spawn-picklable) unit: a few toy episodes; crashes if the payload's flag file exists."""
-    flag = unit.payload.get("crash_flag")
-    for n, i in enumerate(unit.payload["ids"]):
-        if flag and os.path.exists(flag) and n == 1:
-            raise RuntimeError("simulated crash mid-unit")
-        writer.add(toy_episode(i))
+class ToyEpisodes:
+    """A few toy episodes per unit; a unit crashes if its payload's flag file exists (spawn-picklable)."""
+
+    name = "toy"
+
+    def __init__(self, units: list[WorkUnit]) -> None:
+        self.units = units
+
+    def plan(self) -> list[WorkUnit]:
+        return self.units
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        flag = unit.payload.get("crash_flag")
+        for n, i in enumerate(unit.payload["ids"]):
+            if flag and os.path.exists(flag) and n == 1:
+                raise RuntimeError("simulated crash mid-unit")
+            writer.add(toy_episode(i))
 
 
 def make_units(crash_unit: int | None = None, crash_flag: str | None = None) -> list[WorkUnit]:
@@ -56,10 +68,11 @@ def make_units(crash_unit: int | None = None, crash_flag: str | None = None) -> 
 
 
 def write_toy(out: Path, workers: int = 0, units: list[WorkUnit] | None = None, card: bool = False) -> dict:
-    return write_dataset(DatasetJob(out_dir=out, units=units or make_units(), unit_fn=unit_fn,
+    units = units or make_units()
+    return write_dataset(DatasetJob(out_dir=out, source=ToyEpisodes(units), units=units,
                                     fingerprint={"toy": 1}, command="test", storage="lerobot",
                                     frame_info={"stored_frames": NUM_FRAMES, "height": SIZE, "width": SIZE},
-                                    workers=workers, quiet=True, card=card))
+                                    workers=workers, quiet=True, post_steps=(write_card,) if card else ()))
 
 
 def dataset_files(out: Path) -> dict[str, str]:
@@ -339,7 +352,7 @@ def test_user_mistakes_are_one_line_errors(toy: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize("codec,gop", [("libsvtav1", 2), ("libx264", 5)])
 def test_video_repeated_frames_and_random_access(tmp_path: Path, codec: str, gop: int) -> None:
     """Short episodes repeat stored frames; every frame must come back at its own timestamp, in any order."""
-    from vlcdata.lerobot.video import VideoFile
+    from vlcdata.formats.lerobot.video import VideoFile
 
     order = [0, 1, 1, 2, 2, 3, 3, 4, 5, 5, 5, 6]
     base = np.zeros((7, 64, 64, 3), np.uint8)

@@ -128,7 +128,7 @@ def test_ingest_a_dataset_written_by_real_lerobot(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from vlcdata.cli import app
-    from vlcdata.lerobot.reader import LeRobotEpisodes
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
 
     root = write_with_real_lerobot(MAKE_REAL, tmp_path / "real")
     out = tmp_path / "out"
@@ -171,7 +171,7 @@ ds.finalize()
 
 def test_reader_handles_real_image_feature_datasets(tmp_path: Path) -> None:
     """Image (PNG-in-parquet) cameras and a per-frame `is_success` field, as LeRobot writes them."""
-    from vlcdata.lerobot.reader import LeRobotEpisodes
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
 
     root = write_with_real_lerobot(MAKE_IMAGES, tmp_path / "img")
     eps = LeRobotEpisodes(root)

@@ -18,9 +18,10 @@ import pytest
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
-from vlcdata.fsutil import sha256_file
-from vlcdata.readers import iter_stored
-from vlcdata.sampling import storage_indices
+from vlcdata.core.fsutil import sha256_file
+from vlcdata.core.sampling import storage_indices
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.sim import metaworld as sim
 from vlcdata.sources import metaworld as mw
 
 TASKS = "reach-v3,button-press-topdown-v3"
@@ -54,40 +55,40 @@ def test_seeded_task_is_mt1_task() -> None:
     for task, seed in (("reach-v3", 3), ("assembly-v3", 11), ("door-open-v3", 123456)):
         ref = pickle.loads(metaworld.MT1(task, seed=seed).train_tasks[0].data)
         env = metaworld.env_dict.ALL_V3_ENVIRONMENTS[task]()
-        env.set_task(mw.seeded_task(env, task, 99))  # an env that already ran another configuration
+        env.set_task(sim.seeded_task(env, task, 99))  # an env that already ran another configuration
         env.reset()
-        ours = pickle.loads(mw.seeded_task(env, task, seed).data)
+        ours = pickle.loads(sim.seeded_task(env, task, seed).data)
         assert np.array_equal(ours["rand_vec"], ref["rand_vec"])
         assert ours["partially_observable"] == ref["partially_observable"]
     # and an env seeded that way starts in the same physics state as make_env's
-    env.set_task(mw.seeded_task(env, "door-open-v3", 123456))
+    env.set_task(sim.seeded_task(env, "door-open-v3", 123456))
     env.reset()
-    fresh = mw.make_env("door-open-v3", 123456)
+    fresh = sim.make_env("door-open-v3", 123456)
     fresh.reset()
-    assert np.array_equal(mw.physics_state(env), mw.physics_state(fresh))
+    assert np.array_equal(sim.physics_state(env), sim.physics_state(fresh))
 
 
 def test_restored_states_render_like_direct_renders() -> None:
     """Rendering a saved state later equals rendering the live env at that step; none are black."""
-    env = mw.make_env("reach-v3", 5)
-    policy = mw.expert_policy("reach-v3")
+    env = sim.make_env("reach-v3", 5)
+    policy = sim.expert_policy("reach-v3")
     obs, _ = env.reset()
     direct, states = [], []
-    with mw.FrameRenderer(env, size=64) as renderer:
+    with sim.FrameRenderer(env, size=64) as renderer:
         for t in range(30):
             if t % 10 == 0:
                 direct.append(renderer.render())
-                states.append(mw.physics_state(env))
+                states.append(sim.physics_state(env))
             obs, *_ = env.step(policy.get_action(obs))
     # the seed's configuration lives partly in the model (goal sites, object bodies): restore into an env with
     # the same seed, and into the very env after it ran on
-    other = mw.make_env("reach-v3", 5)
+    other = sim.make_env("reach-v3", 5)
     other.reset()
-    with mw.FrameRenderer(env, size=64) as renderer:
+    with sim.FrameRenderer(env, size=64) as renderer:
         assert all(np.array_equal(a, renderer.render_state(s)) for a, s in zip(direct, states, strict=True))
-    with mw.FrameRenderer(other, size=64) as renderer:
+    with sim.FrameRenderer(other, size=64) as renderer:
         restored = [renderer.render_state(s) for s in states]
-        full = mw.FrameRenderer(other, size=64, full_quality=True).render_state(states[0])
+        full = sim.FrameRenderer(other, size=64, full_quality=True).render_state(states[0])
     for a, b in zip(direct, restored, strict=True):
         assert a.shape == (64, 64, 3) and a.dtype == np.uint8 and a.any()
         assert np.array_equal(a, b)
@@ -112,7 +113,7 @@ def test_stored_episodes_match_the_simulator(dataset: Path) -> None:
         assert frames.shape == (8, 64, 64, 3) and all(f.any() for f in frames)
         flags = m["extra"]["success_at_frames"]
         if m["success"]:
-            assert m["caption"] == mw.caption(m["task"]) and flags[-1] == 1
+            assert m["caption"] == sim.caption(m["task"]) and flags[-1] == 1
             assert m["extra"]["success_step"] <= m["num_steps"] - 1 <= m["extra"]["success_step"] + 5
         else:
             assert m["caption"] is None and not any(flags) and m["num_steps"] == 201
@@ -122,10 +123,10 @@ def test_stored_episodes_match_the_simulator(dataset: Path) -> None:
         kind = m["extra"]["kind"]
         seed, rng = mw.draw_seeds(7, m["task"], kind, m["extra"]["slot"], m["extra"]["attempt"])
         assert seed == m["extra"]["seed"]
-        env = mw.make_env(m["task"], seed)
-        policy = mw.expert_policy(m["task"])
+        env = sim.make_env(m["task"], seed)
+        policy = sim.expert_policy(m["task"])
         obs, _ = env.reset()
-        flags, states = [0], [mw.physics_state(env)]
+        flags, states = [0], [sim.physics_state(env)]
         for _ in range(m["num_steps"] - 1):
             action = policy.get_action(obs)
             explore, random_action = rng.random(), rng.uniform(-1, 1, size=4)
@@ -133,10 +134,10 @@ def test_stored_episodes_match_the_simulator(dataset: Path) -> None:
                 action = random_action
             obs, _, _, _, info = env.step(action)
             flags.append(int(info["success"]))
-            states.append(mw.physics_state(env))
+            states.append(sim.physics_state(env))
         assert [flags[s] for s in m["frame_steps"]] == m["extra"]["success_at_frames"]
         assert max(flags) == int(m["success"])
-        with mw.FrameRenderer(env, size=64) as renderer:
+        with sim.FrameRenderer(env, size=64) as renderer:
             last = renderer.render_state(states[-1]).astype(int)
         assert np.abs(last - ep.frames([7])[0].astype(int)).mean() < 3  # same image up to JPEG
 
@@ -256,29 +257,47 @@ def test_unwritable_out_is_refused(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a-file"]
 
 
+def test_scene_seeds_are_one_function_and_generated_scenes_did_not_move() -> None:
+    """The generator and the evaluators draw scene seeds through `sim.scene_seed`, one stream per purpose.
+    The generator's values are the ones datasets were generated with before the simulator moved."""
+    from vlcmodel.eval.envs import SceneEnv
+
+    assert mw.draw_seeds(0, "reach-v3", "success", 0, 0)[0] == 1461671595
+    assert mw.draw_seeds(7, "push-v3", "failure", 3, 2)[0] == 3343094423
+    assert sim.scene_seed(7, "push-v3", sim.SceneStream.FAILURE, 3, 2) == 3343094423
+    assert mw.slot_splits(0, "reach-v3", "success", 10, 0.3, None) == \
+        ["val", "train", "train", "train", "train", "train", "train", "val", "val", "train"]
+    env = SceneEnv("reach-v3", 5)
+    assert [env.scene_seed(k) for k in range(3)] == [sim.scene_seed(5, "reach-v3", sim.SceneStream.RL, k)
+                                                     for k in range(3)]
+    streams = {s: {sim.scene_seed(0, "reach-v3", s, k) for k in range(50)} for s in sim.SceneStream}
+    assert all(len(v) == 50 for v in streams.values())  # 50 distinct scenes per stream ...
+    assert len(set().union(*streams.values())) == 50 * len(streams)  # ... and no scene shared between purposes
+
+
 def test_task_catalog_splits_and_experts() -> None:
-    every = mw.resolve_tasks("all", None)
+    every = sim.resolve_tasks("all", None)
     assert len(every) == 50 and every == sorted(metaworld.env_dict.ALL_V3_ENVIRONMENTS)
-    mw10 = mw.resolve_tasks(None, "mw10")
+    mw10 = sim.resolve_tasks(None, "mw10")
     assert mw10 == every[::5] and mw10[0] == "assembly-v3" and mw10[-1] == "stick-push-v3"
-    assert sorted(mw.resolve_tasks(None, "mw40") + mw10) == every
-    assert all(mw.expert_policy(t) is not None and mw.caption(t) for t in every)
-    assert mw.resolve_tasks("reach, push-v3,reach-v3", None) == ["reach-v3", "push-v3"]
+    assert sorted(sim.resolve_tasks(None, "mw40") + mw10) == every
+    assert all(sim.expert_policy(t) is not None and sim.caption(t) for t in every)
+    assert sim.resolve_tasks("reach, push-v3,reach-v3", None) == ["reach-v3", "push-v3"]
 
 
 def test_renderers_share_one_context_safely() -> None:
     """Two renderers in one process render their own env; freeing one does not blacken a newer one."""
     import gc
 
-    a, b = mw.make_env("reach-v3", 1), mw.make_env("door-open-v3", 1)
+    a, b = sim.make_env("reach-v3", 1), sim.make_env("door-open-v3", 1)
     a.reset()
     b.reset()
-    ra, rb = mw.FrameRenderer(a, size=32), mw.FrameRenderer(b, size=32)
+    ra, rb = sim.FrameRenderer(a, size=32), sim.FrameRenderer(b, size=32)
     img_a, img_b = ra.render(), rb.render()
     assert img_a.any() and img_b.any() and not np.array_equal(img_a, img_b)
     del ra
     gc.collect()
-    rc = mw.FrameRenderer(a, size=32)
+    rc = sim.FrameRenderer(a, size=32)
     assert np.array_equal(rc.render(), img_a) and np.array_equal(rb.render(), img_b)
     rb.close()
     assert np.array_equal(rc.render(), img_a)

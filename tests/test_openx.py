@@ -18,8 +18,9 @@ import yaml
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
-from vlcdata.readers import iter_stored
-from vlcdata.sampling import storage_indices
+from vlcdata.core.sampling import storage_indices
+from vlcdata.core.splits import hash_split
+from vlcdata.formats.webdataset.reader import iter_stored
 from vlcdata.sources import openx as src
 
 
@@ -246,7 +247,7 @@ def test_aspect_pad_bgr_and_val_fraction(oxe_dir, tmp_path):
         r, g, b = fx.primary_colour(f, n, 0)
         assert np.abs(img[RES // 2, RES // 2] - [b, g, r]).max() < 8  # stored BGR -> swapped
     splits = {ep.meta["key"]: ep.meta["split"] for ep in eps}
-    assert splits == {k: src.output_split(k, 0.5) for k in splits} and set(splits.values()) <= {"train", "val"}
+    assert splits == {k: hash_split(k, 0.5) for k in splits} and set(splits.values()) <= {"train", "val"}
 
 
 def test_killed_run_resumes_without_redoing_work(oxe_dir, ingested, tmp_path):
@@ -256,7 +257,8 @@ def test_killed_run_resumes_without_redoing_work(oxe_dir, ingested, tmp_path):
     args = ["ingest", "openx", "--data-dir", str(oxe_dir), "--datasets", "language", "--out", str(out),
             *COMMON]
     code = ("import sys, openx_fixtures\nfrom vlcdata.sources import openx\n"
-            "openx._ORIGINAL_INGEST = openx.ingest_file; openx.ingest_file = openx_fixtures.killing_ingest\n"
+            "openx._ORIGINAL_READ = openx.OpenXSource.read_unit\n"
+            "openx.OpenXSource.read_unit = openx_fixtures.killing_read_unit\n"
             f"from vlcdata.cli import app\napp({[*args, '--workers', '0']!r})")
     env = {**os.environ, "VLC_TEST_KILL_AT": "3", "PYTHONPATH": str(REPO / "tests")}
     killed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from vlcmodel.eval.sac import Actor, QEnsemble, SACAgent, SACConfig
 from vlcmodel.eval.sac_loop import RunConfig, train_run
+from vlcmodel.eval.sac_metrics import read_metrics
 
 
 @pytest.fixture
@@ -84,6 +85,17 @@ def test_sac_smoke_state_rewards(tmp_path, reward, one_thread):
     run = tmp_path / reward / "seed0"
     assert (run / "done.json").exists() and (run / "checkpoint" / "agent.safetensors").exists()
     assert np.load(run / "checkpoint" / "buffer.npy").shape == (300, 2 * 39 + 4 + 2)
+    # updates start after step 100; a row every 100 steps from the latest update's tensors
+    rows = read_metrics(run / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [200, 300]
+    assert set(rows[-1]) == {"step", "q_loss", "q_values", "actor_loss", "alpha", "alpha_loss", "episodes",
+                             "steps_per_s"}
+    assert rows[-1]["episodes"] == 2 and len(rows[-1]["q_values"]) == 2 and rows[-1]["q_loss"] > 0
+    # the last row is the agent that the step-300 checkpoint saved
+    from safetensors.torch import load_file
+
+    log_alpha = load_file(str(run / "checkpoint" / "agent.safetensors"))["log_alpha"]
+    assert rows[-1]["alpha"] == pytest.approx(float(log_alpha.exp()), rel=1e-6)
 
 
 def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
@@ -98,6 +110,11 @@ def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     buf = np.load(tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "buffer.npy")
     rewards = buf[:, 39 + 4]
     assert rewards[0] == 0.0 and np.abs(rewards).sum() > 0  # r_1 = 0, then the critic's (normalised) reward
+    # a run killed after its step-200 checkpoint logged a row past it and a torn line: resume drops both
+    metrics = tmp_path / "out" / "vlc" / "seed0" / "metrics.jsonl"
+    assert [r["step"] for r in read_metrics(metrics)] == [200]
+    with open(metrics, "a") as fh:
+        fh.write(json.dumps({"step": 250}) + "\n" + '{"step": 26')
     # extending the run resumes from the checkpoint (the buffer keeps the first 200 transitions)
     more = train_run(_cfg("vlc", steps=300, critic=str(tmp_path / "critic")), tmp_path / "out", torch.device("cpu"))
     assert [e["step"] for e in more] == [150, 200, 300]  # the old run's final evaluation is kept
@@ -105,6 +122,27 @@ def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     np.testing.assert_array_equal(buf2[:200], buf)
     state = json.loads((tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "state.json").read_text())
     assert state["step"] == 300 and state["normalizer"]["count"] > 200
+    assert [r["step"] for r in read_metrics(metrics)] == [200, 300]
+
+
+def test_sac_options_come_from_the_config_dataclasses():
+    """Each setting is declared once: every field of SACConfig/RunConfig (but seed and sac) is an option of
+    `eval sac` with the dataclass's default (resolution: the critic's size unless given)."""
+    import dataclasses
+
+    import typer
+
+    from vlcmodel.eval.cli import eval_app
+
+    params = {p.name: p for p in typer.main.get_command(eval_app).commands["sac"].params}
+    for cls in (SACConfig, RunConfig):
+        for f in dataclasses.fields(cls):
+            if f.name in ("seed", "sac"):
+                assert f.name not in params
+                continue
+            default = None if f.name == "resolution" else (None if f.default is dataclasses.MISSING else f.default)
+            assert params[f.name].default == default, f.name
+    assert params["autotune"].secondary_opts == ["--no-autotune"]
 
 
 def test_cli_sac_writes_summary_and_rejects_mistakes(tmp_path, one_thread):

@@ -29,12 +29,12 @@ from vlmbench_fixture import (
 )
 
 from vlcdata.cli import app
-from vlcdata.errors import DataError
-from vlcdata.frames import to_square
-from vlcdata.manifest import read_manifest
-from vlcdata.readers import iter_stored
-from vlcdata.safe_pickle import Demo, Observation, UnsafePickleError, load_demo, loads_restricted
-from vlcdata.validate import validate_dataset
+from vlcdata.core.errors import DataError
+from vlcdata.core.frames import to_square
+from vlcdata.dataset.manifest import read_manifest
+from vlcdata.dataset.validate import validate_dataset
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.sources.vlmbench.safe_pickle import Demo, Observation, UnsafePickleError, load_demo, loads_restricted
 
 RES = 16
 K = 6

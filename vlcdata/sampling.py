@@ -1,64 +1,13 @@
-"""Frame-index policies shared by every source, the trainer, the scorer and the evaluators.
+"""Moved to `vlcdata.core.sampling`; this name stays until the modules outside vlcdata that import it switch."""
 
-Three policies:
-- `storage_indices`: which original steps a source keeps (K uniformly spaced, first and last kept;
-  episodes shorter than K repeat steps so every sample of a dataset has the same K members).
-- `eval_indices`: the critic's 12 frames at evaluation (linspace over the stored frames).
-- `train_indices`: the critic's 12 frames at training (one random frame from each of 12 equal intervals).
+from vlcdata.core.sampling import (
+    DEFAULT_STORED_FRAMES,
+    NUM_FRAMES,
+    eval_indices,
+    history_indices,
+    storage_indices,
+    train_indices,
+)
 
-Videos with fewer frames than requested are padded by repeating their last frame; the returned
-mask is False at padded positions so losses and scores can ignore them.
-"""
-
-from __future__ import annotations
-
-import numpy as np
-
-NUM_FRAMES = 12
-DEFAULT_STORED_FRAMES = 48
-
-
-def storage_indices(num_steps: int, k: int = DEFAULT_STORED_FRAMES) -> np.ndarray:
-    """K step indices, uniformly spaced, always including 0 and num_steps - 1.
-
-    For num_steps >= k the indices are distinct; for shorter episodes steps repeat.
-    """
-    if num_steps < 1 or k < 1:
-        raise ValueError(f"need num_steps >= 1 and k >= 1, got {num_steps}, {k}")
-    if k == 1:
-        return np.array([num_steps - 1], dtype=np.int64)
-    return np.round(np.linspace(0, num_steps - 1, k)).astype(np.int64)
-
-
-def _pad(indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    mask = np.zeros(n, dtype=bool)
-    mask[: len(indices)] = True
-    padded = np.concatenate([indices, np.full(n - len(indices), indices[-1], dtype=np.int64)])
-    return padded, mask
-
-
-def eval_indices(num_frames: int, n: int = NUM_FRAMES) -> tuple[np.ndarray, np.ndarray]:
-    """n indices by linspace over [0, num_frames - 1] and a validity mask (all True unless padded)."""
-    if num_frames < 1:
-        raise ValueError("a video needs at least one frame")
-    if num_frames < n:
-        return _pad(np.arange(num_frames, dtype=np.int64), n)
-    return np.round(np.linspace(0, num_frames - 1, n)).astype(np.int64), np.ones(n, dtype=bool)
-
-
-def train_indices(
-    num_frames: int, n: int = NUM_FRAMES, rng: np.random.Generator | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """One random index from each of n equal intervals of [0, num_frames), and a validity mask."""
-    if num_frames < 1:
-        raise ValueError("a video needs at least one frame")
-    if num_frames < n:
-        return _pad(np.arange(num_frames, dtype=np.int64), n)
-    rng = rng if rng is not None else np.random.default_rng()
-    edges = np.floor(np.linspace(0, num_frames, n + 1)).astype(np.int64)
-    return rng.integers(edges[:-1], edges[1:]), np.ones(n, dtype=bool)
-
-
-def history_indices(num_seen: int, n: int = NUM_FRAMES) -> tuple[np.ndarray, np.ndarray]:
-    """Frames the RL reward scores after `num_seen` steps: linspace over the history so far."""
-    return eval_indices(num_seen, n)
+__all__ = ["DEFAULT_STORED_FRAMES", "NUM_FRAMES", "eval_indices", "history_indices", "storage_indices",
+           "train_indices"]

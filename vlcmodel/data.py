@@ -1,8 +1,9 @@
 """Streaming training/validation batches from WebDataset shards or a LeRobot v3.0 dataset.
 
-Nothing is loaded into memory as a whole: shards stream through `webdataset` (globs, brace lists,
-local paths or URLs / `pipe:`), split by node (rank) and by DataLoader worker, through a shuffle
-buffer. Each sample keeps its JPEGs encoded until its 12 frame positions are chosen (shared
+Nothing is loaded into memory as a whole: shards (globs, brace lists, local paths or URLs / `pipe:`,
+opened with webdataset's public `gopen`) stream through the project's one tar reader
+(`vlcdata.formats.webdataset.reader`), split by node (rank) and by DataLoader worker here, through a
+seeded shuffle buffer. Each sample keeps its JPEGs encoded until its 12 frame positions are chosen (shared
 `vlcdata.sampling` policies over the DISTINCT stored frames), and only those are decoded. Augmentation
 draws one set of random parameters per video and applies it to all its frames.
 
@@ -19,18 +20,21 @@ import hashlib
 import itertools
 import json
 import os
-from collections.abc import Iterator
+import random
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from vlcdata import sampling
-from vlcdata.errors import UserError
-from vlcdata.readers import decode_jpeg
+from vlcdata.core import sampling
+from vlcdata.core.errors import UserError
+from vlcdata.formats.webdataset.reader import decode_jpeg, frame_extensions, iter_tar_samples
 from vlcmodel.preprocess import resize_crop_uint8
+
+T = TypeVar("T")
 
 
 def expand_shards(spec: str | list[str]) -> list[str]:
@@ -151,6 +155,42 @@ def _worker() -> tuple[int, int]:
     return (0, 1) if info is None else (info.id, info.num_workers)
 
 
+def node_rank() -> tuple[int, int]:
+    """(rank, world size): torchrun's RANK / WORLD_SIZE, else an initialised process group, else (0, 1)."""
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def shuffle_buffer(items: Iterable[T], size: int, initial: int, seed: int) -> Iterator[T]:
+    """Items in a seeded random order, holding at most `size` of them.
+
+    The buffer starts giving items out once it holds `initial` (at most `size`); until it is full, two
+    items are read for each one given out; each one given out is a seeded random pick (random.Random).
+    These are the semantics of webdataset's `shuffle` stage, so a run's sample order is the one it was.
+    """
+    rng = random.Random(seed)
+    initial = min(initial, size)
+    buf: list[T] = []
+
+    def pick() -> T:
+        k = rng.randint(0, len(buf) - 1)
+        buf[k], buf[-1] = buf[-1], buf[k]
+        return buf.pop()
+
+    stream = iter(items)
+    for item in stream:
+        buf.append(item)
+        if len(buf) < size:
+            buf.extend(itertools.islice(stream, 1))
+        if len(buf) >= initial:
+            yield pick()
+    while buf:
+        yield pick()
+
+
 def _batches_before(start_batches: int, worker: int, num_workers: int) -> int:
     """How many of a rank's first `start_batches` batches came from `worker` (round-robin hand-out)."""
     return max(0, (start_batches - worker + num_workers - 1) // num_workers)
@@ -165,8 +205,10 @@ class _BatchStream(IterableDataset):
         self.batch_size = batch_size
         self.repeat = repeat
         self.start_batches = start_batches
+        self.worker_split = (0, 1)  # (logical worker, workers) of this copy; set by __iter__
 
     def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
+        """(metadata, stored frame count, fetch(positions) -> frames) of this rank's and worker's share."""
         raise NotImplementedError
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
@@ -175,8 +217,7 @@ class _BatchStream(IterableDataset):
         # A resumed loader hands its first batch out from worker 0, which must continue where the worker
         # that produced batch `start_batches` stopped: rotate the logical worker ids accordingly.
         worker = (worker + self.start_batches) % num_workers
-        if torch.utils.data.get_worker_info() is not None:
-            os.environ["WORKER"], os.environ["NUM_WORKERS"] = str(worker), str(num_workers)  # read by webdataset
+        self.worker_split = (worker, num_workers)
         skip = _batches_before(self.start_batches, worker, num_workers) * self.batch_size
         batch: list[dict[str, Any]] = []
         for epoch in itertools.count() if self.repeat else [0]:
@@ -208,36 +249,39 @@ class ShardStream(_BatchStream):
         self.split_nodes = split_nodes
         self.shuffle_buffer = shuffle_buffer if settings.train else 0
 
-    def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
-        import webdataset as wds
-
+    def shard_urls(self, epoch: int) -> list[str]:
+        """This copy's shards of an epoch: one order on every rank, then every world-th per rank, every
+        num_workers-th of those per worker."""
         urls = list(self.urls)
         if self.settings.train:
             np.random.default_rng([self.settings.seed, epoch]).shuffle(urls)  # same order on every rank
-        src: Iterator[dict[str, Any]] = iter({"url": u} for u in urls)
         if self.split_nodes:
-            src = wds.split_by_node(src)
-        src = wds.split_by_worker(src)
-        samples = wds.tariterators.tarfile_samples(src)
+            rank, world = node_rank()
+            urls = urls[rank::world]
+        worker, num_workers = self.worker_split
+        return urls[worker::num_workers]
+
+    def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
+        samples: Iterator[dict[str, bytes]] = (members for url in self.shard_urls(epoch) for _, members in
+                                               _tar_samples(url))
         if self.shuffle_buffer > 1:
-            rank, _, worker, _ = wds.utils.pytorch_worker_info()
-            seed = sample_seed(self.settings.seed, epoch, f"shuffle/{rank}/{worker}")
-            samples = wds.filters._shuffle(iter(samples), self.shuffle_buffer, min(64, self.shuffle_buffer),
-                                           seed=seed)
+            rank, _ = node_rank()
+            seed = sample_seed(self.settings.seed, epoch, f"shuffle/{rank}/{self.worker_split[0]}")
+            samples = shuffle_buffer(samples, self.shuffle_buffer, min(64, self.shuffle_buffer), seed)
         for sample in samples:
             if "json" not in sample:
                 continue
             meta = json.loads(sample["json"])
-            exts = sorted(k for k in sample if k.startswith("f") and k.endswith(".jpg"))
+            exts = frame_extensions(sample)
 
-            def fetch(positions: np.ndarray, sample: dict[str, Any] = sample, exts: list[str] = exts) -> np.ndarray:
+            def fetch(positions: np.ndarray, sample: dict[str, bytes] = sample, exts: list[str] = exts) -> np.ndarray:
                 return np.stack([decode_jpeg(sample[exts[int(p)]]) for p in positions])
 
             yield meta, len(exts), fetch
 
 
 class LeRobotStream(_BatchStream):
-    """Batches from a LeRobot v3.0 dataset via `vlcdata.lerobot.reader.LeRobotEpisodes` (random access).
+    """Batches from a LeRobot v3.0 dataset via `vlcdata.formats.lerobot.reader.LeRobotEpisodes` (random access).
 
     Episodes are permuted per epoch (same permutation on every rank), then split by rank and worker.
     """
@@ -252,7 +296,7 @@ class LeRobotStream(_BatchStream):
     def _open(self) -> Any:
         if self._episodes is None:
             try:
-                from vlcdata.lerobot.reader import LeRobotEpisodes
+                from vlcdata.formats.lerobot.reader import LeRobotEpisodes
             except ImportError as exc:
                 raise UserError(f"the LeRobot reader is not available ({exc})") from None
             self._episodes = LeRobotEpisodes(self.root, camera=self.camera)
@@ -262,13 +306,11 @@ class LeRobotStream(_BatchStream):
         return {**self.__dict__, "_episodes": None}
 
     def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
-        import webdataset as wds
-
         eps = self._open()
         order = np.arange(len(eps))
         if self.settings.train:
             np.random.default_rng([self.settings.seed, epoch]).shuffle(order)
-        rank, world, worker, num_workers = wds.utils.pytorch_worker_info()
+        (rank, world), (worker, num_workers) = node_rank(), self.worker_split
         if self.split_nodes:
             order = order[rank::world]
         order = order[worker::num_workers]
@@ -282,6 +324,20 @@ class LeRobotStream(_BatchStream):
                 return np.asarray(eps.frames(i, [int(p) for p in positions]))
 
             yield meta, n, fetch
+
+
+def _tar_samples(url: str) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """The samples of one shard: a local path read directly, a URL or `pipe:` through webdataset's gopen."""
+    if "://" not in url and not url.startswith("pipe:"):
+        yield from iter_tar_samples(os.path.expanduser(url))
+        return
+    import webdataset as wds
+
+    stream = wds.gopen(url)
+    try:
+        yield from iter_tar_samples(stream, name=url)
+    finally:
+        stream.close()
 
 
 def make_loader(stream: IterableDataset, workers: int) -> DataLoader:

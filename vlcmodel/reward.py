@@ -19,7 +19,13 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from vlcdata.sampling import NUM_FRAMES, history_indices
+from vlcdata.core.sampling import NUM_FRAMES, history_indices
+from vlcmodel.model import last_valid_index
+
+
+def _score_at_last_valid(scores: torch.Tensor, mask: np.ndarray) -> float:
+    """S(v_1:t, c) of one video: its per-position scores [1, n] read at the last unpadded position."""
+    return float(scores[0, int(last_valid_index(torch.from_numpy(mask)[None])[0])])
 
 
 class EpisodeScorer:
@@ -73,8 +79,7 @@ class EpisodeScorer:
         idx, mask = history_indices(self.num_seen, self.num_frames)
         frames = self._features[torch.from_numpy(idx).to(self.device)][None]  # [1, n, D]
         mask_t = torch.from_numpy(mask).to(self.device)[None]
-        scores = self.critic.score_features(self.text, frames, mask_t)  # [1, n]
-        return float(scores[0, int(mask.sum()) - 1])
+        return _score_at_last_valid(self.critic.score_features(self.text, frames, mask_t), mask)
 
 
 @torch.inference_mode()
@@ -87,8 +92,7 @@ def score_video_from_scratch(critic: Any, caption: str, frames: np.ndarray, num_
     pixels = frames_to_pixels(frames[idx], critic.image_size).to(device)[None]  # [1, n, 3, S, S]
     feats = critic.encode_frames(pixels)
     text = critic.encode_text([caption]).to(device)
-    scores = critic.score_features(text, feats, torch.from_numpy(mask).to(device)[None])
-    return float(scores[0, int(mask.sum()) - 1])
+    return _score_at_last_valid(critic.score_features(text, feats, torch.from_numpy(mask).to(device)[None]), mask)
 
 
 class ReturnNormalizer:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from vlcdata.errors import cli_errors
+from vlcdata.core.errors import cli_errors
 
 
 @cli_errors
@@ -23,7 +23,7 @@ def validate(
 
       vlcdata validate data/mw50
     """
-    from vlcdata.validate import validate_dataset
+    from vlcdata.dataset.validate import validate_dataset
 
     problems = validate_dataset(directory, quiet=quiet)
     if problems:
@@ -41,8 +41,8 @@ def card(directory: Path = typer.Argument(..., help="Dataset directory (holds ma
 
       vlcdata card data/mw50
     """
-    from vlcdata.card import write_card
-    from vlcdata.manifest import read_manifest
+    from vlcdata.dataset.card import write_card
+    from vlcdata.dataset.manifest import read_manifest
 
     path = write_card(directory, read_manifest(directory))
     typer.echo(f"wrote {path}")
@@ -60,8 +60,8 @@ def stats(
       vlcdata stats data/mw50
       vlcdata stats data/mw50 --json
     """
-    from vlcdata.manifest import read_manifest
-    from vlcdata.summary import summary_text
+    from vlcdata.dataset.manifest import read_manifest
+    from vlcdata.dataset.summary import summary_text
 
     manifest = read_manifest(directory)
     if as_json:

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from vlcdata.errors import UserError, cli_errors
-from vlcdata.sinks import FORMATS
+from vlcdata.core.errors import UserError, cli_errors
+from vlcdata.formats import check_format
 
 
 @cli_errors
@@ -51,20 +51,16 @@ def ingest_lerobot(
 
       vlcdata ingest lerobot --root data/mw-lerobot --format webdataset --out data/mw-wds
     """
-    from vlcdata.commands.common import run_job
-    from vlcdata.executor import DatasetJob
-    from vlcdata.lerobot.reader import LeRobotEpisodes
+    from vlcdata.commands.common import check_aspect, run_job
+    from vlcdata.dataset.summary import summary_text
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
+    from vlcdata.pipeline.job import DatasetJob, frame_info
     from vlcdata.sources import lerobot as src
-    from vlcdata.summary import summary_text
 
     if (root is None) == (repo_id is None):
         raise UserError("give exactly one of --root (a local dataset) or --repo-id (a Hub dataset)")
-    if aspect not in src.ASPECTS:
-        raise UserError(f"unknown --aspect {aspect!r}; choose crop or pad")
-    if fmt not in FORMATS:
-        raise UserError(f"unknown --format {fmt!r}; choose {' or '.join(FORMATS)}")
-    if fmt == "lerobot" and resolution % 2:
-        raise UserError("--format lerobot needs an even --resolution (yuv420p video)")
+    check_aspect(aspect)
+    check_format(fmt, resolution)
     if root is not None:
         if not root.is_dir():
             raise UserError(f"--root {root} is not a directory")
@@ -80,7 +76,7 @@ def ingest_lerobot(
         raise UserError(f"{origin} holds no episodes")
     payload = {"root": str(root), "camera": eps.camera, "name": name, "frames": frames, "resolution": resolution,
                "aspect": aspect, "val_fraction": val_fraction}
-    units = src.plan_units(total, episodes_per_unit, payload)
+    source = src.LeRobotSource(total, episodes_per_unit, payload)
     fingerprint = {"source": "lerobot", "origin": repo_id or origin, "revision": revision, "camera": eps.camera,
                    "frames": frames, "resolution": resolution, "aspect": aspect, "val_fraction": val_fraction,
                    "limit": limit, "episodes_per_unit": episodes_per_unit, "format": fmt}
@@ -90,8 +86,8 @@ def ingest_lerobot(
                + (f" --limit {limit}" if limit else "") + f" --episodes-per-unit {episodes_per_unit} "
                f"--format {fmt} --out {out}")
     job = DatasetJob(
-        out_dir=out, units=units, unit_fn=src.unit_fn, fingerprint=fingerprint, command=command, storage=fmt,
-        frame_info={"stored_frames": frames, "height": resolution, "width": resolution},
+        out_dir=out, source=source, units=source.plan(), fingerprint=fingerprint, command=command, storage=fmt,
+        frame_info=frame_info(frames, resolution),
         sources={f"lerobot/{name}": src.source_info(eps, origin)}, workers=workers, max_bad=max_bad,
         overwrite=overwrite, quiet=quiet, desc="lerobot units",
     )

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import typer
 
-from vlcdata.errors import UserError, cli_errors
-from vlcdata.sinks import FORMATS
+from vlcdata.core.errors import UserError, cli_errors
+from vlcdata.formats import check_format
 
 
 def _check(condition: bool, message: str) -> None:
@@ -63,11 +63,12 @@ def generate(
       vlcdata generate metaworld --tasks reach-v3 --successes 4 --failures 4 --format lerobot --out data/mw-lerobot
     """
     from vlcdata.commands.common import run_job
-    from vlcdata.executor import DatasetJob
-    from vlcdata.sources import metaworld as mw
-    from vlcdata.summary import summary_text
+    from vlcdata.dataset.summary import summary_text
+    from vlcdata.pipeline.job import DatasetJob, frame_info
+    from vlcdata.sim import metaworld as sim
+    from vlcdata.sources.metaworld import SOURCE_INFO, MetaWorldSource
 
-    task_names = mw.resolve_tasks(tasks, split)
+    task_names = sim.resolve_tasks(tasks, split)
     _check(successes >= 0 and failures >= 0, "--successes and --failures must be >= 0")
     _check(successes + failures > 0, "nothing to generate: --successes and --failures are both 0")
     _check(0.0 <= noise <= 1.0, f"--noise must be in [0, 1], got {noise:g}")
@@ -79,19 +80,19 @@ def generate(
     _check(seed >= 0, "--seed must be >= 0")
     _check(frames >= 1, "--frames must be >= 1")
     _check(16 <= resolution <= 2048, "--resolution must be between 16 and 2048")
-    _check(camera in mw.CAMERAS, f"unknown --camera {camera!r}; choose one of {', '.join(mw.CAMERAS)}")
+    _check(camera in sim.CAMERAS, f"unknown --camera {camera!r}; choose one of {', '.join(sim.CAMERAS)}")
     _check(0.0 <= val_fraction < 1.0, "--val-fraction must be in [0, 1)")
     _check(split_name is None or (split_name.isidentifier() and split_name.islower()),
            "--split-name must be a lower-case word such as train, val or test")
     _check(episodes_per_unit >= 1, "--episodes-per-unit must be >= 1")
-    _check(fmt in FORMATS, f"unknown --format {fmt!r}; choose {' or '.join(FORMATS)}")
+    check_format(fmt, resolution)
     _check(workers >= 0, "--workers must be >= 0")
 
     config = {"seed": seed, "noise": noise, "failure_steps": failure_steps, "expert_max_steps": expert_max_steps,
               "success_tail": success_tail, "max_draws": max_draws, "frames": frames, "resolution": resolution,
               "camera": camera, "full_quality": full_quality}
-    units = mw.plan_units(task_names, successes, failures, config, val_fraction=val_fraction,
-                          split_name=split_name, per_unit=episodes_per_unit)
+    source = MetaWorldSource(tuple(task_names), successes, failures, config, val_fraction=val_fraction,
+                             split_name=split_name, per_unit=episodes_per_unit)
     fingerprint = {"source": "metaworld", "tasks": task_names, "successes": successes, "failures": failures,
                    **config, "val_fraction": val_fraction, "split_name": split_name,
                    "episodes_per_unit": episodes_per_unit, "format": fmt}
@@ -103,11 +104,9 @@ def generate(
                + (f" --split-name {split_name}" if split_name else f" --val-fraction {val_fraction:g}")
                + f" --episodes-per-unit {episodes_per_unit} --format {fmt} --out {out}")
     job = DatasetJob(
-        out_dir=out, units=units, unit_fn=mw.unit_fn, fingerprint=fingerprint, command=command, storage=fmt,
-        frame_info={"stored_frames": frames, "height": resolution, "width": resolution},
-        sources={"metaworld": mw.SOURCE_INFO}, workers=workers, engine=engine, ray_address=ray_address,
-        overwrite=overwrite, quiet=quiet,
-        desc="metaworld units",
+        out_dir=out, source=source, units=source.plan(), fingerprint=fingerprint, command=command, storage=fmt,
+        frame_info=frame_info(frames, resolution), sources={"metaworld": SOURCE_INFO}, workers=workers,
+        engine=engine, ray_address=ray_address, overwrite=overwrite, quiet=quiet, desc="metaworld units",
     )
     manifest = run_job(job)
     missing = Counter(r["item"].split("/slot")[0] for r in manifest["rejected"])

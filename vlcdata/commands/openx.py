@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from vlcdata.errors import UserError, cli_errors
-from vlcdata.sinks import FORMATS
+from vlcdata.core.errors import UserError, cli_errors
+from vlcdata.formats import FORMATS, check_format
 
 
 def _data_dir(value: str) -> str:
@@ -70,12 +70,11 @@ def ingest_openx(
 
       vlcdata ingest openx --data-dir /data/open_x --out data/openx --engine ray --ray-address auto
     """
+    from vlcdata.commands.common import check_aspect
     from vlcdata.sources import openx as src
 
-    if aspect not in src.ASPECTS:
-        raise UserError(f"unknown --aspect {aspect!r}; choose crop or pad")
-    if fmt not in FORMATS:
-        raise UserError(f"unknown --format {fmt!r}; choose {' or '.join(FORMATS)}")
+    check_aspect(aspect)
+    check_format(fmt, resolution)
     if engine not in ("local", "ray"):
         raise UserError(f"unknown --engine {engine!r}; choose local or ray")
     if engine == "ray":
@@ -91,11 +90,11 @@ def ingest_openx(
     if out is None:
         raise UserError("--out is required (or use --list)")
     chosen = src.select_datasets(datasets, cat, src.scan_data_dir(root, {n: s.version for n, s in cat.items()}))
-    plans = [p for spec, found in chosen for p in src.plan_files(spec, found)]
-    if not plans:
-        raise UserError("the chosen datasets list no TFRecord files in their dataset_info.json")
     opts = src.Options(frames=frames, resolution=resolution, aspect=aspect, val_fraction=val_fraction)
-    units = src.make_units(plans, cat, opts)
+    source = src.OpenXSource(tuple(chosen), opts)
+    units = source.plan()
+    if not units:
+        raise UserError("the chosen datasets list no TFRecord files in their dataset_info.json")
     fingerprint = {"source": src.SOURCE, "data_dir": root,
                    "datasets": {s.name: f.version for s, f in chosen}, "units": len(units),
                    "frames": frames, "resolution": resolution, "aspect": aspect, "val_fraction": val_fraction,
@@ -103,11 +102,11 @@ def ingest_openx(
     command = (f"vlcdata ingest openx --data-dir {root} --datasets {datasets} --out {out} --frames {frames} "
                f"--resolution {resolution} --aspect {aspect} --val-fraction {val_fraction:g} --format {fmt}")
     from vlcdata.commands.common import run_job
-    from vlcdata.executor import DatasetJob
+    from vlcdata.pipeline.job import DatasetJob, frame_info
 
     job = DatasetJob(
-        out_dir=out, units=units, unit_fn=src.ingest_file, fingerprint=fingerprint, command=command, storage=fmt,
-        frame_info={"stored_frames": frames, "height": resolution, "width": resolution, "aspect": aspect},
+        out_dir=out, source=source, units=units, fingerprint=fingerprint, command=command, storage=fmt,
+        frame_info=frame_info(frames, resolution, aspect=aspect),
         sources={s.name: s.source_info() for s, _ in chosen}, workers=workers, engine=engine,
         ray_address=ray_address, max_bad=max_bad, overwrite=overwrite, quiet=quiet, desc="openx files",
     )

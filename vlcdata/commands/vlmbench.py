@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from vlcdata.errors import UserError, cli_errors
-from vlcdata.sinks import FORMATS
+from vlcdata.core.errors import UserError, cli_errors
+from vlcdata.formats import FORMATS, check_format
 
 
 def _parse_splits(splits: str | None) -> list[str] | None:
@@ -59,24 +59,24 @@ def ingest_vlmbench(
       vlcdata ingest vlmbench --root /data/vlmbench --out data/vlmbench-lr --format lerobot --workers 8
     """
     from vlcdata.commands.common import run_job
-    from vlcdata.executor import DatasetJob
-    from vlcdata.sources.vlmbench import CITATION, SOURCE, discover_units, ingest_variation
+    from vlcdata.pipeline.job import DatasetJob, frame_info
+    from vlcdata.sources.vlmbench import CITATION, SOURCE, VLMbenchSource
 
-    if fmt not in FORMATS:
-        raise UserError(f"unknown --format {fmt!r}; choose {' or '.join(FORMATS)}")
+    check_format(fmt, resolution)
     split_names = _parse_splits(splits)
     root = root.expanduser().resolve()
-    units = discover_units(root, split_names, camera=camera, frames=frames, resolution=resolution)
+    source = VLMbenchSource(root, tuple(split_names) if split_names else None, camera=camera, frames=frames,
+                            resolution=resolution)
+    units = source.plan()
     fingerprint = {"source": SOURCE, "root": str(root), "splits": sorted({u.payload["layout_split"] for u in units}),
                    "units": len(units), "camera": camera,
                    "frames": frames, "resolution": resolution, "format": fmt}
     command = (f"vlcdata ingest vlmbench --root {root} --out {out} --camera {camera} --frames {frames} "
                f"--resolution {resolution} --format {fmt}" + (f" --splits {splits}" if splits else ""))
     job = DatasetJob(
-        out_dir=out, units=units, unit_fn=ingest_variation, fingerprint=fingerprint, command=command,
-        storage=fmt, frame_info={"stored_frames": frames, "height": resolution, "width": resolution},
-        sources={SOURCE: CITATION}, workers=workers, engine=engine, ray_address=ray_address, max_bad=max_bad,
-        overwrite=overwrite, quiet=quiet, desc="vlmbench variations",
+        out_dir=out, source=source, units=units, fingerprint=fingerprint, command=command, storage=fmt,
+        frame_info=frame_info(frames, resolution), sources={SOURCE: CITATION}, workers=workers, engine=engine,
+        ray_address=ray_address, max_bad=max_bad, overwrite=overwrite, quiet=quiet, desc="vlmbench variations",
     )
     manifest = run_job(job)
     t = manifest["totals"]

@@ -1,7 +1,7 @@
 """Existing LeRobot datasets (v2.0/v2.1/v3.0, local root or Hugging Face Hub) as a source of Episodes.
 
 Each episode: its (first) task string is the caption; it is a failure (no caption, kept as a negative)
-only where the dataset says so (`vlcdata.lerobot.reader`: per-episode success fields, per-frame
+only where the dataset says so (`vlcdata.formats.lerobot.reader`: per-episode success fields, per-frame
 `next.success`, or this project's own flags when re-ingesting our LeRobot output). Only the K stored
 frames (`storage_indices`) of the chosen camera are decoded, then resized to RESOLUTION x RESOLUTION.
 A work unit is a range of episodes (`episodes_per_unit`), so an interrupted run resumes per range.
@@ -9,22 +9,22 @@ A work unit is a range of episodes (`episodes_per_unit`), so an interrupted run 
 
 from __future__ import annotations
 
-import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from PIL import Image
 
-from vlcdata.episode import Episode, make_key
-from vlcdata.errors import DataError, UserError
-from vlcdata.executor import UnitWriter, WorkUnit
-from vlcdata.frames import to_square
-from vlcdata.lerobot import format as fmt
-from vlcdata.lerobot.reader import LeRobotEpisodes, choose_camera
-from vlcdata.sampling import storage_indices
+from vlcdata.core.episode import Episode, make_key
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.frames import to_square
+from vlcdata.core.sampling import storage_indices
+from vlcdata.core.splits import hash_split
+from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot.reader import LeRobotEpisodes, choose_camera
+from vlcdata.pipeline.units import UnitWriter, WorkUnit
 
-ASPECTS = ("crop", "pad")
 SOURCE_INFO_BASE = {
     "citation": """@misc{cadene2024lerobot,
   author = {Cadene, Remi and Alibert, Simon and Soare, Alexander and Gallouedec, Quentin and Zouitine, Adil
@@ -76,20 +76,6 @@ def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:
     return np.stack([to_square(Image.fromarray(f), res, aspect) for f in frames])
 
 
-def output_split(split: str, key: str, val_fraction: float) -> str:
-    """The source split, or val for a deterministic val_fraction of its train episodes (by key hash)."""
-    if split != "train" or val_fraction <= 0:
-        return split
-    h = int.from_bytes(hashlib.sha256(key.encode()).digest()[:8], "big") / 2**64
-    return "val" if h < val_fraction else split
-
-
-def plan_units(num_episodes: int, per_unit: int, payload: dict[str, Any]) -> list[WorkUnit]:
-    return [WorkUnit(u, f"episodes-{start:06d}-{min(start + per_unit, num_episodes):06d}",
-                     {**payload, "start": start, "stop": min(start + per_unit, num_episodes)})
-            for u, start in enumerate(range(0, num_episodes, per_unit))]
-
-
 _OPEN: dict[tuple[str, str | None, str], LeRobotEpisodes] = {}
 
 
@@ -113,8 +99,8 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
     if eps.ours:  # our own output: keep its records as they are
         split, key = meta["split"], meta["key"]
     else:
-        split = output_split(meta["split"], make_key("lerobot", eps.name, meta["split"], f"{i:06d}"),
-                             p["val_fraction"])
+        split = hash_split(make_key("lerobot", eps.name, meta["split"], f"{i:06d}"), p["val_fraction"],
+                           meta["split"])
         key = make_key("lerobot", eps.name, split, f"{i:06d}")
     if meta["success"] and meta["caption"] is None:
         raise DataError("successful episode without a task string")
@@ -126,16 +112,32 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
     )
 
 
-def unit_fn(unit: WorkUnit, writer: UnitWriter) -> None:
-    p = unit.payload
-    eps = _episodes(p)
-    for i in range(p["start"], p["stop"]):
-        try:
-            episode = episode_at(eps, i, p)
-        except (DataError, ValueError) as exc:
-            writer.reject(f"episode {i}", str(exc))
-            continue
-        writer.add(episode)
+@dataclass(frozen=True)
+class LeRobotSource:
+    """Ranges of `per_unit` episodes of the first `num_episodes`; `payload` (root, camera, name, frames,
+    resolution, aspect, val_fraction) goes into every unit."""
+
+    num_episodes: int
+    per_unit: int
+    payload: dict[str, Any]
+    name: str = "lerobot"
+
+    def plan(self) -> list[WorkUnit]:
+        n, per = self.num_episodes, self.per_unit
+        return [WorkUnit(u, f"episodes-{start:06d}-{min(start + per, n):06d}",
+                         {**self.payload, "start": start, "stop": min(start + per, n)})
+                for u, start in enumerate(range(0, n, per))]
+
+    def read_unit(self, unit: WorkUnit, writer: UnitWriter) -> None:
+        p = unit.payload
+        eps = _episodes(p)
+        for i in range(p["start"], p["stop"]):
+            try:
+                episode = episode_at(eps, i, p)
+            except (DataError, ValueError) as exc:
+                writer.reject(f"episode {i}", str(exc))
+                continue
+            writer.add(episode)
 
 
 def source_info(eps: LeRobotEpisodes, origin: str) -> dict[str, Any]:

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
+from vlcdata.core.settings import from_settings, settings_command
 from vlcdata.errors import UserError, cli_errors
 from vlcdata.fsutil import atomic_write_json, atomic_write_text
+from vlcmodel.eval.sac_config import RunConfig, SACConfig
 
 eval_app = typer.Typer(
     help="Evaluate a critic: as an RL reward (SAC on Meta-World), model-based ranking, offline metrics.",
@@ -47,34 +50,22 @@ def _seeds(spec: str) -> list[int]:
 
 @eval_app.command("sac")
 @cli_errors
+@settings_command(RunConfig, SACConfig)
 def sac(
-    task: str = typer.Option(..., "--task", help="Meta-World task, e.g. drawer-open-v3."),
-    reward: str = typer.Option("vlc", "--reward", help="sparse (50 x success), dense (Meta-World's) or vlc."),
     out: Path = typer.Option(..., "--out", help="Task directory; runs go to OUT/REWARD/seedK (resumable)."),
-    critic: str = typer.Option(None, "--critic", help="Critic directory (for --reward vlc), e.g. runs/mw40/best."),
-    caption: str = typer.Option(None, "--caption", help="Instruction for the critic (default: the task's)."),
-    steps: int = typer.Option(200_000, "--steps", min=1, help="Environment steps per seed."),
     seeds: str = typer.Option("0", "--seeds", help="Comma-separated seeds, run one after another."),
-    eval_every: int = typer.Option(20_000, "--eval-every", min=1),
-    eval_episodes: int = typer.Option(50, "--eval-episodes", min=1),
-    checkpoint_every: int = typer.Option(20_000, "--checkpoint-every", min=1),
-    episode_steps: int = typer.Option(200, "--episode-steps", min=1),
-    w_vlc: float = typer.Option(1.0, "--w-vlc"),
-    w_sparse: float = typer.Option(50.0, "--w-sparse"),
-    batch_size: int = typer.Option(256, "--batch-size", min=1),
-    learning_starts: int = typer.Option(5000, "--learning-starts", min=0),
-    buffer_size: int = typer.Option(1_000_000, "--buffer-size", min=1),
-    resolution: int = typer.Option(None, "--resolution", help="Render size for the critic (default: its input size)."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda[:N]."),
-    compile: bool = typer.Option(False, "--compile", help="torch.compile the SAC losses (GPU: faster updates)."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads."),
     quiet: bool = typer.Option(False, "--quiet"),
+    **settings: Any,
 ) -> None:
     """Train SAC on one Meta-World task (39-d state) with a sparse, dense or critic reward; plot success curves.
 
-    Writes OUT/REWARD/seedK/curve.json per seed, and OUT/summary.json + OUT/curves.png over every reward and
-    seed found in OUT (mean and standard error; with dense runs present, the success of each reward at the
-    step where dense first reaches 98%). A rerun resumes from the last checkpoint; finished seeds are skipped.
+    Writes OUT/REWARD/seedK/curve.json (evaluations) and metrics.jsonl (losses, Q values, alpha, steps/s) per
+    seed, and OUT/summary.json + OUT/curves.png over every reward and seed found in OUT (mean and standard
+    error; with dense runs present, the success of each reward at the step where dense first reaches 98%).
+    A rerun resumes from the last checkpoint; finished seeds are skipped. Every setting's default is in
+    vlcmodel/eval/sac_config.py.
 
     Examples:
 
@@ -88,16 +79,17 @@ def sac(
     from tqdm import tqdm
 
     from vlcmodel.eval.envs import caption_for
-    from vlcmodel.eval.sac import SACConfig
-    from vlcmodel.eval.sac_loop import REWARDS, RunConfig, train_run
+    from vlcmodel.eval.sac_loop import REWARDS, train_run
     from vlcmodel.eval.sac_report import write_report
 
+    reward, task, critic = settings["reward"], settings["task"], settings["critic"]
     if reward not in REWARDS:
         raise UserError(f"--reward {reward!r}: choose one of {', '.join(REWARDS)}")
     caption_for(task)
     dev = _device(device)
     if threads:
         torch.set_num_threads(threads)
+    resolution = settings["resolution"]
     if reward == "vlc":
         crit = _load_critic(critic, "cpu")
         resolution = resolution or crit.image_size
@@ -105,14 +97,10 @@ def sac(
         del crit
     elif critic:
         raise UserError(f"--critic is only used with --reward vlc (got --reward {reward})")
-    sac_cfg = SACConfig(batch_size=batch_size, learning_starts=learning_starts, buffer_size=buffer_size,
-                        compile=compile)
+    sac_cfg = from_settings(SACConfig, settings)
     for seed in _seeds(seeds):
-        cfg = RunConfig(task=task, reward=reward, seed=seed, steps=steps, episode_steps=episode_steps,
-                        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every,
-                        w_vlc=w_vlc, w_sparse=w_sparse, critic=critic, caption=caption,
-                        resolution=resolution or 224, sac=sac_cfg)
-        bar = tqdm(total=steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
+        cfg = from_settings(RunConfig, settings, seed=seed, critic=critic, resolution=resolution or 224, sac=sac_cfg)
+        bar = tqdm(total=cfg.steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
 
         def progress(done: int, total: int, info: dict, bar=bar) -> None:
             bar.n = done

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from vlcdata.sources import metaworld as mw
+from vlcdata.sim import metaworld as mw
 from vlcmodel.eval.rank import WORKSPACE_HIGH, WORKSPACE_LOW, WrongTarget, rollout
 from vlcmodel.reward import EpisodeScorer
 
@@ -23,12 +23,11 @@ def reward_curves(critic: Any, task: str, *, resolution: int, failures: int = 1,
     policy = mw.expert_policy(task)
     caption = caption or mw.caption(task)
     rng = np.random.default_rng([seed, 7])
-    scene_seed = seed * 100_000
-    states, ok, length = None, False, 0
-    for draw in range(max_draws):
-        states, ok, length = rollout(env, policy, task, scene_seed + draw, None, max_steps)
+    scene_seed, states, ok, length = 0, None, False, 0
+    for draw in range(max_draws):  # the first ranking scene (as in `rank`) whose expert run succeeds
+        scene_seed = mw.scene_seed(seed, task, mw.SceneStream.RANK, draw)
+        states, ok, length = rollout(env, policy, task, scene_seed, None, max_steps)
         if ok:
-            scene_seed += draw
             break
     runs: list[tuple[str, bool, list]] = [("success", ok, states)]
     for k in range(failures):

@@ -1,8 +1,9 @@
-"""Meta-World environments for the evaluations, on the generator's shared helpers (`vlcdata.sources.metaworld`).
+"""Meta-World environments for the evaluations, on the simulator the generator uses (`vlcdata.sim.metaworld`).
 
-Scene initialisations are seeded exactly like the generated data (`seeded_task`), and frames are rendered
-by the same `FrameRenderer`, so the critic sees RL frames that look like its training data. One render env
-per process: the helpers share one GL context.
+Scene initialisations are seeded like the generated data (`scene_seed` + `seeded_task`, from the RL scene
+stream, so SAC scenes are never the generated episodes' scenes), and frames are rendered by the same
+`FrameRenderer`, so the critic sees RL frames that look like its training data. One render env per
+process: the renderers share one GL context.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from vlcdata.errors import UserError  # noqa: E402
-from vlcdata.sources import metaworld as mw  # noqa: E402
+from vlcdata.core.errors import UserError  # noqa: E402
+from vlcdata.sim import metaworld as mw  # noqa: E402
 
 NUM_SCENES = 50  # like MT1: 50 scene initialisations per task, shared by training and evaluation
 
@@ -34,7 +35,9 @@ def resolve_tasks(spec: str) -> list[str]:
 
 
 class SceneEnv:
-    """A Meta-World task whose scene initialisation (seed `base + scene`) is chosen at each reset."""
+    """A Meta-World task with `num_scenes` scene initialisations, one chosen at each reset.
+
+    Scene k of a run with base seed b is `scene_seed(b, task, SceneStream.RL, k)`."""
 
     def __init__(self, task: str, base_seed: int, num_scenes: int = NUM_SCENES) -> None:
         caption_for(task)
@@ -45,7 +48,7 @@ class SceneEnv:
         self._tasks: dict[int, Any] = {}
 
     def scene_seed(self, scene: int) -> int:
-        return self.base_seed * 1000 + scene
+        return mw.scene_seed(self.base_seed, self.task, mw.SceneStream.RL, scene)
 
     def set_scene(self, scene: int) -> None:
         if scene not in self._tasks:

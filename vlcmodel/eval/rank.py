@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from vlcdata import sampling
-from vlcdata.sources import metaworld as mw
+from vlcdata.sim import metaworld as mw
 from vlcmodel.preprocess import frames_to_pixels
 
 OBJECT = (slice(4, 7), slice(22, 25))  # current and previous-frame position of the first object
@@ -110,7 +110,7 @@ def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, ma
     n = critic.config.max_frames
     with mw.FrameRenderer(env, camera="corner", size=resolution) as renderer:
         for init in range(inits):
-            scene_seed = seed * 100_000 + init
+            scene_seed = mw.scene_seed(seed, col.task, mw.SceneStream.RANK, init)
             states, ok, length = rollout(env, policy, col.task, scene_seed, None, max_steps)
             if not ok:
                 skipped += 1

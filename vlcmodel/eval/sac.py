@@ -9,14 +9,17 @@ Differences from CleanRL that change speed, not the algorithm:
 - the actor loss reads the Q networks through detached weights, so its backward computes no Q weight grads;
 - the entropy coefficient stays a tensor (no `.item()` host syncs in the update) and the alpha loss reuses
   the actor step's log-probabilities; targets are updated with one fused `lerp_` over all tensors;
-- the replay buffer is one preallocated tensor on the training device, sampled with `torch.randint`.
+- the replay buffer is one preallocated tensor on the training device, sampled with `torch.randint`;
+- what the run logs (losses, Q values, alpha) is kept as device tensors after each update (`last_stats`), and
+  read on the host only every `log_every` steps (`vlcmodel.eval.sac_metrics`): no host syncs in the update.
+
+Settings (and their defaults) are declared once, in `vlcmodel.eval.sac_config`.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,27 +29,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from vlcdata.fsutil import atomic_write_json
+from vlcdata.core.fsutil import atomic_write_json, staged_dir
+from vlcmodel.eval.sac_config import SACConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-
-
-@dataclass
-class SACConfig:
-    hidden: int = 400
-    layers: int = 3
-    gamma: float = 0.99
-    tau: float = 0.005
-    batch_size: int = 256
-    learning_starts: int = 5000
-    policy_lr: float = 3e-4
-    q_lr: float = 1e-3
-    policy_frequency: int = 2
-    target_network_frequency: int = 1
-    alpha: float = 0.2
-    autotune: bool = True
-    buffer_size: int = 1_000_000
-    compile: bool = False
 
 
 def _linear_init(fan_in: int, *shape: int) -> torch.Tensor:
@@ -143,6 +129,7 @@ class SACAgent:
         self._q_params = list(self.qf.parameters())
         self._target_params = list(self.qf_target.parameters())
         self.num_updates = 0
+        self.last_stats: dict[str, torch.Tensor] = {}  # device tensors of the latest update, read when logging
         self._q_loss_fn = self._q_loss
         self._actor_loss_fn = self._actor_loss
         if cfg.compile:
@@ -151,13 +138,14 @@ class SACAgent:
 
     # -- losses (pure tensor code, optionally compiled) --
     def _q_loss(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
-                done: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+                done: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The summed TD loss of the ensemble, and each member's mean Q value [E] (for the log)."""
         with torch.no_grad():
             next_a, next_logp, _ = self.actor.sample(next_obs)
             q_next = self.qf_target(next_obs, next_a).min(0).values - alpha * next_logp
             target = rew + (1.0 - done) * self.cfg.gamma * q_next
         q = self.qf(obs, act)
-        return (q - target.unsqueeze(0)).pow(2).mean(1).sum()
+        return (q - target.unsqueeze(0)).pow(2).mean(1).sum(), q.detach().mean(1)
 
     def _actor_loss(self, obs: torch.Tensor, alpha: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         pi, logp, _ = self.actor.sample(obs)
@@ -168,23 +156,28 @@ class SACAgent:
                done: torch.Tensor, global_step: int) -> None:
         """One CleanRL training iteration at `global_step` (Q step; delayed actor/alpha steps; target update)."""
         cfg = self.cfg
+        stats = self.last_stats
         alpha = self.log_alpha.detach().exp()
-        q_loss = self._q_loss_fn(obs, act, rew, next_obs, done, alpha)
+        q_loss, stats["q_values"] = self._q_loss_fn(obs, act, rew, next_obs, done, alpha)
         self.q_opt.zero_grad(set_to_none=True)
         q_loss.backward()
         self.q_opt.step()
+        stats["q_loss"] = q_loss.detach()
         if global_step % cfg.policy_frequency == 0:
             for _ in range(cfg.policy_frequency):
                 actor_loss, logp = self._actor_loss_fn(obs, alpha)
                 self.actor_opt.zero_grad(set_to_none=True)
                 actor_loss.backward()
                 self.actor_opt.step()
+                stats["actor_loss"] = actor_loss.detach()
                 if cfg.autotune:
                     alpha_loss = (-self.log_alpha.exp() * (logp + self.target_entropy)).mean()
                     self.alpha_opt.zero_grad(set_to_none=True)
                     alpha_loss.backward()
                     self.alpha_opt.step()
                     alpha = self.log_alpha.detach().exp()
+                    stats["alpha_loss"] = alpha_loss.detach()
+        stats["alpha"] = alpha
         if global_step % cfg.target_network_frequency == 0:
             with torch.no_grad():
                 torch._foreach_lerp_(self._target_params, self._q_params, cfg.tau)
@@ -295,22 +288,14 @@ def save_checkpoint(ckpt_dir: Path, agent: SACAgent, buffer: ReplayBuffer, state
     """Write agent.safetensors + buffer.npy + state.json into a fresh dir, then swap it in (no torn state)."""
     from safetensors.torch import save_file
 
-    tmp = ckpt_dir.with_name(ckpt_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     tensors = agent.state_tensors()
     tensors["torch_rng"] = torch.get_rng_state()
     if torch.cuda.is_available():
         tensors["cuda_rng"] = torch.cuda.get_rng_state()
-    save_file(tensors, str(tmp / "agent.safetensors"))
-    buffer.save(tmp / "buffer.npy")
-    atomic_write_json(tmp / "state.json", {"config": config, **asdict(state)})
-    old = ckpt_dir.with_name(ckpt_dir.name + ".old")
-    shutil.rmtree(old, ignore_errors=True)
-    if ckpt_dir.exists():
-        ckpt_dir.rename(old)
-    tmp.rename(ckpt_dir)
-    shutil.rmtree(old, ignore_errors=True)
+    with staged_dir(ckpt_dir) as tmp:
+        save_file(tensors, str(tmp / "agent.safetensors"))
+        buffer.save(tmp / "buffer.npy")
+        atomic_write_json(tmp / "state.json", {"config": config, **asdict(state)})
 
 
 def load_checkpoint(ckpt_dir: Path, agent: SACAgent, buffer: ReplayBuffer) -> tuple[RunState, dict[str, Any]]:

@@ -3,6 +3,7 @@
 Layout of OUT (one task; several rewards and seeds side by side, so the summary can compare them):
   OUT/{reward}/seed{k}/curve.json        evaluations so far: [{step, success_rate, episodes}], + config
   OUT/{reward}/seed{k}/checkpoint/       agent.safetensors, buffer.npy, state.json (resume point)
+  OUT/{reward}/seed{k}/metrics.jsonl     losses, Q values, alpha, steps/s every `log_every` steps
   OUT/{reward}/seed{k}/done.json         written last, when the run reached its step count
 """
 
@@ -10,44 +11,22 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from vlcdata.errors import UserError
-from vlcdata.fsutil import atomic_write_json
+from vlcdata.core.errors import UserError
+from vlcdata.core.fsutil import atomic_write_json
 from vlcmodel.eval.envs import SceneEnv, caption_for, frame_renderer
-from vlcmodel.eval.sac import ReplayBuffer, RunState, SACAgent, SACConfig, load_checkpoint, save_checkpoint
+from vlcmodel.eval.sac import ReplayBuffer, RunState, SACAgent, load_checkpoint, save_checkpoint
+from vlcmodel.eval.sac_config import RunConfig, SACConfig
+from vlcmodel.eval.sac_metrics import METRICS_FILE, MetricsLog
+
+__all__ = ["REWARDS", "Evaluator", "RunConfig", "SACConfig", "TrainEnv", "run_dir", "train_run"]
 
 REWARDS = ("sparse", "dense", "vlc")
-
-
-@dataclass
-class RunConfig:
-    task: str
-    reward: str
-    seed: int
-    steps: int = 200_000
-    episode_steps: int = 200
-    eval_every: int = 20_000
-    eval_episodes: int = 50
-    checkpoint_every: int = 20_000
-    w_vlc: float = 1.0
-    w_sparse: float = 50.0
-    critic: str | None = None
-    caption: str | None = None
-    resolution: int = 224
-    sac: SACConfig = field(default_factory=SACConfig)
-
-    def identity(self) -> dict[str, Any]:
-        """The settings a resumed run must share with the original (everything but the step count)."""
-        d = asdict(self)
-        d.pop("steps")
-        d["sac"].pop("compile")
-        return d
 
 
 class TrainEnv:
@@ -159,6 +138,7 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
     def write_curve() -> None:
         atomic_write_json(rdir / "curve.json", {"config": cfg.identity(), "evaluations": state.evaluations})
 
+    metrics = MetricsLog(rdir / METRICS_FILE, state.step)
     action_rng = np.random.default_rng([cfg.seed, state.step])
     obs = env.reset()
     next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
@@ -172,6 +152,8 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
         obs = next_obs
         if step > cfg.sac.learning_starts:
             agent.update(*buffer.sample(cfg.sac.batch_size), global_step=step)
+            if (step + 1) % cfg.log_every == 0:
+                metrics.write(step + 1, agent.last_stats, episodes=state.episodes)
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
             if not state.evaluations or state.evaluations[-1]["step"] < step + 1:
                 rate = evaluator(agent)

@@ -35,12 +35,12 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from vlcdata.episode import Episode, make_key
-from vlcdata.errors import DataError, UserError
-from vlcdata.executor import UnitWriter, WorkUnit
-from vlcdata.frames import to_square
-from vlcdata.safe_pickle import Demo, load_demo
-from vlcdata.sampling import storage_indices
+from vlcdata.core.episode import Episode, make_key
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.frames import to_square
+from vlcdata.core.sampling import storage_indices
+from vlcdata.pipeline.units import UnitWriter, WorkUnit
+from vlcdata.sources.vlmbench.safe_pickle import Demo, load_demo
 
 SOURCE = "vlmbench"
 CAMERAS = ("front", "wrist", "left_shoulder", "right_shoulder", "overhead")
@@ -244,18 +244,31 @@ def read_episode(ref: EpisodeRef, *, camera: str, frames: int, resolution: int) 
     )
 
 
-def ingest_variation(unit: WorkUnit, writer: UnitWriter) -> None:
-    """Unit function: every episode and fail case of one variation folder; bad ones are rejected."""
-    p = unit.payload
-    root = Path(p["root"])
-    var_dir = root / p["dir"]
-    for kind, number, path in episode_dirs(var_dir):
-        ref = EpisodeRef(path=path, kind=kind, number=number, split=p["split"], layout_split=p["layout_split"],
-                         task=p["task"], variation=p["variation"])
-        item = str(path.relative_to(root))
-        try:
-            episode = read_episode(ref, camera=p["camera"], frames=p["frames"], resolution=p["resolution"])
-        except DataError as exc:
-            writer.reject(item, str(exc))
-            continue
-        writer.add(episode)
+@dataclass(frozen=True)
+class VLMbenchSource:
+    """One work unit per variation folder of the chosen splits under `root` (see the module docstring)."""
+
+    root: Path
+    splits: tuple[str, ...] | None
+    camera: str
+    frames: int
+    resolution: int
+    name: str = SOURCE
+
+    def plan(self) -> list[WorkUnit]:
+        return discover_units(self.root, list(self.splits) if self.splits else None, camera=self.camera,
+                              frames=self.frames, resolution=self.resolution)
+
+    def read_unit(self, unit: WorkUnit, writer: UnitWriter) -> None:
+        """Every episode and fail case of one variation folder; bad ones are rejected."""
+        p = unit.payload
+        root = Path(p["root"])
+        for kind, number, path in episode_dirs(root / p["dir"]):
+            ref = EpisodeRef(path=path, kind=kind, number=number, split=p["split"], layout_split=p["layout_split"],
+                             task=p["task"], variation=p["variation"])
+            try:
+                episode = read_episode(ref, camera=p["camera"], frames=p["frames"], resolution=p["resolution"])
+            except DataError as exc:
+                writer.reject(str(path.relative_to(root)), str(exc))
+                continue
+            writer.add(episode)

@@ -1,8 +1,13 @@
-"""Dataset card: DIR/README.md in the Hugging Face dataset-card format, plus a contact sheet PNG."""
+"""Dataset card: DIR/README.md in the Hugging Face dataset-card format, plus a contact sheet PNG.
+
+Written by a post-step of the dataset job (and by `vlcdata card`), from the manifest and a few stored
+episodes; what differs between formats (file patterns, declared features, a sentence about the files,
+how to read a few episodes) comes from the format's registry entry.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import io
 from pathlib import Path
 from typing import Any
 
@@ -10,30 +15,13 @@ import numpy as np
 import yaml
 from PIL import Image
 
-from vlcdata.fsutil import atomic_write_bytes, atomic_write_text
-from vlcdata.readers import StoredEpisode, iter_stored
-from vlcdata.sinks.webdataset import frame_member
+from vlcdata.core.fsutil import atomic_write_bytes, atomic_write_text
+from vlcdata.formats import get_format
+from vlcdata.formats.base import StoredEpisode
 
 CARD = "README.md"
 CONTACT_SHEET = "contact_sheet.png"
 SHEET_EPISODES = 6
-
-
-def _sample_episodes(directory: Path, manifest: dict[str, Any], n: int) -> Iterator[StoredEpisode]:
-    """A few episodes, successes and failures alike, from the first files of each split."""
-    if manifest["storage"] == "lerobot":
-        from vlcdata.lerobot.reader import iter_stored_lerobot
-
-        yield from iter_stored_lerobot(directory, limit=n)
-        return
-    taken = 0
-    for shard in manifest["shards"]:
-        for ep in iter_stored(directory / shard["file"]):
-            yield ep
-            taken += 1
-            if taken >= n:
-                return
-            break  # one per shard: spread over tasks/units
 
 
 def contact_sheet(episodes: list[StoredEpisode], thumb: int = 112) -> np.ndarray:
@@ -55,8 +43,6 @@ def contact_sheet(episodes: list[StoredEpisode], thumb: int = 112) -> np.ndarray
 
 
 def _yaml_header(manifest: dict[str, Any]) -> str:
-    splits = sorted(manifest["by_split"])
-    pattern = "{split}-*.tar" if manifest["storage"] == "webdataset" else "data/*/*.parquet"
     header: dict[str, Any] = {
         "license": manifest["config"].get("license", "other"),
         "task_categories": ["robotics", "video-classification"],
@@ -64,34 +50,9 @@ def _yaml_header(manifest: dict[str, Any]) -> str:
                  *sorted({s for s in manifest["by_dataset"]})],
         "pretty_name": manifest["config"].get("name", "vlc video-caption dataset"),
         "size_categories": [_size_category(manifest["totals"]["episodes"])],
+        **get_format(manifest["storage"]).card_header(manifest),
     }
-    if manifest["storage"] == "webdataset":
-        header["configs"] = [{"config_name": "default",
-                              "data_files": [{"split": s, "path": pattern.format(split=s)} for s in splits]}]
-        header["dataset_info"] = {"features": _webdataset_features(manifest)}
-    else:
-        header["configs"] = [{"config_name": "default", "data_files": pattern}]
     return "---\n" + yaml.safe_dump(header, sort_keys=False) + "---\n"
-
-
-# Declared so `datasets.load_dataset(DIR)` does not infer types from the first sample (a failure's null caption
-# would otherwise fix the column type to null). `extra` varies by source and stays in the raw KEY.json only.
-_META_FEATURES: list[dict[str, Any]] = [
-    {"name": "key", "dtype": "string"}, {"name": "source", "dtype": "string"},
-    {"name": "dataset", "dtype": "string"}, {"name": "split", "dtype": "string"},
-    {"name": "caption", "dtype": "string"}, {"name": "success", "dtype": "bool"},
-    {"name": "task", "dtype": "string"}, {"name": "frame_steps", "sequence": "int64"},
-    {"name": "num_steps", "dtype": "int64"}, {"name": "fps", "dtype": "float64"},
-    {"name": "embodiment", "dtype": "string"}, {"name": "camera", "dtype": "string"},
-    {"name": "group", "dtype": "string"}, {"name": "num_frames", "dtype": "int64"},
-    {"name": "height", "dtype": "int64"}, {"name": "width", "dtype": "int64"},
-]
-
-
-def _webdataset_features(manifest: dict[str, Any]) -> list[dict[str, Any]]:
-    k = int(manifest.get("frames", {}).get("stored_frames") or 0)
-    return [{"name": "json", "struct": _META_FEATURES},
-            *[{"name": frame_member("", i).lstrip("."), "dtype": "image"} for i in range(k)]]
 
 
 def _size_category(n: int) -> str:
@@ -117,9 +78,9 @@ def render_card(manifest: dict[str, Any], has_sheet: bool) -> str:
                    f"{fr.get('height')}x{fr.get('width')} RGB")
     out.append(f"- storage: {manifest['storage']}; splits: "
                + ", ".join(f"{s} ({c['episodes']})" for s, c in manifest["by_split"].items()) + "\n")
-    if manifest["storage"] == "webdataset":
-        out.append("Each sample of a `{split}-NNNNNN.tar` shard is `KEY.json` (caption, success, task, frame_steps) "
-                   "plus `KEY.f000.jpg` ... one JPEG per stored frame.\n")
+    note = get_format(manifest["storage"]).card_note
+    if note:
+        out.append(note)
     out.append("## Episodes per task\n")
     splits = sorted(manifest["by_split"])
     head = "| task | " + " | ".join(f"{s} successes | {s} failures" for s in splits) + " |"
@@ -157,10 +118,8 @@ def render_card(manifest: dict[str, Any], has_sheet: bool) -> str:
 
 def write_card(directory: Path, manifest: dict[str, Any]) -> Path:
     directory = Path(directory)
-    episodes = list(_sample_episodes(directory, manifest, SHEET_EPISODES))
+    episodes = list(get_format(manifest["storage"]).sample_episodes(directory, manifest, SHEET_EPISODES))
     if episodes:
-        import io
-
         buf = io.BytesIO()
         Image.fromarray(contact_sheet(episodes)).save(buf, format="PNG")
         atomic_write_bytes(directory / CONTACT_SHEET, buf.getvalue())

@@ -15,7 +15,7 @@ Global episode order is (split, unit, order within unit), so every split is one 
 info.json's `splits`. `finalize` is a pure function of the unit records: rerunning it (after a crash or
 a resumed run) rewrites the same files and removes stale ones.
 
-Frames: the stored frames (K per episode, see `vlcdata.sampling.storage_indices`) are consecutive video
+Frames: the stored frames (K per episode, see `vlcdata.core.sampling.storage_indices`) are consecutive video
 frames at a nominal `fps` (default 10, one rate for the whole dataset as LeRobot requires; 10 Hz is a
 typical robot control rate, so a LeRobot viewer plays 48 stored frames in ~5 s). The true original step
 of each frame is the per-frame `frame_step` column; the source's real rate is `vlc/source_fps`.
@@ -27,7 +27,6 @@ and per-frame `negative` flag (caption-less: use only as a negative) and `succes
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
@@ -35,12 +34,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vlcdata.episode import Episode
-from vlcdata.errors import UserError
-from vlcdata.fsutil import atomic_write_json, sha256_file, tmp_path_for
-from vlcdata.lerobot import format as fmt
-from vlcdata.lerobot.stats import array_stats, frame_histogram, histogram_stats
-from vlcdata.lerobot.video import CODEC, GOP, PIX_FMT, VideoEncoder
+from vlcdata.core.episode import Episode
+from vlcdata.core.errors import UserError
+from vlcdata.core.fsutil import atomic_path, atomic_write_json, sha256_file
+from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot.stats import array_stats, frame_histogram, histogram_stats
+from vlcdata.formats.lerobot.video import CODEC, GOP, PIX_FMT, VideoEncoder
 
 SPLIT_ORDER = ("train", "val", "validation", "test")
 ROWS_PER_DATA_FILE = 1_000_000  # ~20k episodes of 48 frames; an episode never spans two files
@@ -119,17 +118,8 @@ def load_unit_records(out_dir: Path, records: list[dict[str, Any]]) -> list[dict
 
 
 def _write_parquet(path: Path, table: pa.Table) -> None:
-    """Atomic parquet write (temporary name, fsync, rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path_for(path)
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="snappy")
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def tasks_table(tasks: list[str]) -> pa.Table:

@@ -1,4 +1,4 @@
-"""WebDataset sink: `{split}-{unit:06d}.tar`, one sample per episode (KEY.json + KEY.fNNN.jpg).
+"""WebDataset writer: `{split}-{unit:06d}.tar`, one sample per episode (KEY.json + KEY.fNNN.jpg).
 
 Tars are byte-reproducible: fixed member order, mtime 0, no user names, deterministic JPEG encoding.
 Each tar is written under a temporary name and renamed when complete.
@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import tarfile
 from pathlib import Path
 from typing import Any
@@ -16,13 +15,14 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from vlcdata.episode import Episode
-from vlcdata.fsutil import sha256_file, tmp_path_for
+from vlcdata.core.episode import Episode
+from vlcdata.core.fsutil import commit_file, sha256_file, tmp_path_for
 
 JPEG_QUALITY = 95
 
 
 def frame_member(key: str, i: int) -> str:
+    """The tar member of stored frame i (readers sort `fNNN.jpg` extensions back into frame order)."""
     return f"{key}.f{i:03d}.jpg"
 
 
@@ -58,9 +58,7 @@ class _SplitTar:
 
     def close(self) -> dict[str, Any]:
         self.tar.close()
-        with open(self.tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(self.tmp, self.final)
+        commit_file(self.tmp, self.final)
         return {
             "file": self.final.name,
             "sha256": sha256_file(self.final),
@@ -106,4 +104,4 @@ class WebDatasetSink:
         return WebDatasetUnit(out_dir, unit_index, self.quality)
 
     def finalize(self, out_dir: Path, records: list[dict[str, Any]]) -> None:
-        """Nothing to merge: the manifest (written by the executor) lists the tars."""
+        """Nothing to merge: the manifest (written by the pipeline) lists the tars."""

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field
+import typing
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
-SOURCES = ("metaworld", "openx", "vlmbench", "lerobot")
 _KEY_BAD = re.compile(r"[^A-Za-z0-9_\-]+")
 
 
@@ -60,7 +60,7 @@ class Episode:
         return int(self.frames.shape[0])
 
     def metadata(self) -> dict[str, Any]:
-        """All fields but the frames, JSON-ready (the shard's KEY.json)."""
+        """All fields but the frames, JSON-ready (the shard's KEY.json); `metadata_schema` lists them."""
         meta = {k: v for k, v in asdict(self).items() if k != "frames"}
         meta["num_frames"] = self.num_frames
         meta["height"], meta["width"] = int(self.frames.shape[1]), int(self.frames.shape[2])
@@ -79,3 +79,15 @@ class Episode:
             "num_steps": self.num_steps,
             "group": self.group,
         }
+
+
+FRAME_SHAPE_FIELDS: dict[str, type] = {"num_frames": int, "height": int, "width": int}  # added by `metadata()`
+
+
+def metadata_schema() -> list[tuple[str, Any]]:
+    """(name, type) of every field of `Episode.metadata()`, in its order (the frames are stored apart).
+
+    Derived from the dataclass, so a new Episode field reaches the dataset card (and any schema check)
+    without a second list to keep in step."""
+    hints = typing.get_type_hints(Episode)
+    return [(f.name, hints[f.name]) for f in fields(Episode) if f.name != "frames"] + list(FRAME_SHAPE_FIELDS.items())

@@ -24,10 +24,10 @@ import numpy as np
 import pyarrow.parquet as pq
 from PIL import Image
 
-from vlcdata.episode import make_key
-from vlcdata.errors import DataError, UserError
-from vlcdata.lerobot import format as fmt
-from vlcdata.lerobot.video import VideoCache
+from vlcdata.core.episode import make_key
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot.video import VideoCache
 
 SUCCESS_EPISODE_FIELDS = ("success", "is_success", "episode_success")
 SUCCESS_FRAME_FIELDS = ("next.success", "success", "is_success")

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from vlcdata.lerobot.format import QUANTILE_KEYS, QUANTILES
+from vlcdata.formats.lerobot.layout import QUANTILE_KEYS, QUANTILES
 
 
 def frame_histogram(frames: np.ndarray) -> np.ndarray:

@@ -19,8 +19,8 @@ from pathlib import Path
 import av
 import numpy as np
 
-from vlcdata.errors import DataError
-from vlcdata.fsutil import tmp_path_for
+from vlcdata.core.errors import DataError
+from vlcdata.core.fsutil import commit_file, tmp_path_for
 
 # AV1 (SVT-AV1 encoder, dav1d decoder) with a keyframe every 2 frames, CRF 30: LeRobot's own default
 # encoding. Measured with benchmarks/loader_formats.py --codecs (2 CPU cores shared with other jobs, load
@@ -97,9 +97,7 @@ class VideoEncoder:
         for packet in self._stream.encode():
             self._container.mux(packet)
         self._container.close()
-        with open(self.tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(self.tmp, self.path)
+        commit_file(self.tmp, self.path)
         return self.path
 
     def abort(self) -> None:

@@ -18,21 +18,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from vlcdata.fsutil import sha256_file
-from vlcdata.lerobot import format as fmt
+from vlcdata.formats.base import file_problems
+from vlcdata.formats.lerobot import layout as fmt
 
 
 def _check_files(directory: Path, manifest: dict[str, Any]) -> list[str]:
-    problems = []
-    for f in manifest["shards"]:
-        path = directory / f["file"]
-        if not path.is_file():
-            problems.append(f"{f['file']}: missing")
-        elif path.stat().st_size != f["bytes"]:
-            problems.append(f"{f['file']}: {path.stat().st_size} bytes, manifest says {f['bytes']}")
-        elif sha256_file(path) != f["sha256"]:
-            problems.append(f"{f['file']}: sha256 mismatch (corrupted or modified)")
-    return problems
+    """The first problem of each listed file (a wrong size makes the checksum mismatch too: say it once)."""
+    return [p for f in manifest["shards"] for p in file_problems(directory, f)[:1]]
 
 
 def _read_dir(directory: Path, sub: str) -> list[dict[str, Any]] | None:

@@ -1,18 +1,18 @@
-"""Check a dataset directory against its manifest: every file, checksum, count and frame."""
+"""Check a WebDataset dataset against its manifest: every shard's size and checksum, episode counts, frames."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
-from vlcdata.errors import DataError
-from vlcdata.fsutil import sha256_file
-from vlcdata.manifest import read_manifest
-from vlcdata.readers import iter_stored
+from vlcdata.core.errors import DataError
+from vlcdata.formats.base import file_problems
+from vlcdata.formats.webdataset.reader import iter_stored
 
 
-def _check_webdataset_shard(path: Path, expected: dict, stored_frames: int | None) -> list[str]:
+def _check_shard(path: Path, expected: dict[str, Any], stored_frames: int | None) -> list[str]:
     problems = []
     n = 0
     try:
@@ -30,27 +30,18 @@ def _check_webdataset_shard(path: Path, expected: dict, stored_frames: int | Non
     return problems
 
 
-def validate_dataset(directory: Path, quiet: bool = False) -> list[str]:
-    """Problems found (empty list: the directory matches its manifest)."""
+def validate_webdataset(directory: Path, manifest: dict[str, Any], quiet: bool = False) -> list[str]:
+    """Problems found (empty list: the shards match the manifest)."""
     directory = Path(directory)
-    manifest = read_manifest(directory)
-    if manifest["storage"] == "lerobot":
-        from vlcdata.lerobot.validate import validate_lerobot
-
-        return validate_lerobot(directory, manifest, quiet=quiet)
     problems: list[str] = []
     stored_frames = manifest.get("frames", {}).get("stored_frames")
     total = 0
     for shard in tqdm(manifest["shards"], desc="shards", unit="shard", disable=quiet):
         path = directory / shard["file"]
+        problems.extend(file_problems(directory, shard))
         if not path.is_file():
-            problems.append(f"{shard['file']}: missing")
             continue
-        if path.stat().st_size != shard["bytes"]:
-            problems.append(f"{shard['file']}: {path.stat().st_size} bytes, manifest says {shard['bytes']}")
-        if sha256_file(path) != shard["sha256"]:
-            problems.append(f"{shard['file']}: sha256 mismatch (corrupted or modified)")
-        problems.extend(_check_webdataset_shard(path, shard, stored_frames))
+        problems.extend(_check_shard(path, shard, stored_frames))
         total += shard["episodes"]
     if total != manifest["totals"]["episodes"]:
         problems.append(f"shards hold {total} episodes, manifest totals say {manifest['totals']['episodes']}")

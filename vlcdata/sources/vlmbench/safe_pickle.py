@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from vlcdata.errors import DataError
+from vlcdata.core.errors import DataError
 
 MAX_PICKLE_BYTES = 512 << 20  # low_dim_obs.pkl files are a few MB; refuse absurd ones before reading
 

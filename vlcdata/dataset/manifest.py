@@ -14,12 +14,11 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from vlcdata.errors import UserError
+from vlcdata.core.errors import UserError
 
 FORMAT = "vlc-dataset"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
-STATE_DIR = ".vlcdata"
 _VERSIONED = ("vlc", "numpy", "pillow", "webdataset", "metaworld", "mujoco", "gymnasium", "pyarrow", "av",
               "tensorflow", "tensorflow-datasets", "torch")
 

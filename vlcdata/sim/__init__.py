@@ -1,0 +1,1 @@
+"""Simulators shared by the data generators and the evaluators (today: Meta-World)."""

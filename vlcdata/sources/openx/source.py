@@ -1,0 +1,109 @@
+"""Open X-Embodiment (RLDS, TFDS-prepared) -> Episodes: one work unit per input TFRecord file.
+
+Layout read: `DATA_DIR/<dataset>/<version>/` with `dataset_info.json`, `features.json` and TFRecord
+shards, opened with `tfds.builder_from_directory` (local paths and `gs://` alike). Which camera, where the
+instruction lives and how it is encoded come from the catalog (`catalog`); TFDS and TensorFlow access is
+in `builders`, one episode's conversion in `episodes`, `--list` in `listing`. Records are read in file
+order, so episode order and keys are deterministic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vlcdata.core.errors import DataError
+from vlcdata.pipeline.units import UnitWriter, WorkUnit
+from vlcdata.sources.openx.builders import FoundDataset, import_tf, open_builder
+from vlcdata.sources.openx.catalog import DatasetSpec, check_keys
+from vlcdata.sources.openx.episodes import SOURCE, episode_from_features, parse_spec
+
+
+@dataclass(frozen=True)
+class FilePlan:
+    dataset: str
+    version: str
+    split: str
+    path: str
+    episodes: int
+
+
+def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
+    """One entry per TFRecord file of every split, in split then shard order (from dataset_info.json)."""
+    builder = open_builder(found.builder_dir)
+    check_keys(spec, builder)
+    plans = []
+    for split in sorted(builder.info.splits.keys()):
+        info = builder.info.splits[split]
+        lengths = list(info.shard_lengths) or [None] * len(info.filepaths)
+        for path, n in zip(info.filepaths, lengths, strict=True):
+            plans.append(FilePlan(spec.name, found.version, split, str(path), int(n or 0)))
+    return plans
+
+
+@dataclass(frozen=True)
+class Options:
+    """Per-run conversion options that every unit needs (and that define the output)."""
+
+    frames: int = 48
+    resolution: int = 224
+    aspect: str = "crop"
+    val_fraction: float = 0.0
+
+
+def unit_payload(p: FilePlan, s: DatasetSpec, opts: Options) -> dict:
+    """Everything a unit needs to read one file (and what a rerun compares to trust its record)."""
+    return {
+        "dataset": p.dataset, "version": p.version, "split": p.split, "file": p.path, "episodes": p.episodes,
+        "image_key": s.image_key, "instruction_path": s.instruction_path,
+        "instruction_encoding": s.instruction_encoding, "channel_order": s.channel_order,
+        "embodiment": s.embodiment, "fps": s.fps, "frames": opts.frames, "resolution": opts.resolution,
+        "aspect": opts.aspect, "val_fraction": opts.val_fraction,
+    }
+
+
+@dataclass(frozen=True)
+class OpenXSource:
+    """Every TFRecord file of the chosen (catalog entry, dataset found in the data dir) pairs, in order."""
+
+    datasets: tuple[tuple[DatasetSpec, FoundDataset], ...]
+    options: Options
+    name: str = SOURCE
+
+    def plan(self) -> list[WorkUnit]:
+        units = []
+        for spec, found in self.datasets:
+            for p in plan_files(spec, found):
+                units.append(WorkUnit(index=len(units), uid=f"{p.dataset}/{p.version}/{p.path.rsplit('/', 1)[-1]}",
+                                      payload=unit_payload(p, spec, self.options)))
+        return units
+
+    def read_unit(self, unit: WorkUnit, writer: UnitWriter) -> None:
+        """Every episode of one TFRecord file (bad ones rejected, tagged with their dataset)."""
+        tf, _ = import_tf()
+        p = unit.payload
+        builder = open_builder(p["file"].rsplit("/", 1)[0])
+        spec = parse_spec(builder, p)
+        image_path = f"steps/observation/{p['image_key']}"
+        stem = p["file"].rsplit("/", 1)[-1]
+        records = iter(tf.data.TFRecordDataset(p["file"]))
+        i = 0
+        while True:
+            try:
+                raw = next(records)
+            except StopIteration:
+                break
+            except tf.errors.OpError as exc:  # truncated or corrupt record: the rest of the file is unreadable
+                writer.reject(f"{p['dataset']}/{stem}#{i}+",
+                              f"corrupt record ({type(exc).__name__}); rest of file skipped", dataset=p["dataset"])
+                break
+            item = f"{p['dataset']}/{stem}#{i}"
+            try:
+                ex = tf.io.parse_single_example(raw, spec)
+                ep = episode_from_features(ex[image_path].numpy(), ex[p["instruction_path"]].numpy(), p, i)
+            except tf.errors.OpError as exc:
+                writer.reject(item, f"unparseable episode ({type(exc).__name__})", dataset=p["dataset"])
+            except DataError as exc:
+                writer.reject(item, str(exc), dataset=p["dataset"])
+            else:
+                writer.add(ep)
+            i += 1
