@@ -30,6 +30,18 @@ def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num
     )
 
 
+class ListedUnits:
+    """A test Source over a fixed list of units; subclasses say how to read one (`read_unit`)."""
+
+    name = "test"
+
+    def __init__(self, units: list) -> None:
+        self.units = units
+
+    def plan(self) -> list:
+        return self.units
+
+
 @pytest.fixture
 def make_episode():
     return synthetic_episode

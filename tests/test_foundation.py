@@ -8,7 +8,7 @@ import tarfile
 import numpy as np
 import pytest
 import webdataset as wds
-from conftest import synthetic_episode
+from conftest import ListedUnits, synthetic_episode
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
@@ -22,16 +22,8 @@ from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
 from vlcdata.pipeline.units import WorkUnit
 
 
-class ToyUnits:
+class ToyUnits(ListedUnits):
     """Units of episodes i in [lo, hi): every third a failure, every fifth goes to val; `bad` ids are rejected."""
-
-    name = "toy"
-
-    def __init__(self, units: list[WorkUnit]) -> None:
-        self.units = units
-
-    def plan(self) -> list[WorkUnit]:
-        return self.units
 
     def read_unit(self, unit: WorkUnit, writer) -> None:
         lo, hi = unit.payload["range"]

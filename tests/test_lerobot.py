@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import synthetic_episode
+from conftest import ListedUnits, synthetic_episode
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
@@ -38,16 +38,8 @@ def toy_episode(i: int):
                              task="reach-v3" if i % 3 else "push-v3", caption=caption)
 
 
-class ToyEpisodes:
+class ToyEpisodes(ListedUnits):
     """A few toy episodes per unit; a unit crashes if its payload's flag file exists (spawn-picklable)."""
-
-    name = "toy"
-
-    def __init__(self, units: list[WorkUnit]) -> None:
-        self.units = units
-
-    def plan(self) -> list[WorkUnit]:
-        return self.units
 
     def read_unit(self, unit: WorkUnit, writer) -> None:
         flag = unit.payload.get("crash_flag")

@@ -1,1 +1,2 @@
-"""Sources: one module per origin of episodes (simulated or ingested); each only reads and yields Episodes."""
+"""Sources: where episodes come from (simulated or ingested). Each implements `vlcdata.pipeline.units.Source`:
+`plan()` lists the work units, `read_unit(unit, writer)` reads one into the writer. Sources only read."""
