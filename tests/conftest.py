@@ -11,7 +11,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from vlcdata.episode import Episode, make_key  # noqa: E402
+from vlcdata.core.episode import Episode, make_key  # noqa: E402
 
 
 def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num_frames: int = 8,
@@ -28,6 +28,18 @@ def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num
         frame_steps=list(range(0, 2 * num_frames, 2)), num_steps=2 * num_frames, fps=10.0,
         embodiment="none", camera="corner",
     )
+
+
+class ListedUnits:
+    """A test Source over a fixed list of units; subclasses say how to read one (`read_unit`)."""
+
+    name = "test"
+
+    def __init__(self, units: list) -> None:
+        self.units = units
+
+    def plan(self) -> list:
+        return self.units
 
 
 @pytest.fixture

@@ -18,6 +18,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from conftest import ListedUnits
 from typer.testing import CliRunner
 
 from vlcmodel.cli import app
@@ -30,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """Toy shards (real WebDataset sink) and a tiny critic trained on them for a few steps."""
-    from vlcmodel.toy import write_toy_dataset
+    from vlcdata.sources.toy import write_toy_dataset
 
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -74,7 +75,7 @@ class ToyOracle(StubCritic):
     """
 
     def encode_text(self, captions: list[str]) -> torch.Tensor:
-        from vlcmodel.toy import TASKS
+        from vlcdata.sources.toy import TASKS
 
         directions = {cap: d for cap, d in TASKS.values()}
         return torch.tensor([directions[c] for c in captions], dtype=torch.float32)
@@ -176,7 +177,7 @@ def test_offline_table_and_json(trained, monkeypatch):
     # monotonicity of the oracle: Spearman of its per-frame scores on the 12 sampled frames, by hand
     from scipy.stats import spearmanr
 
-    from vlcdata.sampling import eval_indices
+    from vlcdata.core.sampling import eval_indices
 
     oracle, rhos = ToyOracle(32), []
     for ep in episodes:
@@ -261,22 +262,32 @@ def test_offline_real_critic_matches_hand_computation(trained):
 
 
 # -- captions of failures -------------------------------------------------------------------------------------
-def _vlmbench_like_shards(out: Path, source: str) -> str:
-    """Episodes of a non-Meta-World source whose task names exist in the Meta-World catalog."""
-    from vlcdata.executor import DatasetJob, WorkUnit, write_dataset
-    from vlcmodel.toy import toy_episode
+class _CaptionCases(ListedUnits):
+    """Episodes of a (non-)Meta-World source whose task names exist in the Meta-World catalog."""
 
-    def unit_fn(unit, writer):
+    def __init__(self, units: list, source: str) -> None:
+        super().__init__(units)
+        self.source = source
+
+    def read_unit(self, unit, writer) -> None:
+        from vlcdata.sources.toy import toy_episode
+
         spec = [("s1", True, "reach-v3", "g1", "Grasp the red block"), ("f1", False, "reach-v3", "g1", None),
                 ("s2", True, "reach-v3", "g2", "Grasp the blue block"), ("f2", False, "reach-v3", "g2", None),
                 ("f3", False, "reach-v3", "g3", None), ("f4", False, "push-v3", "g4", None)]
         for i, (name, ok, task, group, caption) in enumerate(spec):
             ep = toy_episode(i, "push-left", ok, "test", size=32)
-            writer.add(dataclasses.replace(ep, key=f"{source}_{name}", source=source, task=task, group=group,
-                                           caption=caption))
+            writer.add(dataclasses.replace(ep, key=f"{self.source}_{name}", source=self.source, task=task,
+                                           group=group, caption=caption))
 
-    write_dataset(DatasetJob(out_dir=out, units=[WorkUnit(0, "all")], unit_fn=unit_fn, fingerprint={"s": source},
-                             command="test", workers=0, quiet=True, card=False))
+
+def _vlmbench_like_shards(out: Path, source: str) -> str:
+    from vlcdata.pipeline.job import DatasetJob, write_dataset
+    from vlcdata.pipeline.units import WorkUnit
+
+    units = [WorkUnit(0, "all")]
+    write_dataset(DatasetJob(out_dir=out, source=_CaptionCases(units, source), units=units,
+                             fingerprint={"s": source}, command="test", workers=0, quiet=True))
     return str(out / "*.tar")
 
 
@@ -291,7 +302,7 @@ def test_failure_captions_come_from_the_shards(tmp_path):
                       "f3": "Grasp the red block",  # no success in its group: its task's
                       "f4": None}  # no success of its task and not Meta-World: never the catalog's caption
     assert not captions.settled(metas["vlmbench_f3"]) and captions.settled(metas["vlmbench_f2"])
-    from vlcdata.sources.metaworld import caption
+    from vlcdata.sim.metaworld import caption
 
     mw = ScoringCaptions([{**m, "source": "metaworld"} for m in metas.values()])
     assert mw.lookup({**metas["vlmbench_f4"], "source": "metaworld"}) == caption("push-v3")
@@ -299,7 +310,7 @@ def test_failure_captions_come_from_the_shards(tmp_path):
 
 def test_score_uses_the_same_caption_rule(trained, tmp_path):
     """`vlcmodel score`'s episodes get the captions `eval offline` uses; a failure with none is an error."""
-    from vlcdata.errors import UserError
+    from vlcdata.core.errors import UserError
     from vlcmodel.checkpoint import load_critic
     from vlcmodel.score import iter_shard_episodes, score_stored
 
@@ -332,15 +343,15 @@ def test_offline_on_other_sources_never_imports_mujoco(trained, tmp_path):
 # -- rank -----------------------------------------------------------------------------------------------------
 def expert_videos(task: str, inits: int, size: int) -> list[np.ndarray]:
     """The successful expert runs `eval rank` compares against (12 sampled frames each), rendered here."""
-    from vlcdata.sampling import eval_indices
-    from vlcdata.sources import metaworld as mw
+    from vlcdata.core.sampling import eval_indices
+    from vlcdata.sim import metaworld as mw
     from vlcmodel.eval.rank import rollout, scene_seed
 
     env, policy = mw.make_env(task, 0), mw.expert_policy(task)
     videos = []
     with mw.FrameRenderer(env, camera="corner", size=size) as renderer:
         for init in range(inits):
-            states, ok, length = rollout(env, policy, task, scene_seed(0, init), None, 200)
+            states, ok, length = rollout(env, policy, task, scene_seed(0, task, init), None, 200)
             assert ok
             idx, _ = eval_indices(length, 12)
             videos.append(np.stack([renderer.render_state(states[i]) for i in idx]))
@@ -405,7 +416,7 @@ def test_rank_real_critic(trained, tmp_path):
 
 
 def test_paper_rows_full_mw10_use_reported_means():
-    from vlcdata.sources import metaworld as mw
+    from vlcdata.sim import metaworld as mw
     from vlcmodel.eval.baselines import paper_rows
     from vlcmodel.eval.rank import columns_for
 
@@ -418,7 +429,7 @@ def test_paper_rows_full_mw10_use_reported_means():
 
 
 def test_wrong_target_runs_fail_and_expert_succeeds():
-    from vlcdata.sources import metaworld as mw
+    from vlcdata.sim import metaworld as mw
     from vlcmodel.eval.rank import WrongTarget, rollout
 
     env, policy = mw.make_env("faucet-open-v3", 0), mw.expert_policy("faucet-open-v3")

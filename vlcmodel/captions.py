@@ -22,7 +22,7 @@ from typing import Any
 
 def _catalog_caption(task: str) -> str | None:
     # imported here: the catalog module imports MuJoCo, which shards of other sources must not need
-    from vlcdata.sources.metaworld import task_catalog
+    from vlcdata.sim.metaworld import task_catalog
 
     entry = task_catalog()["tasks"].get(task)
     return entry["caption"] if entry else None

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlcdata import sampling
-from vlcdata.errors import UserError
+from vlcdata.core import sampling
+from vlcdata.core.errors import UserError
 from vlcmodel.captions import ScoringCaptions
 from vlcmodel.data import distinct_positions, expand_shards
 from vlcmodel.model import VideoLanguageCritic
@@ -27,7 +27,7 @@ def score_frames(critic: VideoLanguageCritic, frames: np.ndarray, caption: str) 
 
 def iter_shard_episodes(spec: str) -> Iterator[Any]:
     """StoredEpisodes of every shard of a spec (local files; streamed one at a time)."""
-    from vlcdata.readers import iter_stored
+    from vlcdata.formats.webdataset.reader import iter_stored
 
     urls = expand_shards(spec)
     if not urls:
@@ -98,7 +98,7 @@ def plot_scores(results: list[dict[str, Any]], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vlcdata.fsutil import tmp_path_for
+    from vlcdata.core.fsutil import tmp_path_for
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for r in results:

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from scipy.stats import spearmanr
 
-from vlcdata import sampling
-from vlcdata.errors import UserError
+from vlcdata.core import sampling
+from vlcdata.core.errors import UserError
 from vlcmodel.captions import ScoringCaptions
 from vlcmodel.data import distinct_positions
 from vlcmodel.eval.baselines import MOTION_NAME, motion_score

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlcdata import sampling
-from vlcdata.sources import metaworld as mw
+from vlcdata.core import sampling
+from vlcdata.sim import metaworld as mw
 from vlcmodel.eval.baselines import MOTION_NAME, motion_score
 from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
 
@@ -93,9 +93,9 @@ def rollout(env: Any, policy: Any, task: str, seed: int, steps: int | None, max_
     return states, first is not None, len(states)
 
 
-def scene_seed(seed: int, init: int) -> int:
-    """The scene initialisation seed of init `init` of a run with `seed`."""
-    return seed * 100_000 + init
+def scene_seed(seed: int, task: str, init: int) -> int:
+    """The env seed of scene initialisation `init` of a rank run with `seed` (the simulator's rank stream)."""
+    return mw.scene_seed(seed, task, mw.SceneStream.RANK, init)
 
 
 @torch.inference_mode()
@@ -134,7 +134,8 @@ def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, ma
         for init in range(inits):
             if progress is not None:
                 progress.update(1)
-            states, ok, length = rollout(env, policy, col.task, scene_seed(seed, init), None, max_steps)
+            scene = scene_seed(seed, col.task, init)
+            states, ok, length = rollout(env, policy, col.task, scene, None, max_steps)
             if not ok:
                 skipped += 1
                 continue
@@ -144,7 +145,7 @@ def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, ma
                 for _draw in range(max_draws):
                     point = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH)
                     fail_states, fail_ok, _ = rollout(env, WrongTarget(policy, col.mode, point), col.task,
-                                                       scene_seed(seed, init), length - 1, max_steps)
+                                                       scene, length - 1, max_steps)
                     if not fail_ok:
                         runs.append(fail_states)
                         break
