@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import re
 import typing
-from dataclasses import asdict, dataclass, field, fields
+import copy
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -37,9 +38,17 @@ class Episode:
     camera: str
     group: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    # Optional, one row per stored frame: the action taken at that frame's step (not a move between stored
+    # frames), and the robot state observed there. float32 [T, A] / [T, S]; None where the source has none.
+    action: np.ndarray | None = field(default=None, metadata={"schema": list[list[float]] | None})
+    state: np.ndarray | None = field(default=None, metadata={"schema": list[list[float]] | None})
 
     def __post_init__(self) -> None:
         self.frame_steps = [int(s) for s in self.frame_steps]
+        for name in VECTOR_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, _vectors(value, name, self.key))
         self.validate()
 
     def validate(self) -> None:
@@ -54,14 +63,26 @@ class Episode:
             raise ValueError(f"{self.key}: keys must not contain dots")
         if self.caption is not None and not self.caption.strip():
             raise ValueError(f"{self.key}: empty caption (use None for a failure)")
+        for name in VECTOR_FIELDS:
+            value = getattr(self, name)
+            if value is not None and len(value) != len(f):
+                raise ValueError(f"{self.key}: {len(value)} {name} rows for {len(f)} frames")
 
     @property
     def num_frames(self) -> int:
         return int(self.frames.shape[0])
 
     def metadata(self) -> dict[str, Any]:
-        """All fields but the frames, JSON-ready (the shard's KEY.json); `metadata_schema` lists them."""
-        meta = {k: v for k, v in asdict(self).items() if k != "frames"}
+        """All fields but the frames, JSON-ready (the shard's KEY.json); `metadata_schema` lists them.
+
+        `action` / `state` appear only when set (so sources without them write the same bytes as before),
+        as lists of rows in the shortest decimal form that reads back as the same float32."""
+        meta = {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self)
+                if f.name != "frames" and f.name not in VECTOR_FIELDS}
+        for name in VECTOR_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                meta[name] = [[float(str(x)) for x in row] for row in value]
         meta["num_frames"] = self.num_frames
         meta["height"], meta["width"] = int(self.frames.shape[1]), int(self.frames.shape[2])
         return meta
@@ -82,6 +103,19 @@ class Episode:
 
 
 FRAME_SHAPE_FIELDS: dict[str, type] = {"num_frames": int, "height": int, "width": int}  # added by `metadata()`
+VECTOR_FIELDS = ("action", "state")  # optional per-stored-frame vectors: absent from `metadata()` when None
+
+
+def _vectors(value: Any, name: str, key: str) -> np.ndarray:
+    """float32 [T, D] rows (a [T] array is one value per row); finite values only."""
+    arr = np.asarray(value, dtype=np.float32)
+    if arr.ndim == 1:
+        arr = arr[:, None]
+    if arr.ndim != 2:
+        raise ValueError(f"{key}: {name} must be T x D, got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{key}: {name} has NaN or infinite values")
+    return arr
 
 
 def metadata_schema() -> list[tuple[str, Any]]:
@@ -90,4 +124,5 @@ def metadata_schema() -> list[tuple[str, Any]]:
     Derived from the dataclass, so a new Episode field reaches the dataset card (and any schema check)
     without a second list to keep in step."""
     hints = typing.get_type_hints(Episode)
-    return [(f.name, hints[f.name]) for f in fields(Episode) if f.name != "frames"] + list(FRAME_SHAPE_FIELDS.items())
+    return [(f.name, f.metadata.get("schema", hints[f.name])) for f in fields(Episode) if f.name != "frames"] \
+        + list(FRAME_SHAPE_FIELDS.items())

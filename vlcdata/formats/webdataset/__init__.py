@@ -5,42 +5,45 @@
 
 from __future__ import annotations
 
-import types
-import typing
 from pathlib import Path
 from typing import Any
 
 from vlcdata.core.episode import metadata_schema
 from vlcdata.formats import StorageFormat
+from vlcdata.formats.webdataset.schema import feature, hint_type, merge_types
 
 SHARD_PATTERN = "{split}-*.tar"
-_HF_DTYPES = {str: "string", bool: "bool", int: "int64", float: "float64"}
+STREAM_FIELDS = ("__key__", "__url__")  # what `datasets` adds to every WebDataset sample (declared: 4.x checks)
 
 
-def _hf_feature(name: str, kind: Any) -> dict[str, Any] | None:
-    """A Hugging Face `datasets` feature for one metadata field; None for free-form fields (dicts)."""
-    args = [a for a in typing.get_args(kind) if a is not type(None)]
-    if typing.get_origin(kind) in (typing.Union, types.UnionType) and len(args) == 1:  # `str | None`: nullable
-        kind = args[0]
-    if typing.get_origin(kind) is list:
-        return {"name": name, "sequence": _HF_DTYPES[typing.get_args(kind)[0]]}
-    if kind in _HF_DTYPES:
-        return {"name": name, "dtype": _HF_DTYPES[kind]}
-    return None
-
-
-def metadata_features() -> list[dict[str, Any]]:
+def metadata_features(extra_type: Any = None) -> list[dict[str, Any]]:
     """KEY.json's declared schema, derived from the Episode fields. Declared so `datasets.load_dataset(DIR)`
-    does not infer types from the first sample (a failure's null caption would fix the column type to null);
-    `extra` varies by source and stays in the raw KEY.json only."""
-    return [f for name, kind in metadata_schema() if (f := _hf_feature(name, kind)) is not None]
+    does not infer types from the first sample (a failure's null caption would fix the column type to null).
+    `extra` varies by source: declared from the types the writer saw (`extra_type`), when known."""
+    out = []
+    for name, kind in metadata_schema():
+        t = extra_type if name == "extra" else hint_type(kind)
+        if t is not None and (f := feature(name, t)) is not None:
+            out.append(f)
+    return out
+
+
+def shards_extra_type(manifest: dict[str, Any]) -> Any:
+    """The union of the shards' `extra` types; None if a shard predates their recording."""
+    t: Any = "null"
+    for shard in manifest["shards"]:
+        if "extra_types" not in shard:
+            return None
+        t = merge_types(t, shard["extra_types"])
+    return t if t != "null" else None
 
 
 def card_header(manifest: dict[str, Any]) -> dict[str, Any]:
     from vlcdata.formats.webdataset.writer import frame_member
 
     k = int(manifest.get("frames", {}).get("stored_frames") or 0)
-    features = [{"name": "json", "struct": metadata_features()},
+    features = [*[{"name": n, "dtype": "string"} for n in STREAM_FIELDS],
+                {"name": "json", "struct": metadata_features(shards_extra_type(manifest))},
                 *[{"name": frame_member("", i).lstrip("."), "dtype": "image"} for i in range(k)]]
     return {
         "configs": [{"config_name": "default", "data_files": [

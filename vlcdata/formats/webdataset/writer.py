@@ -17,6 +17,7 @@ from PIL import Image
 
 from vlcdata.core.episode import Episode
 from vlcdata.core.fsutil import commit_file, sha256_file, tmp_path_for
+from vlcdata.formats.webdataset.schema import json_type, merge_types
 
 JPEG_QUALITY = 95
 
@@ -48,9 +49,12 @@ class _SplitTar:
         self.tmp = tmp_path_for(final)
         self.tar = tarfile.open(self.tmp, "w", format=tarfile.USTAR_FORMAT)
         self.episodes = 0
+        self.extra_types: object = "null"  # JSON types of the samples' `extra` (the card declares them)
 
     def add(self, episode: Episode, quality: int) -> None:
-        meta = json.dumps(episode.metadata(), sort_keys=True).encode()
+        metadata = episode.metadata()
+        self.extra_types = merge_types(self.extra_types, json_type(metadata["extra"]))
+        meta = json.dumps(metadata, sort_keys=True).encode()
         _add_member(self.tar, f"{episode.key}.json", meta)
         for i, frame in enumerate(episode.frames):
             _add_member(self.tar, frame_member(episode.key, i), encode_jpeg(frame, quality))
@@ -64,6 +68,7 @@ class _SplitTar:
             "sha256": sha256_file(self.final),
             "bytes": self.final.stat().st_size,
             "episodes": self.episodes,
+            "extra_types": self.extra_types,
         }
 
     def abort(self) -> None:
