@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import re
 import typing
-import copy
 from dataclasses import dataclass, field, fields
 from typing import Any
 

@@ -1,10 +1,12 @@
 """Existing LeRobot datasets (v2.0/v2.1/v3.0, local root or Hugging Face Hub) as a source of Episodes.
 
-Each episode: its (first) task string is the caption; it is a failure (no caption, kept as a negative)
-only where the dataset says so (`vlcdata.formats.lerobot.reader`: per-episode success fields, per-frame
-`next.success`, or this project's own flags when re-ingesting our LeRobot output). Only the K stored
-frames (`storage_indices`) of the chosen camera are decoded, then resized to RESOLUTION x RESOLUTION.
-A work unit is a range of episodes (`episodes_per_unit`), so an interrupted run resumes per range.
+Each episode: its instruction (the first task string that reads as one) is the caption; it is a failure
+(no caption, kept as a negative) only where the dataset says so (`vlcdata.formats.lerobot.reader`:
+per-episode success fields, per-frame `next.success`, or this project's own flags when re-ingesting our
+LeRobot output). Only the K stored frames (`storage_indices`) of the chosen camera are decoded, then
+resized to RESOLUTION x RESOLUTION; `action` and `observation.state`, where the dataset has them, are kept
+for those frames (the action taken at that frame, as LeRobot records it). A work unit is a range of
+episodes (`episodes_per_unit`), so an interrupted run resumes per range.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from vlcdata.core.frames import to_square
 from vlcdata.core.sampling import storage_indices
 from vlcdata.core.splits import hash_split
 from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot.metadata import read_info
 from vlcdata.formats.lerobot.reader import LeRobotEpisodes, choose_camera
 from vlcdata.pipeline.units import UnitWriter, WorkUnit
 
@@ -64,7 +67,7 @@ def download(repo_id: str, revision: str | None = None, cache_dir: Path | None =
     root = _snapshot(repo_id, revision, cache_dir, ["meta/*", "README.md"])
     if not (root / fmt.INFO).is_file():
         raise UserError(f"{repo_id} on the Hugging Face Hub has no {fmt.INFO}: not a LeRobot dataset")
-    cam = choose_camera(fmt.read_info(root), camera, repo_id)
+    cam = choose_camera(read_info(root), camera, repo_id)
     return _snapshot(repo_id, revision, cache_dir, ["meta/*", "README.md", "data/*", f"videos/{cam}/*",
                                                     f"videos/*/{cam}/*"])
 
@@ -96,6 +99,7 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
     frames = eps.frames(i, unique)[inverse]  # short episodes repeat steps: decode each once
     frames = resize(frames, p["resolution"], p["aspect"])
     steps = [meta["frame_steps"][int(j)] for j in positions]
+    vectors = eps.vectors(i, positions)  # action / state at the stored steps, where the dataset has them
     if eps.ours:  # our own output: keep its records as they are
         split, key = meta["split"], meta["key"]
     else:
@@ -109,6 +113,7 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
         success=meta["success"], task=meta["task"], frames=frames, frame_steps=steps, num_steps=meta["num_steps"],
         fps=meta["fps"], embodiment=meta["embodiment"], camera=meta["camera"], group=meta["group"],
         extra={**meta["extra"], "lerobot_episode_index": i} if not eps.ours else meta["extra"],
+        action=vectors.get("action"), state=vectors.get("state"),
     )
 
 

@@ -5,9 +5,10 @@ Only names and small helpers live here so the writer, reader and validator agree
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+import re
 from typing import Any
+
+from vlcdata.core.errors import UserError
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000  # files per chunk directory, as LeRobot
@@ -39,6 +40,8 @@ VLC_FRAME_FEATURES: dict[str, dict[str, Any]] = {
     "negative": {"dtype": "bool", "shape": [1], "names": None},  # caption-less: use only as a negative
 }
 
+VECTOR_FEATURES = {"action": "action", "state": "observation.state"}  # Episode field -> LeRobot feature name
+
 
 def chunk_file(index: int, chunks_size: int = CHUNKS_SIZE) -> tuple[int, int]:
     """(chunk_index, file_index) of the index-th file of a kind."""
@@ -50,20 +53,28 @@ def video_rel_path(video_key: str, file_number: int, template: str = VIDEO_PATH)
     return template.format(video_key=video_key, chunk_index=chunk, file_index=file)
 
 
-def read_info(root: Path) -> dict[str, Any]:
-    return json.loads((Path(root) / INFO).read_text())
-
-
 def version_tuple(version: str) -> tuple[int, ...]:
     """'v2.1' -> (2, 1)."""
     return tuple(int(p) for p in version.lstrip("v").split(".") if p.isdigit())
 
 
-def parse_splits(splits: dict[str, str], total: int) -> list[str]:
-    """Split name of every episode from info.json's {"train": "0:40", "val": "40:50"} (default: train)."""
+SPLIT_NAME = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def parse_splits(splits: dict[str, Any], total: int, where: str = INFO) -> list[str]:
+    """Split name of every episode from {"train": "0:40", "val": "40:50"}; episodes outside every range are
+    train, ranges past the last episode are clipped (real datasets write "0:100" for 5 episodes)."""
     out = ["train"] * total
     for name, rng in (splits or {}).items():
-        start, _, stop = str(rng).partition(":")
-        for i in range(int(start or 0), min(int(stop or total), total)):
-            out[i] = name
+        start, sep, stop = str(rng).partition(":")
+        try:
+            a, b = int(start or 0), int(stop or total)
+        except ValueError:
+            raise UserError(f"{where}: split {name!r} range {rng!r} is not START:STOP") from None
+        if not sep or a < 0 or b < a:
+            raise UserError(f"{where}: split {name!r} range {rng!r} is not START:STOP")
+        if not SPLIT_NAME.fullmatch(str(name)):
+            raise UserError(f"{where}: split name {name!r} must be letters, digits, _ or -")
+        for i in range(a, min(b, total)):
+            out[i] = str(name)
     return out

@@ -10,46 +10,73 @@ Layouts (from LeRobot's own code):
   concatenated in `videos/<key>/chunk-C/file-F.mp4` from `videos/<key>/from_timestamp`.
 - v2.x: `meta/episodes.jsonl` ({episode_index, tasks, length}), `meta/tasks.jsonl`, one
   `data/chunk-C/episode_NNNNNN.parquet` and `videos/chunk-C/<key>/episode_NNNNNN.mp4` per episode.
+
+As real datasets write them (`metadata` reads and checks the metadata; a defect is one error line or one
+rejected episode): the default camera is the first declared one whose files exist (GR00T's samples declare
+a camera they do not ship); fps may be a float; `frame_index` may be absent (file order is frame order);
+task lists may hold annotations beside the instruction ("valid"); `splits` may name more episodes than exist.
+`action` and `observation.state` columns, where present, are read at the stored positions (`vectors`).
 """
 
 from __future__ import annotations
 
 import io
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
 from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot import metadata as meta_io
 from vlcdata.formats.lerobot.video import VideoCache
+
+NUMERIC_DTYPES = ("float32", "float64", "float16", "int64", "int32", "int16", "int8", "uint8", "bool")
 
 SUCCESS_EPISODE_FIELDS = ("success", "is_success", "episode_success")
 SUCCESS_FRAME_FIELDS = ("next.success", "success", "is_success")
-V2_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-V2_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+CAMERA_DTYPES = ("video", "image")
+LABEL_TASKS = {"valid", "invalid", "success", "failure", "successful", "unsuccessful"}  # annotations, not tasks
 
 
-def choose_camera(info: dict[str, Any], camera: str | None, where: str) -> str:
-    """The camera feature to read: `camera` if the dataset has it, else its first video (or image) feature."""
+def declared_cameras(info: dict[str, Any]) -> list[str]:
+    """Video features first (in declared order), then image features: the order a default is taken in."""
     features = info.get("features", {})
-    cams = [k for k, ft in features.items() if ft.get("dtype") in ("video", "image")]
+    cams = [k for k, ft in features.items() if ft.get("dtype") in CAMERA_DTYPES]
+    return [k for k in cams if features[k]["dtype"] == "video"] + [k for k in cams if features[k]["dtype"] == "image"]
+
+
+def choose_camera(info: dict[str, Any], camera: str | None, where: str,
+                  has_files: Callable[[str], bool] | None = None) -> str:
+    """`camera` if the dataset declares it; else the first declared camera whose files exist (`has_files`;
+    the first declared one if none has, so its episodes are rejected with the missing file named)."""
+    cams = declared_cameras(info)
     if not cams:
         raise UserError(f"{where}: the dataset has no video or image feature")
-    if camera is None:
-        return ([k for k in cams if features[k]["dtype"] == "video"] or cams)[0]
-    if camera not in cams:
-        raise UserError(f"{where}: no camera {camera!r}; choose one of {', '.join(cams)}")
-    return camera
+    if camera is not None and camera not in cams:
+        present = [c for c in cams if has_files is None or has_files(c)]
+        hint = f" (with files on disk: {', '.join(present) or 'none'})" if has_files is not None else ""
+        raise UserError(f"{where}: no camera {camera!r}; choose one of {', '.join(cams)}{hint}")
+    chosen = camera or next((c for c in cams if has_files is None or has_files(c)), cams[0])
+    shape = info["features"][chosen].get("shape")
+    if not isinstance(shape, list) or len(shape) < 2 or not all(isinstance(v, int) and v > 0 for v in shape[:2]):
+        raise UserError(f"{where}: camera {chosen!r} declares no [height, width, ...] shape (got {shape!r})")
+    return chosen
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+def instruction_of(tasks: list[str]) -> str:
+    """The episode's instruction among its task strings: real datasets list annotations beside it (GR00T:
+    ["pick the pear ...", "valid"]). The first with several words, else the first that is not a label."""
+    tasks = [t for t in tasks if t.strip()]
+    return next((t for t in tasks if len(t.split()) > 1), next((t for t in tasks if t.strip().lower()
+                                                                not in LABEL_TASKS), ""))
 
 
 class LeRobotEpisodes:
@@ -59,7 +86,7 @@ class LeRobotEpisodes:
         self.root = Path(root)
         if not (self.root / fmt.INFO).is_file():
             raise UserError(f"{self.root} is not a LeRobot dataset (no {fmt.INFO})")
-        self.info = fmt.read_info(self.root)
+        self.info = meta_io.read_info(self.root)
         self.version = str(self.info.get("codebase_version", "v?"))
         major = fmt.version_tuple(self.version)[:1]
         if major not in ((2,), (3,)):
@@ -67,43 +94,36 @@ class LeRobotEpisodes:
         self.v3 = major == (3,)
         self.fps = float(self.info["fps"])
         self.name = name or self.root.name
-        features = self.info.get("features", {})
-        self.camera = choose_camera(self.info, camera, str(self.root))
-        self.camera_is_video = features[self.camera]["dtype"] == "video"
-        self._frame_success = next((f for f in SUCCESS_FRAME_FIELDS if f in features), None)
-        self._episodes = self._load_v3() if self.v3 else self._load_v2()
-        self._splits = fmt.parse_splits(self.info.get("splits", {}), len(self._episodes))
+        where = str(self.root / fmt.INFO)
+        self._data_path = meta_io.PathTemplate.parse(self.info, "data_path", major[0], where)
+        self._video_path = meta_io.PathTemplate.parse(self.info, "video_path", major[0], where)
+        self._chunks = int(self.info.get("chunks_size", fmt.CHUNKS_SIZE))
+        features = self.info["features"]
+        self._episodes = meta_io.load_episodes_v3(self.root) if self.v3 else meta_io.load_episodes_v2(self.root)
+        self._splits = fmt.parse_splits(self.info.get("splits") or {}, len(self._episodes), where)
         self.ours = bool(self._episodes) and "vlc/key" in self._episodes[0]
+        self._frame_success = next((f for f in SUCCESS_FRAME_FIELDS if f in features), None)
         self._frame_success_cache: dict[int, bool] = {}
-        self._column_cache: tuple[Any, Any] = (None, None)
+        self._table_cache: tuple[Any, Any] = (None, None)
         self._videos = VideoCache()
+        self.camera = choose_camera(self.info, camera, str(self.root), self._camera_has_files)
+        self.camera_is_video = features[self.camera]["dtype"] == "video"
+        self.vector_columns = {f: c for f, c in fmt.VECTOR_FEATURES.items()
+                               if features.get(c, {}).get("dtype") in NUMERIC_DTYPES}
 
-    # ---- loading ----
-    def _load_v3(self) -> list[dict[str, Any]]:
-        paths = sorted((self.root / fmt.EPISODES_DIR).glob("*/*.parquet"))
-        if not paths:
-            raise UserError(f"{self.root}: no {fmt.EPISODES_DIR}/chunk-*/file-*.parquet")
-        rows: list[dict[str, Any]] = []
-        for p in paths:
-            schema = pq.read_schema(p)
-            cols = [c for c in schema.names if not c.startswith("stats/")]
-            rows.extend(pq.read_table(p, columns=cols).to_pylist())
-        for i, r in enumerate(rows):
-            if r.get("episode_index", i) != i:
-                raise DataError(f"{self.root}: episodes parquet row {i} holds episode {r.get('episode_index')}")
-        return rows
-
-    def _load_v2(self) -> list[dict[str, Any]]:
-        path = self.root / "meta/episodes.jsonl"
-        if not path.is_file():
-            raise UserError(f"{self.root}: no meta/episodes.jsonl")
-        rows = sorted(_read_jsonl(path), key=lambda r: r["episode_index"])
-        tasks_path = self.root / "meta/tasks.jsonl"
-        tasks = {t["task_index"]: t["task"] for t in _read_jsonl(tasks_path)} if tasks_path.is_file() else {}
-        for r in rows:
-            if "tasks" not in r and "task_index" in r:
-                r["tasks"] = [tasks[r["task_index"]]]
-        return rows
+    def _camera_has_files(self, camera: str) -> bool:
+        """Whether the first, middle or last episode has this camera's file (an image camera: its column)."""
+        n = len(self._episodes)
+        for i in sorted({0, n // 2, n - 1}) if n else ():
+            try:
+                if self.info["features"][camera]["dtype"] == "video":
+                    if self._video_file(i, camera)[0].is_file():
+                        return True
+                elif camera in pq.read_schema(self.data_file(i)).names:
+                    return True
+            except (DataError, KeyError, OSError, pa.ArrowException):
+                continue
+        return False
 
     def __len__(self) -> int:
         return len(self._episodes)
@@ -111,6 +131,7 @@ class LeRobotEpisodes:
     def __getstate__(self) -> dict[str, Any]:  # open video files do not cross process boundaries
         state = self.__dict__.copy()
         state["_videos"] = None
+        state["_table_cache"] = (None, None)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -133,12 +154,13 @@ class LeRobotEpisodes:
         if self._frame_success is None:
             return True
         if i not in self._frame_success_cache:
-            values = self._frame_column(i, self._frame_success)
+            values = self.column(i, self._frame_success)
             self._frame_success_cache[i] = bool(np.any(np.asarray(values, dtype=bool)))
         return self._frame_success_cache[i]
 
     def meta(self, i: int) -> dict[str, Any]:
-        """The episode's metadata with the fields of `Episode.metadata()` (caption None for a negative)."""
+        """The episode's metadata with the fields of `Episode.metadata()` (caption None for a negative;
+        `action` / `state` are read apart, by `vectors`)."""
         row = self._episodes[i]
         h, w = self.info["features"][self.camera]["shape"][:2]
         if self.ours:
@@ -152,60 +174,103 @@ class LeRobotEpisodes:
                 "height": int(h), "width": int(w),
             }
         tasks = self.tasks(i)
-        task = tasks[0] if tasks else ""
+        task = instruction_of(tasks)
         success = self._success(i)
         split = self._splits[i]
         n = self.length(i)
         return {
             "key": make_key("lerobot", self.name, split, f"{i:06d}"), "source": "lerobot", "dataset": self.name,
-            "split": split, "caption": task if success and task.strip() else None, "success": success,
+            "split": split, "caption": task if success and task else None, "success": success,
             "task": task, "frame_steps": list(range(n)), "num_steps": n, "fps": self.fps,
             "embodiment": self.info.get("robot_type") or "unknown", "camera": self.camera, "group": None,
-            "extra": {"episode_index": i, "tasks": tasks, "codebase_version": self.version},
+            "extra": {"episode_index": self._episodes[i]["episode_index"], "tasks": tasks,
+                      "codebase_version": self.version},
             "num_frames": n, "height": int(h), "width": int(w),
         }
 
-    # ---- frames ----
-    def _video_path(self, i: int) -> tuple[Path, float]:
+    # ---- files ----
+    def _video_file(self, i: int, camera: str) -> tuple[Path, float]:
         row = self._episodes[i]
-        template = self.info.get("video_path")
         if self.v3:
-            k = f"videos/{self.camera}"
-            rel = (template or fmt.VIDEO_PATH).format(video_key=self.camera, chunk_index=row[f"{k}/chunk_index"],
-                                                      file_index=row[f"{k}/file_index"])
-            return self.root / rel, float(row.get(f"{k}/from_timestamp") or 0.0)
-        chunk = i // int(self.info.get("chunks_size", fmt.CHUNKS_SIZE))
-        rel = (template or V2_VIDEO_PATH).format(video_key=self.camera, episode_chunk=chunk, episode_index=i)
+            k = f"videos/{camera}"
+            if f"{k}/chunk_index" not in row:
+                raise DataError(f"episodes metadata has no {k}/chunk_index")
+            rel = self._video_path.render(video_key=camera, chunk_index=row[f"{k}/chunk_index"],
+                                          file_index=row[f"{k}/file_index"])
+            start = row.get(f"{k}/from_timestamp") or 0.0
+            if not isinstance(start, int | float):
+                raise DataError(f"{k}/from_timestamp {start!r} is not a number")
+            return self.root / rel, float(start)
+        ep = row["episode_index"]
+        rel = self._video_path.render(video_key=camera, episode_chunk=ep // self._chunks, episode_index=ep)
         return self.root / rel, 0.0
 
-    def _data_path(self, i: int) -> Path:
+    def data_file(self, i: int) -> Path:
         row = self._episodes[i]
-        template = self.info.get("data_path")
         if self.v3:
-            return self.root / (template or fmt.DATA_PATH).format(chunk_index=row["data/chunk_index"],
-                                                                   file_index=row["data/file_index"])
-        chunk = i // int(self.info.get("chunks_size", fmt.CHUNKS_SIZE))
-        return self.root / (template or V2_DATA_PATH).format(episode_chunk=chunk, episode_index=i)
+            rel = self._data_path.render(chunk_index=row.get("data/chunk_index"), file_index=row.get("data/file_index"))
+        else:
+            ep = row["episode_index"]
+            rel = self._data_path.render(episode_chunk=ep // self._chunks, episode_index=ep)
+        return self.root / rel
 
-    def _frame_column(self, i: int, column: str) -> list[Any]:
-        """Episode i's per-frame values of a data column, in frame order (v3: one read per data file)."""
-        path = self._data_path(i)
+    def _episode_table(self, i: int, columns: list[str]) -> pa.Table:
+        """Episode i's rows of these data columns in frame order (by frame_index where the file has one,
+        else file order); DataError when the file is missing or holds a different number of frames."""
+        path = self.data_file(i)
         if not path.is_file():
             raise DataError(f"{path}: data file missing")
-        if self.v3 and column != self.camera:  # small columns: read the file's column once for all its episodes
-            if self._column_cache[0] != (path, column):
-                table = pq.read_table(path, columns=[column, "episode_index", "frame_index"])
-                self._column_cache = ((path, column), table)
-            table = self._column_cache[1]
-            mask = np.asarray(table.column("episode_index")) == i
-            frame_index = np.asarray(table.column("frame_index"))[mask]
-            values = table.column(column).filter(mask).to_pylist()
-        else:
-            filters = [("episode_index", "==", i)] if self.v3 else None
-            table = pq.read_table(path, columns=[column, "frame_index"], filters=filters)
-            frame_index = np.asarray(table.column("frame_index"))
-            values = table.column(column).to_pylist()
-        return [values[j] for j in np.argsort(frame_index, kind="stable")]
+        try:
+            names = pq.read_schema(path).names
+            absent = [c for c in columns if c not in names]
+            if absent:
+                raise DataError(f"{path.name}: no column {', '.join(absent)}")
+            order = [c for c in ("frame_index", "index") if c in names][:1]
+            wanted = [*dict.fromkeys([*columns, *(["episode_index"] if self.v3 else []), *order])]
+            episode = self._episodes[i]["episode_index"]
+            if self.v3 and self.camera in columns:  # image bytes: only this episode's rows
+                table = pq.read_table(path, columns=wanted, filters=[("episode_index", "==", episode)])
+            elif self.v3:  # small columns: read the file's columns once for all its episodes
+                cached_key, table = self._table_cache
+                if cached_key != (path, tuple(columns)):
+                    table = pq.read_table(path, columns=wanted)
+                    self._table_cache = ((path, tuple(columns)), table)
+                table = table.filter(pc.equal(table.column("episode_index"), episode))
+            else:
+                table = pq.read_table(path, columns=[*dict.fromkeys([*columns, *order])])
+        except (pa.ArrowException, OSError) as exc:
+            raise DataError(f"{path.name}: unreadable parquet ({type(exc).__name__})") from None
+        if order:
+            table = table.take(pa.array(np.argsort(np.asarray(table.column(order[0])), kind="stable")))
+        if table.num_rows != self.length(i):
+            raise DataError(f"{path.name}: {table.num_rows} rows for episode {i}, its metadata says "
+                            f"{self.length(i)} frames")
+        return table
+
+    def column(self, i: int, column: str) -> list[Any]:
+        """Episode i's per-frame values of one data column, in frame order."""
+        return self._episode_table(i, [column]).column(column).to_pylist()
+
+    def vectors(self, i: int, positions: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+        """float32 [n, D] `action` / `state` rows of episode i at these frame positions, where the dataset
+        has them (our own output: its rows without the padding of mixed-size sources)."""
+        cols = list(self.vector_columns.values())
+        if not cols:
+            return {}
+        table = self._episode_table(i, cols)
+        pos = np.asarray(positions, dtype=np.int64)
+        row = self._episodes[i]
+        out = {}
+        for field, col in self.vector_columns.items():
+            values = np.asarray(table.column(col).to_pylist(), dtype=np.float32)
+            values = values.reshape(len(values), -1)[pos]
+            dim = row.get(f"vlc/{field}_dim")
+            if self.ours and dim is not None:
+                if dim == 0:
+                    continue
+                values = values[:, :dim]
+            out[field] = values
+        return out
 
     def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None); decodes only those."""
@@ -214,9 +279,9 @@ class LeRobotEpisodes:
         if len(pos) and (pos.min() < 0 or pos.max() >= n):
             raise IndexError(f"episode {i} has {n} frames; asked for positions {pos.min()}..{pos.max()}")
         if not self.camera_is_video:
-            images = self._frame_column(i, self.camera)
+            images = self.column(i, self.camera)
             return np.stack([_decode_image(images[int(p)]) for p in pos])
-        path, start = self._video_path(i)
+        path, start = self._video_file(i, self.camera)
         return self._videos.get(path).frames_at([start + int(p) / self.fps for p in pos])
 
     def close(self) -> None:
@@ -227,8 +292,11 @@ def _decode_image(value: Any) -> np.ndarray:
     data = value.get("bytes") if isinstance(value, dict) else value
     if not data:
         raise DataError("image feature without embedded bytes")
-    with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("RGB"))
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            return np.asarray(im.convert("RGB"))
+    except Exception as exc:  # PIL raises many types on bad data
+        raise DataError(f"undecodable image ({type(exc).__name__})") from None
 
 
 class LeRobotStoredEpisode:

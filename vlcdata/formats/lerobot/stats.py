@@ -47,10 +47,11 @@ def histogram_stats(hist: np.ndarray, num_frames: int) -> dict[str, Any]:
 
 
 def array_stats(values: np.ndarray) -> dict[str, Any]:
-    """LeRobot stats of a per-frame scalar feature (shape [1] each)."""
-    v = np.asarray(values, dtype=np.float64).reshape(-1)
-    stats = {"min": [float(v.min())], "max": [float(v.max())], "mean": [float(v.mean())],
-             "std": [float(v.std())], "count": [int(v.size)]}
-    for key, q in zip(QUANTILE_KEYS, np.quantile(v, QUANTILES), strict=True):
-        stats[key] = [float(q)]
+    """LeRobot stats of a per-frame feature: a scalar (shape [1]) or [n, D] rows (one value per dimension)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v.reshape(len(v), -1) if v.ndim > 1 else v.reshape(-1, 1)
+    stats = {"min": v.min(axis=0).tolist(), "max": v.max(axis=0).tolist(), "mean": v.mean(axis=0).tolist(),
+             "std": v.std(axis=0).tolist(), "count": [int(len(v))]}
+    for key, q in zip(QUANTILE_KEYS, np.quantile(v, QUANTILES, axis=0), strict=True):
+        stats[key] = q.tolist()
     return stats

@@ -20,6 +20,13 @@ frames at a nominal `fps` (default 10, one rate for the whole dataset as LeRobot
 typical robot control rate, so a LeRobot viewer plays 48 stored frames in ~5 s). The true original step
 of each frame is the per-frame `frame_step` column; the source's real rate is `vlc/source_fps`.
 
+Actions and states: where episodes carry them (`Episode.action` / `.state`), the per-frame `action` and
+`observation.state` features hold one row per *stored* frame: the action taken at that frame's original
+step (`frame_step`) and the state observed there, not an action that moves from one stored frame to the
+next (stored frames are K of the episode's steps). One width per dataset, as LeRobot requires: narrower
+rows (datasets mixing robots) are zero-padded, and the per-episode `vlc/action_dim` / `vlc/state_dim`
+give each episode's own width (0: the episode has none).
+
 Task per episode: the caption; a failure (no caption) gets its task name instead, and the per-episode
 and per-frame `negative` flag (caption-less: use only as a negative) and `success` flag tell them apart.
 """
@@ -34,7 +41,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vlcdata.core.episode import Episode
+from vlcdata.core.episode import VECTOR_FIELDS, Episode
 from vlcdata.core.errors import UserError
 from vlcdata.core.fsutil import atomic_path, atomic_write_json, sha256_file
 from vlcdata.formats.lerobot import layout as fmt
@@ -144,7 +151,11 @@ def tasks_table(tasks: list[str]) -> pa.Table:
 
 def _hf_metadata(features: dict[str, dict[str, Any]], columns: list[str]) -> bytes:
     """The `huggingface` schema metadata (datasets.Features) LeRobot's own writer puts on data files."""
-    hf = {name: {"dtype": features[name]["dtype"], "_type": "Value"} for name in columns}
+    hf: dict[str, Any] = {}
+    for name in columns:
+        value = {"dtype": features[name]["dtype"], "_type": "Value"}
+        width = int(np.prod(features[name]["shape"]))
+        hf[name] = {"feature": value, "length": width, "_type": "List"} if width > 1 else value
     return json.dumps({"info": {"features": hf}}).encode()
 
 
@@ -204,14 +215,15 @@ class LeRobotSink:
                 task_index[t] = len(tasks)
                 tasks.append(t)
 
-        features = self._features(video_key, height, width, fps, units[0]["codec"])
-        data_files, ep_rows, frame_cols = self._data(eps, task_index, fps)
+        dims = vector_dims(e for _, e in eps)
+        features = self._features(video_key, height, width, fps, units[0]["codec"], dims)
+        data_files, ep_rows, frame_cols = self._data(eps, task_index, fps, dims)
         keep_data = set()
         for file_no, (start, stop) in enumerate(data_files):
             chunk, file = fmt.chunk_file(file_no)
             rel = fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
-            table = pa.table({k: pa.array(v[start:stop]) for k, v in frame_cols.items()})
-            table = table.cast(pa.schema([(k, _arrow_type(features[k]["dtype"])) for k in frame_cols]))
+            table = pa.table({k: _column(v[start:stop]) for k, v in frame_cols.items()})
+            table = table.cast(pa.schema([(k, _arrow_type(features[k])) for k in frame_cols]))
             table = table.replace_schema_metadata({b"huggingface": _hf_metadata(features, list(frame_cols))})
             _write_parquet(out_dir / rel, table)
             keep_data.add(rel)
@@ -224,7 +236,7 @@ class LeRobotSink:
             chunk, file = fmt.chunk_file(file_no)
             rel = fmt.EPISODES_PATH.format(chunk_index=chunk, file_index=file)
             stop = min(start + EPISODES_PER_META_FILE, len(eps))
-            rows = [self._episode_row(eps[i], i, ep_rows[i], ep_stats[i], video_key, fps, (chunk, file))
+            rows = [self._episode_row(eps[i], i, ep_rows[i], ep_stats[i], video_key, fps, (chunk, file), dims)
                     for i in range(start, stop)]
             _write_parquet(out_dir / rel, pa.Table.from_pylist(rows))
             keep_meta.add(rel)
@@ -234,19 +246,25 @@ class LeRobotSink:
         atomic_write_json(out_dir / fmt.STATS, self._dataset_stats(units, eps, frame_cols, video_key))
         atomic_write_json(out_dir / fmt.INFO, self._info(eps, tasks, features, fps))
 
-    def _features(self, video_key: str, height: int, width: int, fps: int, codec: str) -> dict[str, Any]:
+    def _features(self, video_key: str, height: int, width: int, fps: int, codec: str,
+                  dims: dict[str, int]) -> dict[str, Any]:
         video = {
             "dtype": "video", "shape": [height, width, 3], "names": ["height", "width", "channels"],
             "info": {"video.height": height, "video.width": width, "video.codec": CODEC_NAMES.get(codec, codec),
                      "video.pix_fmt": PIX_FMT, "video.is_depth_map": False, "video.fps": fps,
                      "video.channels": 3, "has_audio": False},
         }
-        return {video_key: video, **fmt.VLC_FRAME_FEATURES, **fmt.REQUIRED_FEATURES}
+        vectors = {fmt.VECTOR_FEATURES[f]: {"dtype": "float32", "shape": [d], "names": None}
+                   for f, d in dims.items()}
+        return {video_key: video, **vectors, **fmt.VLC_FRAME_FEATURES, **fmt.REQUIRED_FEATURES}
 
-    def _data(self, eps: list, task_index: dict[str, int], fps: int):
-        """Per-frame columns in global order, each episode's row range, and the data-file row ranges."""
+    def _data(self, eps: list, task_index: dict[str, int], fps: int, dims: dict[str, int]):
+        """Per-frame columns in global order, each episode's row range, and the data-file row ranges.
+        `action` / `observation.state`: one row per stored frame, zero-padded to the dataset's widest."""
         cols: dict[str, list[np.ndarray]] = {k: [] for k in ("timestamp", "frame_index", "episode_index", "index",
                                                              "task_index", "frame_step", "success", "negative")}
+        for f in dims:
+            cols[fmt.VECTOR_FEATURES[f]] = []
         ep_rows, files = [], []
         row, file_start = 0, 0
         for g, (_, e) in enumerate(eps):
@@ -264,6 +282,12 @@ class LeRobotSink:
             cols["frame_step"].append(np.asarray(meta["frame_steps"], np.int64))
             cols["success"].append(np.full(n, bool(meta["success"])))
             cols["negative"].append(np.full(n, meta["caption"] is None))
+            for f, d in dims.items():
+                rows = np.zeros((n, d), np.float32)
+                if meta.get(f) is not None:
+                    values = np.asarray(meta[f], np.float32).reshape(n, -1)
+                    rows[:, :values.shape[1]] = values
+                cols[fmt.VECTOR_FEATURES[f]].append(rows)
             ep_rows.append((row, row + n, len(files)))
             row += n
         files.append((file_start, row))
@@ -276,7 +300,7 @@ class LeRobotSink:
         stats[video_key] = e["image_stats"]
         return stats
 
-    def _episode_row(self, ue, g, row, stats, video_key, fps, meta_file) -> dict[str, Any]:
+    def _episode_row(self, ue, g, row, stats, video_key, fps, meta_file, dims) -> dict[str, Any]:
         unit, e = ue
         meta = e["meta"]
         start, stop, data_file = row
@@ -316,6 +340,8 @@ class LeRobotSink:
             "vlc/group": meta.get("group"),
             "vlc/extra": json.dumps(meta.get("extra") or {}, sort_keys=True),
         })
+        for f in dims:  # the episode's own width (0: none); rows beyond it are padding
+            out[f"vlc/{f}_dim"] = len(meta[f][0]) if meta.get(f) else 0
         return out
 
     @staticmethod
@@ -353,5 +379,24 @@ def episode_task(meta: dict[str, Any]) -> str:
     return meta["caption"] if meta["caption"] is not None else meta["task"]
 
 
-def _arrow_type(dtype: str) -> pa.DataType:
-    return {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}[dtype]
+def vector_dims(episodes: Any) -> dict[str, int]:
+    """The widest `action` / `state` row of the episodes' records (fields no episode has are left out)."""
+    dims: dict[str, int] = {}
+    for e in episodes:
+        for f in VECTOR_FIELDS:
+            if e["meta"].get(f):
+                dims[f] = max(dims.get(f, 0), len(e["meta"][f][0]))
+    return {f: dims[f] for f in VECTOR_FIELDS if f in dims}
+
+
+def _column(values: np.ndarray) -> pa.Array:
+    """A per-frame column: scalars as they are, [n, D] rows as fixed-size lists (LeRobot's vector layout)."""
+    if values.ndim == 2 and values.shape[1] > 1:
+        return pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+    return pa.array(values.reshape(-1))
+
+
+def _arrow_type(feature: dict[str, Any]) -> pa.DataType:
+    scalar = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}[feature["dtype"]]
+    width = int(np.prod(feature["shape"]))
+    return pa.list_(scalar, width) if width > 1 else scalar
