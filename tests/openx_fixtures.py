@@ -7,6 +7,10 @@ which steps and in which order were stored:
 
     primary camera:  R = 40 + 20 * episode, G = 8 * step, B = dataset colour      (solid colour: JPEG-safe)
     other camera:    pure red (255, 0, 0)
+
+Actions and states encode (episode, step) too (`action_row`, `state_row`). `bridge_dataset` is not in the
+catalog: Octo's copy of BridgeData V2 as it comes (version 1.0.0, cameras image_0..image_3, the instruction
+at steps/language_instruction beside a 512-d steps/language_embedding, train and val splits).
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ class Fixture:
     splits: dict[str, list[int]]  # split -> episode lengths (steps)
     num_shards: dict[str, int]
     empty_instruction: tuple[int, ...] = ()  # episode numbers (per dataset, over all splits) without instruction
+    version: str = "0.1.0"
+    cameras: tuple[str, ...] = ()  # other cameras (pure red) instead of the default wrist/hand camera
 
 
 FIXTURES = [
@@ -42,6 +48,8 @@ FIXTURES = [
             empty_instruction=(2,)),
     Fixture("austin_buds_dataset_converted_externally_to_rlds", "image", "step", (32, 32), 20,
             {"train": [10, 6, 8]}, {"train": 1}),
+    Fixture("bridge_dataset", "image_0", "step", (24, 32), 240, {"train": [6, 9, 5], "val": [7, 4]},
+            {"train": 2, "val": 1}, version="1.0.0", cameras=("image_1", "image_2", "image_3")),
 ]
 BY_NAME = {f.name: f for f in FIXTURES}
 
@@ -52,6 +60,22 @@ def caption(fx: Fixture, episode: int) -> str:
 
 def primary_colour(fx: Fixture, episode: int, step: int) -> tuple[int, int, int]:
     return 40 + 20 * episode, (8 * step) % 256, fx.blue
+
+
+def action_row(fx: Fixture, episode: int, step: int) -> list[float]:
+    """The action of a step as the reader concatenates it (dict actions: leaves in path order)."""
+    if fx.instruction == "obs":  # terminate_episode (3), world_vector (3)
+        return [0, 0, 1, episode, step, 0.25]
+    if fx.instruction == "chars":
+        return [episode, step]
+    return [episode, step, 0.5, 0, 0, 0, 1]
+
+
+def state_row(fx: Fixture, episode: int, step: int) -> list[float] | None:
+    """The state a reader should find (None: the fixture has no state-like feature)."""
+    if fx.name == "language_table":
+        return None
+    return [step / 4] + [float(episode)] * (14 if fx.name == "taco_play" else 6)
 
 
 def _features(fx: Fixture):
@@ -68,7 +92,8 @@ def _features(fx: Fixture):
     elif fx.name == "language_table":
         obs["effector_translation"] = Tensor(shape=(2,), dtype=np.float32)
     else:
-        obs["wrist_image" if fx.instruction == "step" else "hand_image"] = Image(shape=(16, 16, 3))
+        for cam in fx.cameras or ("wrist_image" if fx.instruction == "step" else "hand_image",):
+            obs[cam] = Image(shape=(16, 16, 3))
         obs["state"] = Tensor(shape=(7,), dtype=np.float32)
     if fx.instruction == "obs":
         obs["natural_language_instruction"] = Text()
@@ -82,7 +107,7 @@ def _features(fx: Fixture):
         step["action"] = Tensor(shape=(2,), dtype=np.float32)
     else:
         step["language_instruction"] = Text()
-        step["language_embedding"] = Tensor(shape=(8,), dtype=np.float32)
+        step["language_embedding"] = Tensor(shape=(512 if fx.cameras else 8,), dtype=np.float32)
         step["action"] = Tensor(shape=(7,), dtype=np.float32)
         step["discount"] = np.float32
     step["observation"] = tfds.features.FeaturesDict(obs)
@@ -104,27 +129,29 @@ def _episode(fx: Fixture, episode: int, length: int) -> dict:
                       "reward": float(t == length - 1)}
         red = np.zeros((16, 16, 3), np.uint8)
         red[..., 0] = 255
+        state = np.asarray(state_row(fx, episode, t) or [], np.float32)
+        action = np.asarray(action_row(fx, episode, t), np.float32)
         if fx.name == "taco_play":
-            obs.update(rgb_gripper=red, structured_language_instruction="rotate_blue_block_right",
-                       robot_obs=np.zeros(15, np.float32))
+            obs.update(rgb_gripper=red, structured_language_instruction="rotate_blue_block_right", robot_obs=state)
         elif fx.name == "language_table":
             obs["effector_translation"] = np.zeros(2, np.float32)
         else:
-            obs["wrist_image" if fx.instruction == "step" else "hand_image"] = red
-            obs["state"] = np.zeros(7, np.float32)
+            for cam in fx.cameras or ("wrist_image" if fx.instruction == "step" else "hand_image",):
+                obs[cam] = red
+            obs["state"] = state
         if fx.instruction == "obs":
             # real datasets repeat the instruction on every step; some leave the first step(s) empty
             obs["natural_language_instruction"] = text if t > 0 or episode % 2 == 0 else ""
             obs["natural_language_embedding"] = np.zeros(8, np.float32)
-            step["action"] = {"world_vector": np.zeros(3, np.float32), "terminate_episode": np.zeros(3, np.int32)}
+            step["action"] = {"world_vector": action[3:], "terminate_episode": action[:3].astype(np.int32)}
         elif fx.instruction == "chars":
             codes = np.zeros(512, np.int32)
             codes[: len(text)] = [ord(c) for c in text]
             obs["instruction"] = codes
-            step["action"] = np.zeros(2, np.float32)
+            step["action"] = action
         else:
-            step.update(language_instruction=text, language_embedding=np.zeros(8, np.float32),
-                        action=np.zeros(7, np.float32), discount=1.0)
+            step.update(language_instruction=text, language_embedding=np.zeros(512 if fx.cameras else 8, np.float32),
+                        action=action, discount=1.0)
         step["observation"] = obs
         steps.append(step)
     ep: dict = {"steps": steps}
@@ -143,7 +170,7 @@ def episode_numbers(fx: Fixture) -> dict[str, list[int]]:
 
 
 def build(fx: Fixture, data_dir: Path) -> Path:
-    """Write one fixture as a TFDS-prepared dataset: data_dir/<name>/0.1.0/ (version as in the release)."""
+    """Write one fixture as a TFDS-prepared dataset: data_dir/<name>/<version>/ (version as in the release)."""
     import tensorflow_datasets as tfds
 
     numbers = episode_numbers(fx)
@@ -152,7 +179,7 @@ def build(fx: Fixture, data_dir: Path) -> Path:
     builders = []
     for split, eps in split_eps.items():  # one split at a time so each split gets its own shard count
         b = tfds.dataset_builders.store_as_tfds_dataset(
-            name=fx.name, version="0.1.0", features=_features(fx), split_datasets={split: eps},
+            name=fx.name, version=fx.version, features=_features(fx), split_datasets={split: eps},
             data_dir=str(data_dir / ".staging" / split), disable_shuffling=True,
             download_config=tfds.download.DownloadConfig(num_shards=fx.num_shards[split]))
         builders.append(b)
@@ -165,7 +192,7 @@ def _merge_splits(fx: Fixture, data_dir: Path, builders: list) -> Path:
 
     import tensorflow_datasets as tfds
 
-    target = data_dir / fx.name / "0.1.0"
+    target = data_dir / fx.name / fx.version
     target.mkdir(parents=True)
     splits = []
     for b in builders:

@@ -97,7 +97,11 @@ def test_ingest_captions_counts_and_skips(ingested):
     assert reasons == [("fractal20220817_data", "no instruction"), ("language_table", "no instruction")]
     assert {k: v.get("rejected", 0) for k, v in m["by_dataset"].items()} == \
         {k: len(fx.BY_NAME[k].empty_instruction) for k in expected}
-    assert set(m["sources"]) == set(expected) and all(v["citation"] for v in m["sources"].values())
+    assert set(m["sources"]) == set(expected)
+    assert all(v["citation"] for k, v in m["sources"].items() if k != "bridge_dataset")  # catalogued
+    assert m["sources"]["bridge_dataset"]["keys_from"] == "inferred"
+    assert m["config"]["split_rule"] == "source"
+    assert {s: c["episodes"] for s, c in m["by_split"].items()} == {"train": 20, "test": 2, "val": 2}
     card = (ingested / "README.md").read_text()
     assert "open_x_embodiment_rt_x_2023" in card and "embodiment: Franka" in card
     assert "### fractal20220817_data\n\n- stored: 5 episodes, 40 frames; skipped: 1" in card
@@ -116,7 +120,11 @@ def test_frames_come_from_the_primary_camera_in_step_order(ingested):
             length = f.splits[meta["extra"]["rlds_split"]][fx.episode_numbers(f)[meta["extra"]["rlds_split"]].index(n)]
             assert meta["num_steps"] == length
             assert meta["frame_steps"] == storage_indices(length, FRAMES).tolist()
-            assert meta["camera"] == f.camera and meta["success"] is True and meta["split"] == "train"
+            assert meta["camera"] == f.camera and meta["success"] is True
+            assert meta["split"] == meta["extra"]["rlds_split"]  # the source's split, kept
+            assert meta["action"] == [fx.action_row(f, n, t) for t in meta["frame_steps"]]
+            want_state = [fx.state_row(f, n, t) for t in meta["frame_steps"]]
+            assert meta.get("state") == (None if want_state[0] is None else want_state)
             frames = ep.frames()
             assert frames.shape == (FRAMES, RES, RES, 3)
             for img, step in zip(frames, meta["frame_steps"], strict=True):
@@ -157,8 +165,14 @@ def test_reading_matches_tfds_as_dataset(oxe_dir):
 def test_list_shows_datasets_files_and_episodes(oxe_dir):
     res = run("--data-dir", str(oxe_dir), "--list", "--datasets", "bridge,taco_play")
     assert res.exit_code == 0, res.output
-    assert "bridge 0.1.0: 2 file(s), 5 episode(s) [test=2, train=3] - read" in res.output
-    assert "fractal20220817_data 0.1.0: 2 file(s), 6 episode(s) [train=6] - language subset" in res.output
+    assert ("bridge 0.1.0: 2 file(s), 5 episode(s) [test=2, train=3]; camera image, instruction "
+            "steps/observation/natural_language_instruction (catalog), action terminate_episode+world_vector, "
+            "state state - read") in res.output
+    assert ("fractal20220817_data 0.1.0: 2 file(s), 6 episode(s) [train=6]; camera image, instruction "
+            "steps/observation/natural_language_instruction (catalog)") in res.output
+    assert next(x for x in res.output.splitlines() if "fractal" in x).endswith(" - language subset")
+    assert ("bridge_dataset 1.0.0: 3 file(s), 5 episode(s) [train=3, val=2]; camera image_0, instruction "
+            "steps/language_instruction (inferred), action action, state state - not in catalog") in res.output
     assert "would read 2 dataset(s), 3 file(s), 8 episode(s)" in res.output
 
 
@@ -170,12 +184,22 @@ def test_user_errors_are_one_line(oxe_dir, tmp_path):
     out = str(tmp_path / "o")
     cases = [
         (["--data-dir", str(oxe_dir), "--datasets", "fractal,bridge", "--out", out],
-         "unknown Open X dataset(s): fractal"),
+         "dataset(s) not in the data dir: fractal (it holds: austin_buds"),
         (["--data-dir", str(tmp_path / "empty"), "--out", out], "holds no TFDS datasets"),
         (["--data-dir", str(tmp_path / "nope"), "--out", out], "is not a directory"),
         (["--data-dir", str(oxe_dir), "--datasets", "kuka", "--out", out], "not in the data dir: kuka"),
         (["--data-dir", str(oxe_dir), "--datasets", "taco_play", "--out", out, "--catalog", str(tmp_path / "cat.yaml")],
-         "taco_play: feature steps/observation/rgb_front"),
+         "taco_play: camera feature steps/observation/rgb_front (manifests/openx.yaml) is not in its features"),
+        (["--data-dir", str(oxe_dir), "--datasets", "bridge_dataset", "--out", out, "--camera", "image_9"],
+         "bridge_dataset: camera feature steps/observation/image_9 (inferred or given) is not in its features"),
+        (["--data-dir", str(oxe_dir), "--datasets", "bridge_dataset", "--out", out, "--camera", "state"],
+         "bridge_dataset: steps/observation/state is not an RGB image feature (Tensor); cameras: image_0, "
+         "image_1, image_2, image_3"),
+        (["--data-dir", str(oxe_dir), "--datasets", "bridge_dataset", "--out", out,
+          "--instruction-key", "language_embedding"],
+         "bridge_dataset: --instruction-key steps/language_embedding is not a string (or char-code) feature"),
+        (["--data-dir", str(oxe_dir), "--datasets", "bridge_dataset", "--out", out, "--instruction-key", "nope"],
+         "bridge_dataset: --instruction-key nope is not a per-step feature; it has: steps/language_instruction"),
         (["--data-dir", str(oxe_dir), "--out", out, "--aspect", "stretch"], "unknown --aspect"),
     ]
     for args, message in cases:
@@ -248,6 +272,80 @@ def test_aspect_pad_bgr_and_val_fraction(oxe_dir, tmp_path):
         assert np.abs(img[RES // 2, RES // 2] - [b, g, r]).max() < 8  # stored BGR -> swapped
     splits = {ep.meta["key"]: ep.meta["split"] for ep in eps}
     assert splits == {k: hash_split(k, 0.5) for k in splits} and set(splits.values()) <= {"train", "val"}
+    rule = json.loads((out / "manifest.json").read_text())["config"]["split_rule"]
+    assert rule == "source, then hash: 0.5 of train moved to val by key hash"
+
+
+def test_an_uncatalogued_builder_is_read_from_its_features(oxe_dir, tmp_path):
+    """Octo's bridge_dataset as it comes (not in manifests/openx.yaml): alone in a data dir, `--list` shows it
+    and the default `--datasets language` reads it: camera image_0 (not image_1..3), the instruction beside
+    the language_embedding, its train/val split kept."""
+    data = tmp_path / "octo"
+    data.mkdir()
+    (data / "bridge_dataset").symlink_to(oxe_dir / "bridge_dataset")
+    f = fx.BY_NAME["bridge_dataset"]
+    res = run("--data-dir", str(data), "--list")
+    assert res.exit_code == 0, res.output
+    assert res.output.splitlines()[1] == (
+        "  bridge_dataset 1.0.0: 3 file(s), 5 episode(s) [train=3, val=2]; camera image_0, instruction "
+        "steps/language_instruction (inferred), action action, state state - read")
+    out = tmp_path / "out"
+    res = run("--data-dir", str(data), "--out", str(out), "--workers", "0", *COMMON)
+    assert res.exit_code == 0, res.output
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["sources"]["bridge_dataset"]["camera"] == "image_0"
+    assert m["sources"]["bridge_dataset"]["instruction"] == "steps/language_instruction"
+    assert m["sources"]["bridge_dataset"]["embodiment"] == "unknown"
+    assert {s: c["episodes"] for s, c in m["by_split"].items()} == {"train": 3, "val": 2}
+    assert sorted(p.name for p in out.glob("*.tar")) == ["train-000000.tar", "train-000001.tar", "val-000002.tar"]
+    numbers = fx.episode_numbers(f)
+    for ep in stored(out)["bridge_dataset"]:
+        n = int(ep.meta["caption"].split("task ")[1].split(":")[0])
+        assert ep.meta["split"] == ("val" if n in numbers["val"] else "train") and ep.meta["camera"] == "image_0"
+        for img, step in zip(ep.frames(), ep.meta["frame_steps"], strict=True):
+            assert np.abs(img.reshape(-1, 3).mean(0) - fx.primary_colour(f, n, step)).max() < 8
+    # the card of a dataset with val split loads through Hugging Face datasets with that split
+    card = (out / "README.md").read_text()
+    assert "- split: val\n    path: val-*.tar" in card
+
+    other = tmp_path / "other"
+    res = run("--data-dir", str(data), "--datasets", "bridge_dataset", "--camera", "image_2",
+              "--instruction-key", "steps/language_instruction", "--val-fraction", "0.5", "--out", str(other),
+              "--workers", "0", *COMMON)
+    assert res.exit_code == 0, res.output
+    eps = stored(other)["bridge_dataset"]
+    assert all(np.abs(ep.frames([0])[0].reshape(-1, 3).mean(0) - [255, 0, 0]).max() < 8 for ep in eps)
+    splits = {ep.meta["key"]: (ep.meta["extra"]["rlds_split"], ep.meta["split"]) for ep in eps}
+    assert all(split == hash_split(k, 0.5, rlds) for k, (rlds, split) in splits.items())
+    assert all(split == "val" for rlds, split in splits.values() if rlds == "val")  # source val stays val
+    m = json.loads((other / "manifest.json").read_text())
+    assert m["config"]["keys"] == {"bridge_dataset": {"camera": "image_2", "instruction": "steps/language_instruction"}}
+    assert "--camera image_2 --instruction-key steps/language_instruction" in m["command"]
+
+
+def test_a_builder_without_instruction_says_why(oxe_dir, tmp_path):
+    """A builder whose only language feature is an embedding: --list names the reason, ingest is one line."""
+    import tensorflow_datasets as tfds
+
+    data = tmp_path / "data"
+    b = tfds.dataset_builders.store_as_tfds_dataset(
+        name="emb_only", version="1.0.0", data_dir=str(data), disable_shuffling=True,
+        features=tfds.features.FeaturesDict({"steps": tfds.features.Dataset({
+            "observation": tfds.features.FeaturesDict({"wrist_image": tfds.features.Image(shape=(8, 8, 3))}),
+            "language_embedding": tfds.features.Tensor(shape=(4,), dtype=np.float32)})}),
+        split_datasets={"train": [(0, {"steps": [{"observation": {"wrist_image": np.zeros((8, 8, 3), np.uint8)},
+                                                  "language_embedding": np.zeros(4, np.float32)}]})]})
+    assert Path(b.data_dir).is_dir()
+    res = run("--data-dir", str(data), "--list", "--datasets", "emb_only")
+    assert res.exit_code == 0, res.output
+    assert res.output.splitlines()[1] == (
+        "  emb_only 1.0.0: 1 file(s), 1 episode(s) [train=1] - cannot read: no instruction feature (a string "
+        "feature under steps/ named *instruction* or *language*; --instruction-key names one)")
+    assert res.output.splitlines()[2] == "would read 0 dataset(s), 0 file(s), 0 episode(s)"
+    res = run("--data-dir", str(data), "--out", str(tmp_path / "o"))
+    assert res.exit_code == 2 and "holds no language-annotated dataset (found: emb_only;" in res.output
+    res = run("--data-dir", str(data), "--datasets", "emb_only", "--out", str(tmp_path / "o"))
+    assert res.exit_code == 2 and "emb_only: no instruction feature" in res.output, res.output
 
 
 def test_killed_run_resumes_without_redoing_work(oxe_dir, ingested, tmp_path):
@@ -270,7 +368,8 @@ def test_killed_run_resumes_without_redoing_work(oxe_dir, ingested, tmp_path):
     res = CliRunner().invoke(app, [*args, "--workers", "2"])
     assert res.exit_code == 0, res.output
     after = {p.name: p.stat().st_mtime_ns for p in out.glob("*.tar")}
-    assert all(after[n] == before[n] for n in ("train-000000.tar", "train-000001.tar", "train-000002.tar"))
+    kept = [n for n in before if int(n.split("-")[1].split(".")[0]) < 3]  # the shards of units 0..2
+    assert len(kept) == 3 and all(after[n] == before[n] for n in kept)
     assert shard_hashes(out) == shard_hashes(ingested)
     assert not [p for p in out.rglob("*") if p.name.startswith(".tmp-")]
 
@@ -286,7 +385,7 @@ def test_ray_engine_on_local_ray(oxe_dir, ingested, tmp_path):
     finally:
         ray.shutdown()
     assert shard_hashes(out) == shard_hashes(ingested)
-    assert json.loads((out / "manifest.json").read_text())["totals"]["episodes"] == 19
+    assert json.loads((out / "manifest.json").read_text())["totals"]["episodes"] == 24
 
 
 def test_help_has_examples():
@@ -302,3 +401,14 @@ def test_lerobot_format_passes_through(oxe_dir, tmp_path):
     assert json.loads((out / "manifest.json").read_text())["storage"] == "lerobot"
     res = CliRunner().invoke(app, ["validate", str(out), "--quiet"])
     assert res.exit_code == 0, res.output
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
+
+    eps, f = LeRobotEpisodes(out), fx.BY_NAME["taco_play"]
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["features"]["action"]["shape"] == [6] and info["features"]["observation.state"]["shape"] == [15]
+    for i in range(len(eps)):
+        meta = eps.meta(i)
+        n = int(meta["caption"].split("task ")[1].split(":")[0])
+        got = eps.vectors(i, range(FRAMES))  # the action taken at each stored step, the state observed there
+        assert got["action"].tolist() == [fx.action_row(f, n, t) for t in meta["frame_steps"]]
+        assert got["state"].tolist() == [fx.state_row(f, n, t) for t in meta["frame_steps"]]

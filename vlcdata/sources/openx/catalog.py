@@ -1,9 +1,11 @@
-"""The Open X catalog (`manifests/openx.yaml`): per dataset, which camera, where the instruction lives and how
-it is encoded, plus citation and license; and resolving `--datasets` against it and the data dir."""
+"""The Open X catalog (`manifests/openx.yaml`): curated defaults per dataset (which camera, where the
+instruction lives and how it is encoded, embodiment, fps, citation, license); and resolving `--datasets`
+against what the data dir holds: a builder missing from the catalog is read from its features.json
+(`features`), and `--camera` / `--instruction-key` override either."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +13,8 @@ import yaml
 
 from vlcdata import MANIFESTS_DIR
 from vlcdata.core.errors import UserError
-from vlcdata.sources.openx.builders import FoundDataset, feature_at, feature_paths, import_tfds
+from vlcdata.sources.openx import features as feats
+from vlcdata.sources.openx.builders import FoundDataset, feature_at, feature_paths, import_tfds, open_builder
 
 CATALOG_PATH = MANIFESTS_DIR / "openx.yaml"
 LANGUAGE = "language"  # --datasets value meaning "every dataset of the catalog's language subset"
@@ -34,14 +37,18 @@ class DatasetSpec:
     citation: str
     url: str
     license: str
+    origin: str = "catalog"  # catalog | inferred (from features.json)
+    action_paths: tuple[str, ...] = ()  # per-step numeric leaves of steps/action, concatenated
+    state_path: str | None = None  # a float vector under steps/observation/
 
     @property
     def image_path(self) -> str:
         return f"steps/observation/{self.image_key}"
 
-    def source_info(self) -> dict[str, str]:
+    def source_info(self) -> dict[str, Any]:
         return {"citation": self.citation, "url": self.url, "license": self.license,
-                "embodiment": self.embodiment, "camera": self.image_key, "instruction": self.instruction_path}
+                "embodiment": self.embodiment, "camera": self.image_key, "instruction": self.instruction_path,
+                "keys_from": self.origin, "action": list(self.action_paths), "state": self.state_path}
 
 
 def load_catalog(path: Path | None = None) -> dict[str, DatasetSpec]:
@@ -67,36 +74,96 @@ def load_catalog(path: Path | None = None) -> dict[str, DatasetSpec]:
     return out
 
 
-def select_datasets(
-    requested: str, catalog: dict[str, DatasetSpec], found: dict[str, FoundDataset]
-) -> list[tuple[DatasetSpec, FoundDataset]]:
-    """Resolve --datasets (`language` or a comma list) against the catalog and what --data-dir holds."""
+def _infer(name: str, found: FoundDataset, builder: Any, camera: str | None, instruction: str | None) -> DatasetSpec:
+    """A spec from the builder's features alone (UserError saying what is missing and was not given)."""
+    cams, instrs = feats.cameras(builder.info.features), feats.instructions(builder.info.features)
+    if not cams and camera is None:
+        raise UserError(f"{name}: no 3-channel image feature under steps/observation/ (--camera names one)")
+    if not instrs and instruction is None:
+        raise UserError(f"{name}: no instruction feature (a string feature under steps/ named *instruction* or "
+                        "*language*; --instruction-key names one)")
+    path, enc = instrs[0] if instrs else ("", "string")
+    info = builder.info
+    return DatasetSpec(
+        name=name, version=found.version, image_key=cams[0] if cams else "", instruction_path=path,
+        instruction_encoding=enc, channel_order="rgb", embodiment="unknown", fps=0.0, language_subset=True,
+        citation=str(getattr(info, "citation", "") or "").strip(), url=str(getattr(info, "homepage", "") or ""),
+        license="see the dataset's own terms", origin="inferred")
+
+
+def _instruction_override(name: str, builder: Any, key: str) -> tuple[str, str]:
+    by_path = dict(feats.step_features(builder.info.features))
+    path = next((p for p in (key, f"steps/{key}", f"steps/observation/{key}") if p in by_path), None)
+    if path is None:
+        raise UserError(f"{name}: --instruction-key {key} is not a per-step feature; it has: "
+                        + ", ".join(p for p in by_path if feats.instruction_encoding(by_path[p])))
+    enc = feats.instruction_encoding(by_path[path])
+    if enc is None or "embedding" in path.rsplit("/", 1)[-1].lower():
+        raise UserError(f"{name}: --instruction-key {path} is not a string (or char-code) feature")
+    return path, enc
+
+
+def resolve_spec(name: str, found: FoundDataset, catalog: dict[str, DatasetSpec], camera: str | None = None,
+                 instruction_key: str | None = None) -> DatasetSpec:
+    """What to read from one builder: its catalog entry, else inferred from its features; then the
+    --camera / --instruction-key overrides; the action and state layout always from its features."""
+    builder = open_builder(found.builder_dir)
+    if name in catalog:
+        spec = replace(catalog[name], version=found.version)
+    else:
+        spec = _infer(name, found, builder, camera, instruction_key)
+    if camera is not None:
+        spec = replace(spec, image_key=camera.removeprefix("steps/observation/"))
+    if instruction_key is not None:
+        path, enc = _instruction_override(name, builder, instruction_key)
+        spec = replace(spec, instruction_path=path, instruction_encoding=enc)
+    features = builder.info.features
+    spec = replace(spec, action_paths=tuple(feats.action_paths(features)), state_path=feats.state_path(features))
+    check_keys(spec, builder)
+    return spec
+
+
+def chosen_names(requested: str, catalog: dict[str, DatasetSpec], found: dict[str, FoundDataset]) -> list[str]:
+    """--datasets (`language` or a comma list) as names of builders in the data dir: any builder found can
+    be named; `language` is the catalog's language subset plus every uncatalogued builder that has an
+    instruction feature."""
     names = [n.strip() for n in requested.split(",") if n.strip()]
     if not names:
         raise UserError("--datasets is empty; give `language` or comma-separated dataset names")
-    if LANGUAGE in names:  # `language` expands to the subset's datasets that the data dir holds
-        subset = [n for n, s in catalog.items() if s.language_subset and n in found]
+    if LANGUAGE in names:  # `language` expands to the language-annotated datasets that the data dir holds
+        subset = [n for n in found if (catalog[n].language_subset if n in catalog else _has_instruction(found[n]))]
         if not subset and names == [LANGUAGE]:
-            raise UserError(f"the data dir holds none of the {sum(s.language_subset for s in catalog.values())} "
-                            f"language-annotated Open X datasets (found: {', '.join(sorted(found))})")
-        names = [m for n in names for m in (subset if n == LANGUAGE else [n])]
-    unknown = [n for n in names if n not in catalog]
-    if unknown:
-        raise UserError(f"unknown Open X dataset(s): {', '.join(unknown)} (see manifests/openx.yaml; "
-                        "--list shows what the data dir holds)")
+            raise UserError(f"the data dir holds no language-annotated dataset (found: {', '.join(sorted(found))}; "
+                            "--list says why each cannot be read)")
+        names = [m for n in names for m in (sorted(subset) if n == LANGUAGE else [n])]
     missing = [n for n in names if n not in found]
     if missing:
-        raise UserError(f"dataset(s) not in the data dir: {', '.join(missing)}")
-    return [(catalog[n], found[n]) for n in dict.fromkeys(names)]
+        raise UserError(f"dataset(s) not in the data dir: {', '.join(missing)} (it holds: {', '.join(sorted(found))})")
+    return list(dict.fromkeys(names))
+
+
+def select_datasets(
+    requested: str, catalog: dict[str, DatasetSpec], found: dict[str, FoundDataset], camera: str | None = None,
+    instruction_key: str | None = None,
+) -> list[tuple[DatasetSpec, FoundDataset]]:
+    """The chosen builders (`chosen_names`), each with what to read from it (`resolve_spec`)."""
+    return [(resolve_spec(n, found[n], catalog, camera, instruction_key), found[n])
+            for n in chosen_names(requested, catalog, found)]
+
+
+def _has_instruction(found: FoundDataset) -> bool:
+    return bool(feats.instructions(open_builder(found.builder_dir).info.features))
 
 
 def check_keys(spec: DatasetSpec, builder: Any) -> None:
-    """A dataset must have its configured camera (an encoded image) and instruction (else a UserError)."""
+    """A dataset must have its camera (a 3-channel encoded image) and instruction (else a UserError)."""
     keys = feature_paths(builder.info.features)
-    for path in (spec.image_path, spec.instruction_path):
+    source = "manifests/openx.yaml" if spec.origin == "catalog" else "inferred or given"
+    for what, path in (("camera", spec.image_path), ("instruction", spec.instruction_path)):
         if path not in keys:
-            raise UserError(f"{spec.name}: feature {path} (from manifests/openx.yaml) is not in its features.json; "
+            raise UserError(f"{spec.name}: {what} feature {path} ({source}) is not in its features.json; "
                             f"it has: {', '.join(sorted(k for k in keys if k.startswith('steps/')))}")
     image = feature_at(builder.info.features, spec.image_path)
     if not isinstance(image, import_tfds().features.Image) or image.shape[-1] not in (1, 3, None):
-        raise UserError(f"{spec.name}: {spec.image_path} is not an RGB image feature ({type(image).__name__})")
+        raise UserError(f"{spec.name}: {spec.image_path} is not an RGB image feature ({type(image).__name__}); "
+                        f"cameras: {', '.join(feats.cameras(builder.info.features)) or 'none'}")

@@ -1,10 +1,11 @@
-"""One RLDS episode -> an Episode: the first non-empty instruction, K stored steps, only those images decoded.
+"""One RLDS episode -> an Episode: the first non-empty instruction, K stored steps, only those images decoded,
+and the action and state of those steps (RLDS: step t's action is the one taken at observation t).
 
 Why the reader parses records itself: an RLDS episode is one `tf.train.Example` holding every step's
-every feature (several cameras, depth, actions). A unit parses only the two features it needs (the
-primary camera's *encoded* image bytes and the instruction) using the builder's own `tf_example_spec`,
-picks the K stored steps with `storage_indices`, and decodes only those K images (JPEG decoding at
-reduced scale where PIL can).
+every feature (several cameras, depth, actions). A unit parses only the features it needs (the primary
+camera's *encoded* image bytes, the instruction, the action and the state) using the builder's own
+`tf_example_spec`, picks the K stored steps with `storage_indices`, and decodes only those K images (JPEG
+decoding at reduced scale where PIL can).
 """
 
 from __future__ import annotations
@@ -71,10 +72,26 @@ def shard_number(file_name: str) -> str:
     return m.group(1) if m else re.sub(r"[^A-Za-z0-9]+", "-", file_name)[-24:]
 
 
+def step_vectors(parsed: dict[str, np.ndarray], paths: list[str] | tuple[str, ...], num_steps: int
+                 ) -> np.ndarray | None:
+    """The per-step values of these leaves side by side, float32 [num_steps, D] (None without leaves)."""
+    if not paths:
+        return None
+    cols = []
+    for path in paths:
+        v = np.asarray(parsed[path])
+        if len(v) != num_steps:
+            raise DataError(f"{path} has {len(v)} steps, the camera {num_steps}")
+        cols.append(v.reshape(num_steps, -1).astype(np.float32))
+    return np.concatenate(cols, axis=1)
+
+
 def episode_from_features(
-    images: np.ndarray, instructions: np.ndarray, p: dict[str, Any], index_in_file: int
+    images: np.ndarray, instructions: np.ndarray, p: dict[str, Any], index_in_file: int,
+    action: np.ndarray | None = None, state: np.ndarray | None = None,
 ) -> Episode:
-    """One Episode from an episode's per-step encoded images and instruction values (DataError if bad)."""
+    """One Episode from an episode's per-step encoded images and instruction values (DataError if bad);
+    `action` / `state` (per step, [num_steps, D]) are kept at the stored steps."""
     stem = p["file"].rsplit("/", 1)[-1]
     key = make_key(SOURCE, p["dataset"], p["split"], f"{shard_number(stem)}-{index_in_file}")
     num_steps = len(images)
@@ -92,16 +109,23 @@ def episode_from_features(
             except DataError as exc:
                 raise DataError(f"step {s}: {exc}") from None
     frames = np.stack([cache[s] for s in idx.tolist()])
+    for name, values in (("action", action), ("state", state)):
+        if values is not None and len(values) != num_steps:
+            raise DataError(f"{name} has {len(values)} steps, the camera {num_steps}")
     return Episode(
-        key=key, source=SOURCE, dataset=p["dataset"], split=hash_split(key, p["val_fraction"]), caption=caption,
+        key=key, source=SOURCE, dataset=p["dataset"], split=hash_split(key, p["val_fraction"], p["split"]),
+        caption=caption,
         success=True, task=p["dataset"], frames=frames, frame_steps=idx.tolist(), num_steps=num_steps,
         fps=float(p["fps"]), embodiment=p["embodiment"], camera=p["image_key"],
         extra={"rlds_split": p["split"], "version": p["version"], "file": stem, "index_in_file": index_in_file,
                "instruction_path": p["instruction_path"]},
+        action=None if action is None else action[idx], state=None if state is None else state[idx],
     )
 
 
 def parse_spec(builder: Any, p: dict[str, Any]) -> dict[str, Any]:
-    """The tf.io parse spec of just the camera and instruction features (the builder's own spec)."""
+    """The tf.io parse spec of just the camera, instruction, action and state features (the builder's own)."""
     full = builder.info.features.tf_example_spec
-    return {k: full[k] for k in (f"steps/observation/{p['image_key']}", p["instruction_path"])}
+    keys = [f"steps/observation/{p['image_key']}", p["instruction_path"], *p.get("action_paths", ()),
+            *([p["state_path"]] if p.get("state_path") else [])]
+    return {k: full[k] for k in dict.fromkeys(keys)}

@@ -2,9 +2,10 @@
 
 Layout read: `DATA_DIR/<dataset>/<version>/` with `dataset_info.json`, `features.json` and TFRecord
 shards, opened with `tfds.builder_from_directory` (local paths and `gs://` alike). Which camera, where the
-instruction lives and how it is encoded come from the catalog (`catalog`); TFDS and TensorFlow access is
-in `builders`, one episode's conversion in `episodes`, `--list` in `listing`. Records are read in file
-order, so episode order and keys are deterministic.
+instruction lives and how it is encoded come from the catalog, else from features.json (`catalog`,
+`features`); each episode keeps its RLDS split unless `val_fraction` re-splits train by key hash. TFDS
+and TensorFlow access is in `builders`, one episode's conversion in `episodes`, `--list` in `listing`.
+Records are read in file order, so episode order and keys are deterministic.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from dataclasses import dataclass
 from vlcdata.core.errors import DataError
 from vlcdata.pipeline.units import UnitWriter, WorkUnit
 from vlcdata.sources.openx.builders import FoundDataset, import_tf, open_builder
-from vlcdata.sources.openx.catalog import DatasetSpec, check_keys
-from vlcdata.sources.openx.episodes import SOURCE, episode_from_features, parse_spec
+from vlcdata.sources.openx.catalog import DatasetSpec
+from vlcdata.sources.openx.episodes import SOURCE, episode_from_features, parse_spec, step_vectors
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,6 @@ class FilePlan:
 def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
     """One entry per TFRecord file of every split, in split then shard order (from dataset_info.json)."""
     builder = open_builder(found.builder_dir)
-    check_keys(spec, builder)
     plans = []
     for split in sorted(builder.info.splits.keys()):
         info = builder.info.splits[split]
@@ -47,7 +47,7 @@ class Options:
     frames: int = 48
     resolution: int = 224
     aspect: str = "crop"
-    val_fraction: float = 0.0
+    val_fraction: float = 0.0  # > 0: move this fraction of train episodes (by key hash) to val
 
 
 def unit_payload(p: FilePlan, s: DatasetSpec, opts: Options) -> dict:
@@ -57,7 +57,8 @@ def unit_payload(p: FilePlan, s: DatasetSpec, opts: Options) -> dict:
         "image_key": s.image_key, "instruction_path": s.instruction_path,
         "instruction_encoding": s.instruction_encoding, "channel_order": s.channel_order,
         "embodiment": s.embodiment, "fps": s.fps, "frames": opts.frames, "resolution": opts.resolution,
-        "aspect": opts.aspect, "val_fraction": opts.val_fraction,
+        "aspect": opts.aspect, "val_fraction": opts.val_fraction, "action_paths": list(s.action_paths),
+        "state_path": s.state_path,
     }
 
 
@@ -98,8 +99,11 @@ class OpenXSource:
                 break
             item = f"{p['dataset']}/{stem}#{i}"
             try:
-                ex = tf.io.parse_single_example(raw, spec)
-                ep = episode_from_features(ex[image_path].numpy(), ex[p["instruction_path"]].numpy(), p, i)
+                ex = {k: v.numpy() for k, v in tf.io.parse_single_example(raw, spec).items()}
+                steps = len(ex[image_path])
+                ep = episode_from_features(ex[image_path], ex[p["instruction_path"]], p, i,
+                                           action=step_vectors(ex, p["action_paths"], steps),
+                                           state=step_vectors(ex, [p["state_path"]] if p["state_path"] else [], steps))
             except tf.errors.OpError as exc:
                 writer.reject(item, f"unparseable episode ({type(exc).__name__})", dataset=p["dataset"])
             except DataError as exc:
