@@ -248,15 +248,35 @@ def test_reject_tags_reach_the_manifest(tmp_path):
     assert m["by_dataset"]["toy"]["rejected"] == 3 and m["by_dataset"]["toy"]["episodes"] == 12
 
 
-def test_card_declares_every_metadata_field_but_extra(make_episode):
+def test_card_declares_every_metadata_field(make_episode):
+    """Every Episode field; the optional action/state rows even where a sample has none (absent fields read as
+    null); `extra` only from the types the writer saw."""
     from vlcdata.formats.webdataset import metadata_features
 
     meta = make_episode(0).metadata()
-    assert [f["name"] for f in metadata_features()] == [k for k in meta if k != "extra"]
-    by_name = {f["name"]: f for f in metadata_features()}
+    assert "action" not in meta and "state" not in meta  # sources without them write what they always wrote
+    names = [f["name"] for f in metadata_features()]
+    assert names == [k for k in meta if k != "extra"][:13] + ["action", "state", "num_frames", "height", "width"]
+    by_name = {f["name"]: f for f in metadata_features({"struct": {"seed": "int64", "tags": {"list": "string"}}})}
     assert by_name["caption"] == {"name": "caption", "dtype": "string"}  # `str | None`
     assert by_name["frame_steps"] == {"name": "frame_steps", "sequence": "int64"}
+    assert by_name["action"] == {"name": "action", "sequence": {"sequence": "float64"}}
+    assert by_name["extra"] == {"name": "extra", "struct": [{"name": "seed", "dtype": "int64"},
+                                                             {"name": "tags", "sequence": "string"}]}
     assert by_name["fps"]["dtype"] == "float64" and by_name["success"]["dtype"] == "bool"
+
+
+def test_extra_types_merge_to_the_narrowest_common_type():
+    from vlcdata.formats.webdataset.schema import MIXED, feature, json_type, merge_types
+
+    a = json_type({"seed": 3, "noise": 0, "step": None, "tags": [], "sub": {"x": 1}})
+    b = json_type({"seed": 4, "noise": 0.5, "step": 7, "tags": ["t"], "sub": {"y": "s"}, "new": True})
+    t = merge_types(a, b)
+    assert t == {"struct": {"new": "bool", "noise": "float64", "seed": "int64", "step": "int64",
+                            "sub": {"struct": {"x": "int64", "y": "string"}}, "tags": {"list": "string"}}}
+    assert merge_types(json_type("a"), json_type(1)) == MIXED and feature("x", MIXED) is None
+    declared = feature("x", merge_types(t, json_type({"seed": "a"})))["struct"]
+    assert [f["name"] for f in declared] == ["new", "noise", "step", "sub", "tags"]  # mixed-type seed: undeclared
 
 
 def test_a_manifest_naming_an_unknown_storage_is_a_one_line_error(tmp_path):

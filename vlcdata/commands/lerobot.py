@@ -20,12 +20,13 @@ def ingest_lerobot(
     revision: str = typer.Option(None, "--revision", help="Hub revision (branch, tag such as v3.0, or commit)."),
     cache_dir: Path = typer.Option(None, "--cache-dir", help="Where Hub downloads go (default: the HF cache)."),
     camera: str = typer.Option(None, "--camera", help="Video/image feature key, e.g. observation.images.top "
-                               "(default: the first video feature)."),
+                               "(default: the first declared camera whose files exist, videos first)."),
     frames: int = typer.Option(48, "--frames", min=1, help="Stored frames per episode (K), uniform over it."),
     resolution: int = typer.Option(224, "--resolution", min=8, help="Stored frames are RESOLUTION x RESOLUTION."),
     aspect: str = typer.Option("crop", "--aspect", help="Non-square frames: crop (centre square) or pad (borders)."),
     val_fraction: float = typer.Option(0.0, "--val-fraction", min=0.0, max=1.0,
-                                       help="Move this fraction of the source's train episodes to split val."),
+                                       help="Re-split: move this fraction of the source's train episodes (by key "
+                                            "hash) to val. Default 0: info.json's splits are kept."),
     limit: int = typer.Option(None, "--limit", min=1, help="Only the first N episodes (try a large dataset)."),
     episodes_per_unit: int = typer.Option(50, "--episodes-per-unit", min=1, help="Episodes per work unit "
                                           "(resume grain; each unit writes its own shard/video)."),
@@ -38,10 +39,12 @@ def ingest_lerobot(
 ) -> None:
     """Convert a LeRobot dataset (codebase v2.0, v2.1 or v3.0) into video-caption episodes.
 
-    Each episode's task string becomes its caption; episodes the dataset marks as failed (a per-episode
-    success/is_success field, per-frame next.success never true, or this project's own flags) become
-    caption-less negatives. Only the --frames stored frames of --camera are decoded. Work units are
-    ranges of --episodes-per-unit episodes; an interrupted run resumes.
+    Each episode's instruction (its first task string that reads as one: annotations such as "valid" are
+    skipped) becomes its caption; episodes the dataset marks as failed (a per-episode success/is_success
+    field, per-frame next.success never true, or this project's own flags) become caption-less negatives.
+    Only the --frames stored frames of --camera are decoded; `action` and `observation.state` are kept
+    for them. Splits come from info.json. Work units are ranges of --episodes-per-unit episodes; an
+    interrupted run resumes.
 
     Examples:
 
@@ -52,6 +55,7 @@ def ingest_lerobot(
       vlcdata ingest lerobot --root data/mw-lerobot --format webdataset --out data/mw-wds
     """
     from vlcdata.commands.common import check_aspect, run_job
+    from vlcdata.core.splits import split_rule
     from vlcdata.dataset.summary import summary_text
     from vlcdata.formats.lerobot.reader import LeRobotEpisodes
     from vlcdata.pipeline.job import DatasetJob, frame_info
@@ -79,6 +83,7 @@ def ingest_lerobot(
     source = src.LeRobotSource(total, episodes_per_unit, payload)
     fingerprint = {"source": "lerobot", "origin": repo_id or origin, "revision": revision, "camera": eps.camera,
                    "frames": frames, "resolution": resolution, "aspect": aspect, "val_fraction": val_fraction,
+                   "split_rule": "kept (re-ingesting vlc output)" if eps.ours else split_rule(val_fraction),
                    "limit": limit, "episodes_per_unit": episodes_per_unit, "format": fmt}
     command = ("vlcdata ingest lerobot " + (f"--repo-id {repo_id}" if repo_id else f"--root {origin}")
                + (f" --revision {revision}" if revision else "") + f" --camera {eps.camera} --frames {frames} "

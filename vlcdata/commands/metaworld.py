@@ -63,6 +63,7 @@ def generate(
       vlcdata generate metaworld --tasks reach-v3 --successes 4 --failures 4 --format lerobot --out data/mw-lerobot
     """
     from vlcdata.commands.common import run_job
+    from vlcdata.core.splits import seeded_slots_rule
     from vlcdata.dataset.summary import summary_text
     from vlcdata.pipeline.job import DatasetJob, frame_info
     from vlcdata.sim import metaworld as sim
@@ -95,6 +96,7 @@ def generate(
                              split_name=split_name, per_unit=episodes_per_unit)
     fingerprint = {"source": "metaworld", "tasks": task_names, "successes": successes, "failures": failures,
                    **config, "val_fraction": val_fraction, "split_name": split_name,
+                   "split_rule": seeded_slots_rule(val_fraction, split_name),
                    "episodes_per_unit": episodes_per_unit, "format": fmt}
     command = (f"vlcdata generate metaworld --tasks {','.join(task_names)} --successes {successes} "
                f"--failures {failures} --noise {noise:g} --failure-steps {failure_steps} "

@@ -77,7 +77,9 @@ def render_card(manifest: dict[str, Any], has_sheet: bool) -> str:
                    f"last kept; `frame_steps` in each sample's JSON gives the original step), "
                    f"{fr.get('height')}x{fr.get('width')} RGB")
     out.append(f"- storage: {manifest['storage']}; splits: "
-               + ", ".join(f"{s} ({c['episodes']})" for s, c in manifest["by_split"].items()) + "\n")
+               + ", ".join(f"{s} ({c['episodes']})" for s, c in manifest["by_split"].items())
+               + (f"; split rule: {manifest['config']['split_rule']}" if manifest["config"].get("split_rule") else "")
+               + "\n")
     note = get_format(manifest["storage"]).card_note
     if note:
         out.append(note)

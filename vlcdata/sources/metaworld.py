@@ -8,6 +8,9 @@ only decides which episodes to generate and how to store them:
   (`sim.scene_seed`, streams SUCCESS / FAILURE) until the run's outcome matches the kind, so an episode's
   scene depends only on (base seed, task, kind, slot), never on the other tasks of the job.
 - Every stored frame is checked not to be all black (the GL failure mode).
+- Each stored frame keeps the action taken at its step (the expert's, or the random one a noisy expert
+  took; at the episode's last state, the one it would take next) and the env observation there (39-d:
+  hand, gripper, objects, goal) as the state.
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class Rollout:
     states: list[np.ndarray]  # physics state at each storage step
     success_flags: list[int]  # the simulator's info["success"] at each storage step (0 at step 0)
     success_step: int | None  # first step whose success flag is 1
+    actions: np.ndarray  # float32 [K, 4]: the action taken at each storage step (clipped to [-1, 1])
+    observations: np.ndarray  # float32 [K, 39]: the env observation at each storage step (the policy's input)
 
     @property
     def succeeded(self) -> bool:
@@ -69,15 +74,20 @@ def simulate(env: Any, policy: Any, task: str, seed: int, *, noise: float, rng: 
     """
     env.set_task(sim.seeded_task(env, task, seed))
     obs, _ = env.reset()
-    states, flags = [sim.physics_state(env)], [0]
-    first: int | None = None
-    for t in range(1, max_actions + 1):
+    states, flags, observations, actions = [sim.physics_state(env)], [0], [obs], []
+
+    def act(obs: np.ndarray) -> np.ndarray:
         action = policy.get_action(obs)
         explore, random_action = rng.random(), rng.uniform(-1.0, 1.0, size=np.shape(action))
-        if explore < noise:
-            action = random_action
+        return random_action if explore < noise else action
+
+    first: int | None = None
+    for t in range(1, max_actions + 1):
+        action = act(obs)
+        actions.append(action)
         obs, _, _, truncated, info = env.step(action)
         states.append(sim.physics_state(env))
+        observations.append(obs)
         flags.append(int(info["success"]))
         if first is None and flags[-1]:
             first = t
@@ -87,8 +97,12 @@ def simulate(env: Any, policy: Any, task: str, seed: int, *, noise: float, rng: 
     if success_tail is not None and first is not None:
         num_steps = max(i for i in range(first, len(flags)) if flags[i]) + 1
     steps = [int(s) for s in storage_indices(num_steps, frames)]
+    if len(actions) < num_steps:  # the last state: the action the (noisy) expert takes there, not applied
+        actions.append(act(obs))
     return Rollout(seed=seed, num_steps=num_steps, frame_steps=steps, states=[states[s] for s in steps],
-                   success_flags=[flags[s] for s in steps], success_step=first)
+                   success_flags=[flags[s] for s in steps], success_step=first,
+                   actions=np.clip(np.asarray([actions[s] for s in steps], np.float32), -1.0, 1.0),
+                   observations=np.asarray([observations[s] for s in steps], np.float32))
 
 
 # ---------------------------------------------------------------- work units
@@ -149,6 +163,7 @@ def generate_episode(task: str, kind: str, slot: int, split: str, cfg: dict[str,
             extra={"seed": seed, "slot": slot, "attempt": attempt, "kind": kind, "noise": noise,
                    "policy": type(policy).__name__, "success_step": roll.success_step,
                    "success_at_frames": roll.success_flags, "full_quality": renderer.full_quality},
+            action=roll.actions, state=roll.observations,
         )
         return episode, ""
     wanted = "successful expert run" if success else f"failing run at noise {noise:g}"

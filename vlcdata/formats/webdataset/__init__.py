@@ -72,6 +72,7 @@ def _validate(directory: Path, manifest: dict[str, Any], quiet: bool) -> list[st
 
 FORMAT = StorageFormat(
     name="webdataset", make_sink=_sink, sample_episodes=_sample, validate=_validate, card_header=card_header,
-    card_note="Each sample of a `{split}-NNNNNN.tar` shard is `KEY.json` (caption, success, task, frame_steps) "
-              "plus `KEY.f000.jpg` ... one JPEG per stored frame.\n",
+    card_note="Each sample of a `{split}-NNNNNN.tar` shard is `KEY.json` (caption, success, task, frame_steps; "
+              "where the source has them, `action` and `state`: one row per stored frame, the action taken at "
+              "that frame's step) plus `KEY.f000.jpg` ... one JPEG per stored frame.\n",
 )
