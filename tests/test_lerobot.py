@@ -31,11 +31,18 @@ PER_UNIT = 4
 
 
 def toy_episode(i: int):
-    """Episode i: every 5th in split val, odd ones failures (no caption), two captions."""
+    """Episode i: every 5th in split val, odd ones failures (no caption), two captions. Actions on even
+    episodes only and states 2 or 3 wide: the LeRobot writer pads to one width and records each one's."""
+    import dataclasses
+
     split = "val" if i % 5 == 4 else "train"
     caption = "Reach a goal" if i % 3 else "Push the puck"
-    return synthetic_episode(i, split=split, success=i % 2 == 0, num_frames=NUM_FRAMES, size=SIZE,
-                             task="reach-v3" if i % 3 else "push-v3", caption=caption)
+    ep = synthetic_episode(i, split=split, success=i % 2 == 0, num_frames=NUM_FRAMES, size=SIZE,
+                           task="reach-v3" if i % 3 else "push-v3", caption=caption)
+    t = np.arange(NUM_FRAMES, dtype=np.float32)
+    action = np.stack([i + 0.1 * t, -t, np.full_like(t, 0.5)], axis=1) if i % 2 == 0 else None
+    state = np.stack([t, np.full_like(t, i), *([np.ones_like(t)] if i % 3 else [])], axis=1)
+    return dataclasses.replace(ep, action=action, state=state)
 
 
 class ToyEpisodes(ListedUnits):
@@ -92,6 +99,8 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
     assert video["dtype"] == "video" and video["shape"] == [SIZE, SIZE, 3] and video["info"]["video.codec"] == "av1"
     for name in ("timestamp", "frame_index", "episode_index", "index", "task_index", "frame_step", "success"):
         assert name in info["features"]
+    assert info["features"]["action"] == {"dtype": "float32", "shape": [3], "names": None}
+    assert info["features"]["observation.state"] == {"dtype": "float32", "shape": [3], "names": None}
     # splits are contiguous ranges: train first, then val
     assert info["splits"] == {"train": "0:10", "val": "10:12"}
     for u in range(UNITS):
@@ -118,6 +127,12 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
         assert task_of[rows["task_index"][0]] == e["tasks"][0] == (ep.caption or ep.task)
         assert e["success"] == ep.success and e["negative"] == (ep.caption is None)
         assert rows["success"] == [ep.success] * NUM_FRAMES
+        # one row per stored frame; narrower (or no) rows zero-padded, the episode's own width recorded
+        width = 0 if ep.action is None else 3
+        assert e["vlc/action_dim"] == width and e["vlc/state_dim"] == ep.state.shape[1]
+        want_action = np.zeros((NUM_FRAMES, 3), np.float32) if ep.action is None else ep.action
+        assert np.array_equal(np.asarray(rows["action"], np.float32), want_action)
+        assert np.array_equal(np.asarray(rows["observation.state"], np.float32)[:, :ep.state.shape[1]], ep.state)
         row += NUM_FRAMES
     stats = json.loads((toy / "meta/stats.json").read_text())
     assert set(stats["observation.image"]) >= {"min", "max", "mean", "std", "count", "q01", "q50", "q99"}
@@ -128,6 +143,9 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
     assert np.allclose(np.ravel(stats["observation.image"]["max"]), pixels.max(axis=0))
     assert stats["observation.image"]["count"] == [12 * NUM_FRAMES]
     assert stats["frame_step"]["max"] == [2 * (NUM_FRAMES - 1)]
+    assert stats["action"]["max"] == [float(np.float32(10 + 0.1 * (NUM_FRAMES - 1))), 0.0, 0.5]  # per dimension
+    assert len(stats["observation.state"]["q50"]) == 3 and stats["observation.state"]["count"] == [96]
+    assert data.schema.field("action").type == pa.list_(pa.float32(), 3)
 
 
 def test_round_trip_through_the_reader(toy: Path) -> None:
@@ -143,6 +161,10 @@ def test_round_trip_through_the_reader(toy: Path) -> None:
                       "source", "embodiment", "camera", "group", "extra"):
             assert meta[field] == getattr(ep, field), field
         assert meta["num_frames"] == NUM_FRAMES and (meta["height"], meta["width"]) == (SIZE, SIZE)
+        vectors = eps.vectors(i, [0, 5, 7])  # each episode's own rows, without the padding
+        assert set(vectors) == ({"action", "state"} if ep.action is not None else {"state"})
+        for field, rows in vectors.items():
+            assert np.array_equal(rows, getattr(ep, field)[[0, 5, 7]]), field
         frames = eps.frames(i)
         assert frames.dtype == np.uint8 and frames.shape == (NUM_FRAMES, SIZE, SIZE, 3)
         err = np.abs(frames.astype(int) - ep.frames.astype(int)).mean(axis=(1, 2, 3))
@@ -232,6 +254,11 @@ def test_ingest_our_lerobot_output_back(toy: Path, tmp_path: Path) -> None:
         for field in ("caption", "success", "task", "split", "frame_steps", "num_steps"):
             assert stored.meta[field] == getattr(ep, field), field
         assert np.abs(stored.frames().astype(int) - ep.frames.astype(int)).mean() < 4
+        # action / state back to their own widths; an episode without actions writes no `action` member field
+        assert ("action" in stored.meta) == (ep.action is not None)
+        if ep.action is not None:
+            assert np.array_equal(np.asarray(stored.meta["action"], np.float32), ep.action)
+        assert np.array_equal(np.asarray(stored.meta["state"], np.float32), ep.state)
 
 
 def build_v21(root: Path, episodes: list[dict], fps: int = 15, size: tuple[int, int] = (24, 40)) -> None:

@@ -126,16 +126,25 @@ def test_stored_episodes_match_the_simulator(dataset: Path) -> None:
         env = sim.make_env(m["task"], seed)
         policy = sim.expert_policy(m["task"])
         obs, _ = env.reset()
-        flags, states = [0], [sim.physics_state(env)]
-        for _ in range(m["num_steps"] - 1):
+        flags, states, observations, actions = [0], [sim.physics_state(env)], [obs], []
+        for t in range(m["num_steps"]):
             action = policy.get_action(obs)
             explore, random_action = rng.random(), rng.uniform(-1, 1, size=4)
             if explore < m["extra"]["noise"]:
                 action = random_action
+            actions.append(action)
+            if t == m["num_steps"] - 1:
+                break  # the last state's action (what the expert does there) is recorded, not applied
             obs, _, _, _, info = env.step(action)
             flags.append(int(info["success"]))
             states.append(sim.physics_state(env))
+            observations.append(obs)
         assert [flags[s] for s in m["frame_steps"]] == m["extra"]["success_at_frames"]
+        # the action taken at each stored step and the observation there (the state), float32
+        want = np.clip(np.asarray([actions[s] for s in m["frame_steps"]]), -1, 1).astype(np.float32)
+        assert np.array_equal(np.asarray(m["action"], np.float32), want)
+        assert np.array_equal(np.asarray(m["state"], np.float32),
+                              np.asarray([observations[s] for s in m["frame_steps"]], np.float32))
         assert max(flags) == int(m["success"])
         with sim.FrameRenderer(env, size=64) as renderer:
             last = renderer.render_state(states[-1]).astype(int)
