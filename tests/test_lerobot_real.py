@@ -39,6 +39,8 @@ for e in range(ds.num_episodes):
                 "frame_index": [int(it["frame_index"]) for it in items],
                 "episode_of_items": [int(it["episode_index"]) for it in items],
                 "frame_step": [int(it["frame_step"]) for it in items],
+                "action": [it["action"].tolist() for it in items],
+                "state": [it["observation.state"].tolist() for it in items],
                 "success": [bool(it["success"]) for it in items], "key": row["vlc/key"]})
     frames.append(np.stack([(it[key].numpy() * 255).round().astype(np.uint8).transpose(1, 2, 0) for it in items]))
 np.save(out + ".npy", np.stack(frames))
@@ -73,23 +75,65 @@ def test_real_lerobot_reader_loads_our_output(tmp_path: Path) -> None:
         assert e["frame_index"] == list(range(NUM_FRAMES))
         assert e["episode_of_items"] == [e["episode_index"]] * NUM_FRAMES
         assert e["frame_step"] == ep.frame_steps and e["success"] == [ep.success] * NUM_FRAMES
+        # the action taken at each stored frame and the state there, padded to the dataset's one width
+        action = np.zeros((NUM_FRAMES, 3), np.float32) if ep.action is None else ep.action
+        assert np.array_equal(np.asarray(e["action"], np.float32), action)
+        state = np.asarray(e["state"], np.float32)
+        assert np.array_equal(state[:, :ep.state.shape[1]], ep.state) and not state[:, ep.state.shape[1]:].any()
         decoded = frames[e["episode_index"]].astype(int)
         err = np.abs(decoded - ep.frames.astype(int)).mean(axis=(1, 2, 3))
         assert err.max() < 3, (e["key"], err)  # the right frame (neighbours differ by 5 levels), pixel-close
 
 
-def test_lerobot_doctor_finds_no_format_problem(tmp_path: Path) -> None:
-    root = tmp_path / "toy"
-    write_toy(root, workers=0)
+def doctor(root: Path) -> dict[str, dict]:
+    """lerobot-doctor's checks of a dataset, by name."""
     res = subprocess.run([str(VENV / "bin/lerobot-doctor"), "check", "--json", str(root)], capture_output=True,
                          text=True, env=_env(), timeout=600)
     report = json.loads(res.stdout[res.stdout.index("{"):])
-    assert report["codebase_version"] == "v3.0" and report["total_episodes"] == len(expected_episodes())
-    checks = {c["name"]: c for c in report["checks"]}
-    # The other checks judge policy-training fitness (no action features: a video-caption dataset has none).
+    assert report["codebase_version"] == "v3.0"
+    return {c["name"]: c for c in report["checks"]}
+
+
+def test_lerobot_doctor_finds_no_failure(tmp_path: Path) -> None:
+    root = tmp_path / "toy"
+    write_toy(root, workers=0)
+    checks = doctor(root)
     for name in ("Metadata & Format Compliance", "Temporal Consistency", "Video Integrity", "Feature Consistency",
                  "Portability"):
         assert checks[name]["severity"] == "PASS", (name, checks[name]["messages"])
+    # training readiness: actions found (WARNs remain for 8-frame episodes, which a K-frame dataset is)
+    assert not [c for c in checks.values() if c["severity"] == "FAIL"], checks
+    assert any("Action features found" in m["message"] for m in checks["Training Readiness"]["messages"])
+
+
+def test_metaworld_lerobot_output_has_actions_the_real_reader_returns(tmp_path: Path) -> None:
+    """The generator's LeRobot output: actions and states on every stored frame, lerobot-doctor finds no FAIL,
+    and the real reader returns the rows the generator recorded."""
+    from typer.testing import CliRunner
+
+    from vlcdata.cli import app
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
+
+    root = tmp_path / "mw"
+    res = CliRunner().invoke(app, ["generate", "metaworld", "--tasks", "reach-v3", "--successes", "2", "--failures",
+                                   "1", "--frames", "8", "--resolution", "64", "--failure-steps", "40",
+                                   "--workers", "0", "--format", "lerobot", "--out", str(root), "--quiet"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["features"]["action"]["shape"] == [4] and info["features"]["observation.state"]["shape"] == [39]
+    assert not [c for c in doctor(root).values() if c["severity"] == "FAIL"]
+    script = tmp_path / "read.py"
+    script.write_text(READ)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real")],
+                         capture_output=True, text=True, env=_env(), timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads((tmp_path / "real.json").read_text())
+    ours = LeRobotEpisodes(root)
+    for e in got["episodes"]:
+        want = ours.vectors(e["episode_index"], range(8))
+        assert np.array_equal(np.asarray(e["action"], np.float32), want["action"])
+        assert np.array_equal(np.asarray(e["state"], np.float32), want["state"])
+        assert np.abs(want["action"]).max() <= 1 and np.abs(want["action"]).max() > 0
 
 
 MAKE_REAL = r"""
