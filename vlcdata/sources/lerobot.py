@@ -142,6 +142,9 @@ class LeRobotSource:
             except (DataError, ValueError) as exc:
                 writer.reject(f"episode {i}", str(exc))
                 continue
+            except (KeyError, TypeError, IndexError) as exc:  # a malformed metadata row: a rerun would repeat it
+                writer.reject(f"episode {i}", f"malformed episode metadata ({type(exc).__name__}: {exc})")
+                continue
             writer.add(episode)
 
 

@@ -194,9 +194,9 @@ class LeRobotEpisodes:
         if self.v3:
             k = f"videos/{camera}"
             if f"{k}/chunk_index" not in row:
-                raise DataError(f"episodes metadata has no {k}/chunk_index")
-            rel = self._video_path.render(video_key=camera, chunk_index=row[f"{k}/chunk_index"],
-                                          file_index=row[f"{k}/file_index"])
+                raise DataError(f"episodes metadata has no {k}/chunk_index")  # no video of this camera
+            rel = self._video_path.render(video_key=camera, chunk_index=row.get(f"{k}/chunk_index"),
+                                          file_index=row.get(f"{k}/file_index"))
             start = row.get(f"{k}/from_timestamp") or 0.0
             if not isinstance(start, int | float):
                 raise DataError(f"{k}/from_timestamp {start!r} is not a number")

@@ -1,0 +1,263 @@
+"""LeRobot datasets as other projects publish them: the quirks of NVIDIA GR00T's v2.0 sample data (a declared
+camera that is not on disk, float fps, no frame_index column, "valid" beside the instruction, `splits` naming
+100 episodes for 5), and broken metadata (zero-byte or invalid JSON, hostile path templates). Every defect is
+one `error:` line (exit 2) or one rejected episode with its reason; never a traceback."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from vlcdata.cli import app
+from vlcdata.dataset.manifest import read_manifest
+from vlcdata.formats.lerobot.reader import LeRobotEpisodes
+from vlcdata.formats.lerobot.video import VideoEncoder
+from vlcdata.formats.webdataset.reader import iter_stored
+
+MISSING, PRESENT = "observation.images.egoview", "observation.images.ego_view"
+LENGTHS = [12, 9, 15]
+INSTRUCTIONS = ["pick the pear from the counter and place it in the plate",
+                "pick the salt from the counter and place it in the plate",
+                "pick the cupcake from the counter and place it in the plate"]
+
+
+def colour(e: int, t: int) -> tuple[int, int, int]:
+    return 40 + 60 * e, 20 + 10 * t, 200 - 8 * t
+
+
+def action(e: int, t: int) -> list[float]:
+    return [e + 0.5, t / 4, -1.0]
+
+
+def state(e: int, t: int) -> list[float]:
+    return [t * 0.25, float(e), 2.0, -0.5]
+
+
+def build_groot_like(root: Path) -> Path:
+    """A v2.0 dataset laid out as GR00T's demo_data/robot_sim.PickNPlace: two declared cameras of which only
+    the second has videos, fps 20.0, float64 action/state, no frame_index, tasks [instruction, "valid"]."""
+    (root / "meta").mkdir(parents=True)
+    video = {"dtype": "video", "names": ["height", "width", "channel"],
+             "video_info": {"video.fps": 20.0, "video.codec": "h264", "video.pix_fmt": "yuv420p"}}
+    info = {
+        "codebase_version": "v2.0", "robot_type": "GR1ArmsOnly", "total_episodes": 3, "total_frames": sum(LENGTHS),
+        "total_tasks": 4, "total_videos": 2, "total_chunks": 0, "chunks_size": 1000, "fps": 20.0,
+        "splits": {"train": "0:100"},
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "features": {
+            MISSING: {**video, "shape": [80, 128, 3]}, PRESENT: {**video, "shape": [32, 32, 3]},
+            "observation.state": {"dtype": "float64", "shape": [4], "names": [f"motor_{i}" for i in range(4)]},
+            "action": {"dtype": "float64", "shape": [3], "names": [f"motor_{i}" for i in range(3)]},
+            "timestamp": {"dtype": "float64", "shape": [1]},
+            "annotation.human.validity": {"dtype": "int64", "shape": [1]},
+            "task_index": {"dtype": "int64", "shape": [1]}, "episode_index": {"dtype": "int64", "shape": [1]},
+            "index": {"dtype": "int64", "shape": [1]},
+        },
+    }
+    (root / "meta/info.json").write_text(json.dumps(info, indent=4))
+    (root / "meta/tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in
+                                                   enumerate(["pick the squash", "valid", "pick the bar"])))
+    (root / "meta/episodes.jsonl").write_text("".join(
+        json.dumps({"episode_index": e, "tasks": [INSTRUCTIONS[e], "valid"] if e != 1 else ["valid", INSTRUCTIONS[e]],
+                    "length": n}) + "\n" for e, n in enumerate(LENGTHS)))
+    index = 0
+    for e, n in enumerate(LENGTHS):
+        path = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table({
+            "observation.state": pa.array([state(e, t) for t in range(n)], pa.list_(pa.float64())),
+            "action": pa.array([action(e, t) for t in range(n)], pa.list_(pa.float64())),
+            "timestamp": pa.array(np.arange(n) / 20.0, pa.float64()),
+            "annotation.human.validity": pa.array([1] * n, pa.int64()),
+            "task_index": pa.array([0] * n, pa.int64()), "episode_index": pa.array([e] * n, pa.int64()),
+            "index": pa.array(range(index, index + n), pa.int64()),
+        }), path)
+        index += n
+        frames = np.zeros((n, 32, 32, 3), np.uint8)
+        for t in range(n):
+            frames[t] = colour(e, t)
+        enc = VideoEncoder(root / f"videos/chunk-000/{PRESENT}/episode_{e:06d}.mp4", 20, codec="libx264", gop=4)
+        enc.add(frames)
+        enc.close()
+    return root
+
+
+@pytest.fixture(scope="module")
+def groot(tmp_path_factory) -> Path:
+    return build_groot_like(tmp_path_factory.mktemp("groot") / "robot_sim.PickNPlace")
+
+
+def ingest(*args: str):
+    return CliRunner().invoke(app, ["ingest", "lerobot", *args])
+
+
+def one_line_error(res, message: str) -> None:
+    assert res.exit_code == 2, res.output
+    assert res.output.startswith("error: ") and res.output.count("\n") == 1, res.output
+    assert message in res.output and "Traceback" not in res.output, res.output
+
+
+def test_reader_reads_the_gr00t_layout(groot: Path) -> None:
+    eps = LeRobotEpisodes(groot)
+    assert eps.camera == PRESENT  # the first declared camera whose files exist
+    assert len(eps) == 3 and eps.fps == 20.0
+    metas = [eps.meta(i) for i in range(3)]
+    assert [m["caption"] for m in metas] == INSTRUCTIONS  # "valid" is an annotation, wherever it is listed
+    assert [m["split"] for m in metas] == ["train"] * 3  # "0:100" for 3 episodes
+    assert metas[1]["extra"]["tasks"] == ["valid", INSTRUCTIONS[1]]
+    got = eps.vectors(2, [14, 0, 7])  # file order is frame order without a frame_index column
+    assert got["action"].tolist() == [action(2, t) for t in (14, 0, 7)]
+    assert got["state"].tolist() == [state(2, t) for t in (14, 0, 7)]
+    frames = eps.frames(2, [14, 0])
+    assert np.abs(frames.reshape(2, -1, 3).mean(1) - [colour(2, 14), colour(2, 0)]).max() < 8
+
+
+def test_ingest_without_camera_takes_the_camera_that_is_there(groot: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    res = ingest("--root", str(groot), "--out", str(out), "--frames", "5", "--resolution", "16", "--workers", "0",
+                 "--format", "lerobot", "--quiet")
+    assert res.exit_code == 0, res.output
+    m = read_manifest(out)
+    assert m["totals"]["episodes"] == 3 and m["rejected"] == [] and m["config"]["camera"] == PRESENT
+    assert m["config"]["split_rule"] == "source"
+    got = LeRobotEpisodes(out)
+    for i in range(3):
+        meta = got.meta(i)
+        e = meta["extra"]["lerobot_episode_index"]
+        steps = np.round(np.linspace(0, LENGTHS[e] - 1, 5)).astype(int).tolist()
+        assert meta["caption"] == INSTRUCTIONS[e] and meta["fps"] == 20.0 and meta["frame_steps"] == steps
+        vectors = got.vectors(i, range(5))
+        assert vectors["action"].tolist() == [action(e, t) for t in steps]
+        assert vectors["state"].tolist() == [state(e, t) for t in steps]
+
+
+def test_camera_choices_and_a_camera_without_files(groot: Path, tmp_path: Path) -> None:
+    res = ingest("--root", str(groot), "--out", str(tmp_path / "a"), "--camera", "observation.images.front")
+    one_line_error(res, f"no camera 'observation.images.front'; choose one of {MISSING}, {PRESENT} "
+                        f"(with files on disk: {PRESENT})")
+    # naming the declared-but-absent camera: every episode rejected with the missing file named, one line
+    res = ingest("--root", str(groot), "--out", str(tmp_path / "b"), "--camera", MISSING, "--workers", "0",
+                 "--quiet")
+    assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+    assert "3 of 3 items were bad" in res.output and "video file missing" in res.output
+
+
+def _broken(groot: Path, tmp_path: Path, rel: str, content: str | bytes) -> Path:
+    root = tmp_path / "broken"
+    shutil.copytree(groot, root)
+    path = root / rel
+    path.write_bytes(content.encode() if isinstance(content, str) else content)
+    return root
+
+
+def _info_with(groot: Path, **changes) -> str:
+    info = json.loads((groot / "meta/info.json").read_text())
+    return json.dumps({**info, **changes})
+
+
+@pytest.mark.parametrize("rel,content,message", [
+    ("meta/info.json", b"", "meta/info.json: empty file (not JSON)"),
+    ("meta/info.json", '{"fps": 20.0,', "meta/info.json: not valid JSON (Expecting property name"),
+    ("meta/info.json", "[1, 2]", "meta/info.json: not a JSON object"),
+    ("meta/episodes.jsonl", b"", "meta/episodes.jsonl: empty file (no JSON lines)"),
+    ("meta/episodes.jsonl", '{"episode_index": 0, "length": 4}\n{"episode_index": 1,\n',
+     "meta/episodes.jsonl line 2: not valid JSON"),
+    ("meta/episodes.jsonl", '{"episode_index": 0}\n', "meta/episodes.jsonl line 1: length None is not a frame count"),
+    ("meta/episodes.jsonl", '{"episode_index": 0, "length": 3, "tasks": [1]}\n', "tasks [1] is not a list of strings"),
+    ("meta/episodes.jsonl", '{"episode_index": 0, "length": 3, "task_index": 0}\n',
+     "meta/tasks.jsonl: empty file (no JSON lines)"),  # with tasks.jsonl emptied below
+])
+def test_broken_metadata_is_one_error_line(groot: Path, tmp_path: Path, rel: str, content, message: str) -> None:
+    root = _broken(groot, tmp_path, rel, content)
+    if "task_index" in str(content):
+        (root / "meta/tasks.jsonl").write_bytes(b"")
+    one_line_error(ingest("--root", str(root), "--out", str(tmp_path / "o")), message)
+
+
+@pytest.mark.parametrize("changes,message", [
+    ({"fps": "twenty"}, "fps must be a positive number, got 'twenty'"),
+    ({"fps": 0}, "fps must be a positive number, got 0"),
+    ({"chunks_size": 0}, "chunks_size must be a positive integer, got 0"),
+    ({"features": []}, "`features` must map feature names to objects"),
+    ({"splits": {"train": "0-100"}}, "split 'train' range '0-100' is not START:STOP"),
+    ({"splits": {"../x": "0:3"}}, "split name '../x' must be letters, digits, _ or -"),
+    ({"data_path": "/etc/episode_{episode_index:06d}.parquet"}, "must be a relative path under the dataset root"),
+    ({"video_path": "../{video_key}/episode_{episode_index:06d}.mp4"}, "must be a relative path under the dataset"),
+    ({"data_path": "data/{episode_index.real}.parquet"}, "placeholder {episode_index.real} is not one of "
+                                                         "{episode_chunk}, {episode_index}"),
+    ({"data_path": "data/{episode_index[0]}.parquet"}, "placeholder {episode_index[0]} is not one of"),
+    ({"data_path": "data/{0}.parquet"}, "placeholder {0} is not one of"),
+    ({"data_path": "data/{}.parquet"}, "placeholder {} is not one of"),
+    ({"data_path": "data/{root}.parquet"}, "placeholder {root} is not one of"),
+    ({"data_path": "data/{episode_index!r}.parquet"}, "{episode_index} may only carry an integer width"),
+    ({"data_path": "data/{episode_index:>{episode_chunk}}.parquet"}, "may only carry an integer width"),
+    ({"data_path": "data/{episode_index:06d.parquet"}, "data_path 'data/{episode_index:06d.parquet'"),
+    ({"video_path": "videos/episode_{episode_index:06d}.mp4"}, "lacks {video_key}"),
+    ({"video_path": "videos/{video_key:>9}/{episode_index}.mp4"}, "{video_key} may only carry an integer width"),
+])
+def test_bad_info_fields_and_templates_are_one_error_line(groot: Path, tmp_path: Path, changes, message) -> None:
+    root = _broken(groot, tmp_path, "meta/info.json", _info_with(groot, **changes))
+    one_line_error(ingest("--root", str(root), "--out", str(tmp_path / "o")), message)
+
+
+def test_a_camera_key_that_leaves_the_root_rejects_its_episodes(groot: Path, tmp_path: Path) -> None:
+    """A feature key is data: rendered into video_path it must still stay under the root."""
+    info = json.loads((groot / "meta/info.json").read_text())
+    info["features"] = {"../../../etc": info["features"][PRESENT], **info["features"]}
+    root = _broken(groot, tmp_path, "meta/info.json", json.dumps(info))
+    eps = LeRobotEpisodes(root)
+    assert eps.camera == PRESENT  # not a camera whose files exist
+    res = ingest("--root", str(root), "--camera", "../../../etc", "--out", str(tmp_path / "o"), "--workers", "0",
+                 "--max-bad", "1", "--quiet")
+    assert res.exit_code == 0, res.output
+    m = read_manifest(tmp_path / "o")
+    assert m["totals"]["episodes"] == 0
+    assert [r["reason"] for r in m["rejected"]] == [
+        f"path 'videos/chunk-000/../../../etc/episode_00000{i}.mp4' is not under the dataset root" for i in range(3)]
+
+
+def test_v3_defects(tmp_path: Path) -> None:
+    """v3.0 as written by this project, then damaged: a zero-byte episodes parquet is one error line; an
+    episode whose data chunk index is not an index is rejected with that reason; an empty dataset stays
+    the clean error it was."""
+    from test_lerobot import write_toy
+
+    toy = tmp_path / "toy"
+    write_toy(toy)
+    zero = tmp_path / "zero"
+    shutil.copytree(toy, zero)
+    (zero / "meta/episodes/chunk-000/file-000.parquet").write_bytes(b"")
+    one_line_error(ingest("--root", str(zero), "--out", str(tmp_path / "o1")), "unreadable parquet")
+
+    bad = tmp_path / "bad"
+    shutil.copytree(toy, bad, ignore=shutil.ignore_patterns(".vlcdata", "manifest.json"))
+    path = bad / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    chunks = table.column("data/chunk_index").to_pylist()
+    chunks[2] = -1
+    table = table.set_column(table.column_names.index("data/chunk_index"), "data/chunk_index",
+                             pa.array(chunks, pa.int64()))
+    pq.write_table(table, path)
+    out = tmp_path / "o2"
+    res = ingest("--root", str(bad), "--out", str(out), "--workers", "0", "--frames", "8", "--resolution", "64",
+                 "--quiet")
+    assert res.exit_code == 0, res.output
+    m = read_manifest(out)
+    assert m["rejected"] == [{"unit": "episodes-000000-000012", "item": "episode 2",
+                              "reason": "chunk_index -1 is not a non-negative integer"}]
+    assert m["totals"]["episodes"] == 11
+    keys = [ep.key for s in m["shards"] for ep in iter_stored(out / s["file"])]
+    assert len(keys) == 11
+
+    empty = tmp_path / "empty"
+    shutil.copytree(toy, empty)
+    shutil.rmtree(empty / "meta/episodes")
+    one_line_error(ingest("--root", str(empty), "--out", str(tmp_path / "o3")), "no meta/episodes/chunk-*/file-*")
