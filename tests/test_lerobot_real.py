@@ -182,6 +182,8 @@ def test_ingest_a_dataset_written_by_real_lerobot(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     eps = LeRobotEpisodes(out)
     assert len(eps) == 3
+    assert not [c for c in doctor(out).values() if c["severity"] == "FAIL"]  # the source's actions carried over
+    assert all(eps.vectors(i, range(8))["action"].shape == (8, 2) for i in range(3))
     lengths = [20, 12, 30]
     for i in range(3):
         meta = eps.meta(i)
