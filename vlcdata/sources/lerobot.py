@@ -67,9 +67,22 @@ def download(repo_id: str, revision: str | None = None, cache_dir: Path | None =
     root = _snapshot(repo_id, revision, cache_dir, ["meta/*", "README.md"])
     if not (root / fmt.INFO).is_file():
         raise UserError(f"{repo_id} on the Hugging Face Hub has no {fmt.INFO}: not a LeRobot dataset")
-    cam = choose_camera(read_info(root), camera, repo_id)
+    cam = choose_camera(read_info(root), camera, repo_id, None if camera else _hub_has_videos(repo_id, revision))
     return _snapshot(repo_id, revision, cache_dir, ["meta/*", "README.md", "data/*", f"videos/{cam}/*",
                                                     f"videos/*/{cam}/*"])
+
+
+def _hub_has_videos(repo_id: str, revision: str | None) -> Any:
+    """`has_files` for choosing the default camera on the Hub: whether the repo lists videos of it (None when
+    the listing is unavailable, e.g. offline: the declared order decides)."""
+    try:
+        from huggingface_hub import HfApi
+
+        files = HfApi().list_repo_files(repo_id, repo_type="dataset", revision=revision)
+    except Exception:  # noqa: BLE001 - offline, auth, rate limits: fall back to the declared order
+        return None
+    dirs = {part for f in files if f.startswith("videos/") for part in f.split("/")[1:-1]}
+    return lambda cam: cam in dirs
 
 
 def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:

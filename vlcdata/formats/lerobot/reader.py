@@ -75,8 +75,9 @@ def instruction_of(tasks: list[str]) -> str:
     """The episode's instruction among its task strings: real datasets list annotations beside it (GR00T:
     ["pick the pear ...", "valid"]). The first with several words, else the first that is not a label."""
     tasks = [t for t in tasks if t.strip()]
-    return next((t for t in tasks if len(t.split()) > 1), next((t for t in tasks if t.strip().lower()
-                                                                not in LABEL_TASKS), ""))
+    sentences = [t for t in tasks if len(t.split()) > 1]
+    words = [t for t in tasks if t.strip().lower() not in LABEL_TASKS]
+    return (sentences or words or [""])[0]
 
 
 class LeRobotEpisodes:

@@ -86,7 +86,9 @@ def _infer(name: str, found: FoundDataset, builder: Any, camera: str | None, ins
     info = builder.info
     return DatasetSpec(
         name=name, version=found.version, image_key=cams[0] if cams else "", instruction_path=path,
-        instruction_encoding=enc, channel_order="rgb", embodiment="unknown", fps=0.0, language_subset=True,
+        instruction_encoding=enc, channel_order="rgb", embodiment="unknown",
+        fps=0.0,  # unknown: an RLDS builder records no control rate (a catalog entry gives it)
+        language_subset=True,
         citation=str(getattr(info, "citation", "") or "").strip(), url=str(getattr(info, "homepage", "") or ""),
         license="see the dataset's own terms", origin="inferred")
 
