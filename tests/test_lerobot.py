@@ -333,8 +333,11 @@ def test_user_mistakes_are_one_line_errors(toy: Path, tmp_path: Path) -> None:
     res = _run("ingest", "lerobot", "--root", str(toy), "--camera", "observation.images.nope",
                "--out", str(tmp_path / "x"))
     assert res.exit_code == 2 and "no camera 'observation.images.nope'" in res.output
-    res = _run("ingest", "lerobot", "--root", str(tmp_path), "--out", str(tmp_path / "x"))
+    (tmp_path / "plain").mkdir()
+    res = _run("ingest", "lerobot", "--root", str(tmp_path / "plain"), "--out", str(tmp_path / "x"))
     assert res.exit_code == 2 and "not a LeRobot dataset" in res.output
+    res = _run("ingest", "lerobot", "--root", str(tmp_path), "--out", str(tmp_path / "x"))  # --out inside --root
+    assert res.exit_code == 2 and "lies inside the input --root" in res.output
     os.environ["HF_HUB_OFFLINE"] = "1"
     res = _run("ingest", "lerobot", "--repo-id", "lerobot/definitely-not-cached-here", "--out", str(tmp_path / "y"))
     assert res.exit_code == 2 and "cannot download lerobot/definitely-not-cached-here" in res.output

@@ -3,13 +3,24 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from vlcdata.core.errors import UserError
 from vlcdata.core.frames import ASPECTS
-from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
+
+if TYPE_CHECKING:
+    from vlcdata.pipeline.job import DatasetJob
+
+BOUND_HELP = ("Change a bound on untrusted input, NAME=VALUE (repeatable; 64M, 1G, 2e9 accepted), e.g. "
+              "--bound tar_member_bytes=1G. Names: pickle_bytes, pickle_array_bytes, pickle_nodes, pickle_depth, "
+              "item_seconds, tar_member_bytes, image_pixels, json_bytes, json_depth, json_number_digits "
+              "(defaults: docs/design.md).")
+
+
+def bound_option() -> Any:
+    return typer.Option(None, "--bound", help=BOUND_HELP)
 
 
 def check_aspect(aspect: str) -> None:
@@ -23,6 +34,7 @@ def run_job(job: DatasetJob) -> dict[str, Any]:
     and a rerun resumes.
     """
     from vlcdata.dataset.card import write_card
+    from vlcdata.pipeline.job import RunFailed, write_dataset
 
     try:
         return write_dataset(replace(job, post_steps=(*job.post_steps, write_card)))

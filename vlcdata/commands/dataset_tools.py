@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from vlcdata.commands.common import bound_option
 from vlcdata.core.errors import cli_errors
 
 
@@ -14,8 +15,11 @@ from vlcdata.core.errors import cli_errors
 def validate(
     directory: Path = typer.Argument(..., help="Dataset directory (holds manifest.json)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    bound: list[str] = bound_option(),
 ) -> None:
-    """Re-read every shard: checksums, sizes, episode counts, and that every frame decodes.
+    """Re-read every shard, strictly: checksums, sizes, episode counts, every episode's metadata against the
+    Episode record, frame counts and sizes against the manifest, that every frame decodes, and that no file
+    the manifest does not list sits beside the shards.
 
     Exit 1 with a one-line reason per problem on any mismatch.
 
@@ -23,9 +27,10 @@ def validate(
 
       vlcdata validate data/mw50
     """
+    from vlcdata.core.limits import parse_limits
     from vlcdata.dataset.validate import validate_dataset
 
-    problems = validate_dataset(directory, quiet=quiet)
+    problems = validate_dataset(directory, quiet=quiet, limits=parse_limits(bound))
     if problems:
         for p in problems:
             typer.echo(f"invalid: {p}", err=True)

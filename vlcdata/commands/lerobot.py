@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from vlcdata.commands.common import bound_option
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.formats import check_format
 
@@ -33,7 +34,9 @@ def ingest_lerobot(
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", min=0, help="Worker processes (0: run inline)."),
     max_bad: float = typer.Option(0.25, "--max-bad", min=0.0, max=1.0,
                                   help="Fail the run when more than this fraction of episodes is unreadable."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing different dataset at --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing different dataset at --out "
+                                   "(only a directory a vlcdata run wrote)."),
+    bound: list[str] = bound_option(),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
 ) -> None:
     """Convert a LeRobot dataset (codebase v2.0, v2.1 or v3.0) into video-caption episodes.
@@ -52,21 +55,23 @@ def ingest_lerobot(
       vlcdata ingest lerobot --root data/mw-lerobot --format webdataset --out data/mw-wds
     """
     from vlcdata.commands.common import check_aspect, run_job
+    from vlcdata.core.limits import parse_limits
     from vlcdata.dataset.summary import summary_text
     from vlcdata.formats.lerobot.reader import LeRobotEpisodes
     from vlcdata.pipeline.job import DatasetJob, frame_info
+    from vlcdata.pipeline.outdir import check_inputs
     from vlcdata.sources import lerobot as src
 
     if (root is None) == (repo_id is None):
         raise UserError("give exactly one of --root (a local dataset) or --repo-id (a Hub dataset)")
     check_aspect(aspect)
+    limits = parse_limits(bound)
     check_format(fmt, resolution)
     if root is not None:
         if not root.is_dir():
             raise UserError(f"--root {root} is not a directory")
         root, name, origin = root.resolve(), root.resolve().name, str(root.resolve())
-        if out.resolve() == root:
-            raise UserError("--out must differ from --root")
+        check_inputs(out, [("--root", root)])
     else:
         root = src.download(repo_id, revision, cache_dir, camera)
         name, origin = repo_id.split("/")[-1], f"https://huggingface.co/datasets/{repo_id}"
@@ -90,6 +95,7 @@ def ingest_lerobot(
         frame_info=frame_info(frames, resolution),
         sources={f"lerobot/{name}": src.source_info(eps, origin)}, workers=workers, max_bad=max_bad,
         overwrite=overwrite, quiet=quiet, desc="lerobot units",
+        inputs=(("--root" if repo_id is None else "--repo-id", root),), limits=limits,
     )
     manifest = run_job(job)
     if not quiet:

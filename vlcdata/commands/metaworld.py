@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from vlcdata.commands.common import bound_option
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.formats import check_format
 
@@ -44,7 +45,9 @@ def generate(
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Worker processes (0: run inline)."),
     engine: str = typer.Option("local", "--engine", help="local (process pool) or ray (the same units on Ray)."),
     ray_address: str = typer.Option(None, "--ray-address", help="Ray cluster address (with --engine ray)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing different dataset at --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing different dataset at --out "
+                                   "(only a directory a vlcdata run wrote)."),
+    bound: list[str] = bound_option(),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar or summary."),
 ) -> None:
     """Generate Meta-World videos: expert successes (captioned) and noisy-expert failures (no caption).
@@ -63,6 +66,7 @@ def generate(
       vlcdata generate metaworld --tasks reach-v3 --successes 4 --failures 4 --format lerobot --out data/mw-lerobot
     """
     from vlcdata.commands.common import run_job
+    from vlcdata.core.limits import parse_limits
     from vlcdata.dataset.summary import summary_text
     from vlcdata.pipeline.job import DatasetJob, frame_info
     from vlcdata.sim import metaworld as sim
@@ -107,6 +111,7 @@ def generate(
         out_dir=out, source=source, units=source.plan(), fingerprint=fingerprint, command=command, storage=fmt,
         frame_info=frame_info(frames, resolution), sources={"metaworld": SOURCE_INFO}, workers=workers,
         engine=engine, ray_address=ray_address, overwrite=overwrite, quiet=quiet, desc="metaworld units",
+        limits=parse_limits(bound),
     )
     manifest = run_job(job)
     missing = Counter(r["item"].split("/slot")[0] for r in manifest["rejected"])

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from vlcdata.commands.common import bound_option
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.formats import FORMATS, check_format
 
@@ -46,7 +47,9 @@ def ingest_openx(
                                   help="Fail the run if more than this fraction of episodes is skipped (bad data or "
                                        "no instruction)."),
     catalog: Path = typer.Option(None, "--catalog", help="Dataset catalog (default: manifests/openx.yaml)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, different dataset in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, different dataset in --out "
+                                   "(only a directory a vlcdata run wrote)."),
+    bound: list[str] = bound_option(),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Convert Open X-Embodiment RLDS datasets into captioned videos (WebDataset shards or LeRobot).
@@ -71,9 +74,11 @@ def ingest_openx(
       vlcdata ingest openx --data-dir /data/open_x --out data/openx --engine ray --ray-address auto
     """
     from vlcdata.commands.common import check_aspect
+    from vlcdata.core.limits import parse_limits
     from vlcdata.sources import openx as src
 
     check_aspect(aspect)
+    limits = parse_limits(bound)
     check_format(fmt, resolution)
     if engine not in ("local", "ray"):
         raise UserError(f"unknown --engine {engine!r}; choose local or ray")
@@ -109,6 +114,7 @@ def ingest_openx(
         frame_info=frame_info(frames, resolution, aspect=aspect),
         sources={s.name: s.source_info() for s, _ in chosen}, workers=workers, engine=engine,
         ray_address=ray_address, max_bad=max_bad, overwrite=overwrite, quiet=quiet, desc="openx files",
+        inputs=(("--data-dir", root), ("--catalog", catalog)), limits=limits,
     )
     manifest = run_job(job)
     t = manifest["totals"]

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from vlcdata.commands.common import bound_option
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.formats import FORMATS, check_format
 
@@ -39,7 +40,9 @@ def ingest_vlmbench(
     ray_address: str = typer.Option(None, "--ray-address", help="Ray cluster address (with --engine ray)."),
     max_bad: float = typer.Option(0.05, "--max-bad", min=0.0, max=1.0,
                                   help="Fail the run if more than this fraction of episodes is bad."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, different dataset in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, different dataset in --out "
+                                   "(only a directory a vlcdata run wrote)."),
+    bound: list[str] = bound_option(),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Convert VLMbench (RLBench-layout) episodes into WebDataset shards or a LeRobot dataset.
@@ -59,12 +62,16 @@ def ingest_vlmbench(
       vlcdata ingest vlmbench --root /data/vlmbench --out data/vlmbench-lr --format lerobot --workers 8
     """
     from vlcdata.commands.common import run_job
+    from vlcdata.core.limits import parse_limits
     from vlcdata.pipeline.job import DatasetJob, frame_info
+    from vlcdata.pipeline.outdir import check_inputs
     from vlcdata.sources.vlmbench import CITATION, SOURCE, VLMbenchSource
 
     check_format(fmt, resolution)
     split_names = _parse_splits(splits)
     root = root.expanduser().resolve()
+    limits = parse_limits(bound)
+    check_inputs(out, [("--root", root)])  # before planning: the plan lists --root, which must not hold --out
     source = VLMbenchSource(root, tuple(split_names) if split_names else None, camera=camera, frames=frames,
                             resolution=resolution)
     units = source.plan()
@@ -77,6 +84,7 @@ def ingest_vlmbench(
         out_dir=out, source=source, units=units, fingerprint=fingerprint, command=command, storage=fmt,
         frame_info=frame_info(frames, resolution), sources={SOURCE: CITATION}, workers=workers, engine=engine,
         ray_address=ray_address, max_bad=max_bad, overwrite=overwrite, quiet=quiet, desc="vlmbench variations",
+        inputs=(("--root", root),), limits=limits,
     )
     manifest = run_job(job)
     t = manifest["totals"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import re
 import typing
 from dataclasses import asdict, dataclass, field, fields
@@ -9,13 +10,33 @@ from typing import Any
 
 import numpy as np
 
+from vlcdata.core.errors import DataError
+
 _KEY_BAD = re.compile(r"[^A-Za-z0-9_\-]+")
+MAX_KEY = 90  # KEY.f000.jpg must fit the 100 characters of a USTAR member name
+SAFE_KEY = re.compile(rf"^[A-Za-z0-9_\-]{{1,{MAX_KEY}}}$")
+SAFE_SPLIT = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]{0,63}$")  # names files ({split}-NNNNNN.tar): no / . ..
+
+
+class InvalidEpisode(DataError, ValueError):
+    """An episode that breaks the record's rules: the item is rejected (a ValueError for older callers)."""
 
 
 def make_key(source: str, dataset: str, split: str, episode_id: str | int) -> str:
-    """Stable, unique key without dots (WebDataset splits member names at the first dot)."""
-    raw = f"{source}_{dataset}_{split}_{episode_id}"
-    return _KEY_BAD.sub("-", raw)
+    """Stable, unique key without dots (WebDataset splits member names at the first dot); a key over
+    MAX_KEY characters keeps its start and ends in a hash of the whole."""
+    key = _KEY_BAD.sub("-", f"{source}_{dataset}_{split}_{episode_id}")
+    if len(key) > MAX_KEY:
+        key = f"{key[:MAX_KEY - 17]}-{hashlib.sha1(key.encode()).hexdigest()[:16]}"
+    return key
+
+
+def check_name(value: object, what: str, pattern: re.Pattern[str] = SAFE_SPLIT) -> str:
+    """A name from data that will name a file or a tar member; InvalidEpisode unless it matches `pattern`."""
+    if not isinstance(value, str) or not pattern.match(value):
+        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+        raise InvalidEpisode(f"{what} {shown} is not a safe name (allowed: {pattern.pattern})")
+    return value
 
 
 @dataclass
@@ -43,17 +64,17 @@ class Episode:
         self.validate()
 
     def validate(self) -> None:
+        check_name(self.key, "key", SAFE_KEY)
+        check_name(self.split, f"{self.key}: split")
         f = self.frames
         if not isinstance(f, np.ndarray) or f.dtype != np.uint8 or f.ndim != 4 or f.shape[-1] != 3:
-            raise ValueError(f"{self.key}: frames must be uint8 T x H x W x 3, got {getattr(f, 'shape', f)}")
+            raise InvalidEpisode(f"{self.key}: frames must be uint8 T x H x W x 3, got {getattr(f, 'shape', f)}")
         if len(f) == 0:
-            raise ValueError(f"{self.key}: no frames")
+            raise InvalidEpisode(f"{self.key}: no frames")
         if len(self.frame_steps) != len(f):
-            raise ValueError(f"{self.key}: {len(self.frame_steps)} frame_steps for {len(f)} frames")
-        if "." in self.key:
-            raise ValueError(f"{self.key}: keys must not contain dots")
+            raise InvalidEpisode(f"{self.key}: {len(self.frame_steps)} frame_steps for {len(f)} frames")
         if self.caption is not None and not self.caption.strip():
-            raise ValueError(f"{self.key}: empty caption (use None for a failure)")
+            raise InvalidEpisode(f"{self.key}: empty caption (use None for a failure)")
 
     @property
     def num_frames(self) -> int:

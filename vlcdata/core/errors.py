@@ -25,7 +25,8 @@ class DataError(Exception):
 
 
 def cli_errors(fn: F) -> F:
-    """Wrap a Typer command so UserError becomes `error: ...` + exit 2 (no traceback)."""
+    """Wrap a Typer command so UserError becomes `error: ...` + exit 2 (no traceback), and a DataError that
+    reaches the command (bad data where a command needs it whole, e.g. a frame the card must show) exit 1."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -34,5 +35,8 @@ def cli_errors(fn: F) -> F:
         except UserError as exc:
             print(f"error: {exc}", file=sys.stderr)
             raise typer.Exit(2) from None
+        except DataError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]

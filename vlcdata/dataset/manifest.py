@@ -7,14 +7,16 @@ so an interrupted run resumed later assembles exactly the manifest of an uninter
 
 from __future__ import annotations
 
-import json
+import re
 import sys
 from collections import defaultdict
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from vlcdata.core.errors import UserError
+from vlcdata.core import safejson
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.fsutil import UnsafePath, checked_path
 
 FORMAT = "vlc-dataset"
 FORMAT_VERSION = 1
@@ -52,6 +54,7 @@ def build_manifest(
     config: dict[str, Any],
     frame_info: dict[str, Any] | None = None,
     sources: dict[str, Any] | None = None,
+    limits: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     records = sorted(records, key=lambda r: r["index"])
     totals = _counter()
@@ -99,7 +102,64 @@ def build_manifest(
         "by_dataset": plain(by["dataset"]),
         "by_split_task": plain(by_split_task),
         "rejected": rejected,
+        **({"limits": limits} if limits is not None else {}),
     }
+
+
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_COUNTS = ("episodes", "successes", "failures", "frames")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def manifest_problem(manifest: Any, out_dir: Path) -> str | None:
+    """The first thing that makes a (perhaps hand-edited) manifest unusable, or None; checks what the
+    commands rely on, so a bad manifest is one line, never a traceback further on."""
+    if not isinstance(manifest, dict):
+        return f"is a JSON {type(manifest).__name__}, not an object"
+    if manifest.get("format") != FORMAT:
+        return "is not a vlc dataset manifest (no \"format\": \"vlc-dataset\")"
+    version = manifest.get("format_version")
+    if not _is_int(version):
+        return f"format_version is {version!r}, expected an integer"
+    if version > FORMAT_VERSION:
+        return f"has format version {version}; this vlcdata reads up to {FORMAT_VERSION}: upgrade vlc"
+    if not isinstance(manifest.get("storage"), str):
+        return "has no storage (webdataset or lerobot)"
+    shards = manifest.get("shards")
+    if not isinstance(shards, list):
+        return "has no shards list"
+    for i, f in enumerate(shards):
+        if not isinstance(f, dict):
+            return f"shards[{i}] is not an object"
+        if not isinstance(f.get("file"), str):
+            return f"shards[{i}] has no file"
+        try:
+            checked_path(out_dir, f["file"])
+        except UnsafePath as exc:
+            return f"shards[{i}]: {exc}"
+        if not isinstance(f.get("sha256"), str) or not _SHA256.match(f["sha256"]):
+            return f"shards[{i}] ({f['file']}) has no sha256 checksum"
+        for k in ("bytes", "episodes"):
+            if not _is_int(f.get(k)):
+                return f"shards[{i}] ({f['file']}) has no {k} count"
+    totals = manifest.get("totals")
+    if not isinstance(totals, dict) or not all(_is_int(totals.get(k)) for k in _COUNTS):
+        return f"totals must hold the counts {', '.join(_COUNTS)}"
+    for group in ("by_split", "by_task", "by_dataset"):
+        table = manifest.get(group, {})
+        if not isinstance(table, dict) or not all(isinstance(c, dict) and all(_is_int(c.get(k, 0)) for k in _COUNTS)
+                                                  for c in table.values()):
+            return f"{group} must map names to counts"
+    frames = manifest.get("frames", {})
+    if not isinstance(frames, dict) or not all(frames.get(k) is None or _is_int(frames[k])
+                                               for k in ("stored_frames", "height", "width")):
+        return "frames must hold stored_frames, height and width as integers"
+    if not isinstance(manifest.get("rejected", []), list):
+        return "rejected must be a list"
+    return None
 
 
 def read_manifest(out_dir: Path) -> dict[str, Any]:
@@ -107,12 +167,10 @@ def read_manifest(out_dir: Path) -> dict[str, Any]:
     if not path.is_file():
         raise UserError(f"{out_dir} has no {MANIFEST}: not a vlc dataset, or its run has not finished")
     try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path} is not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    if manifest.get("format") != FORMAT:
-        raise UserError(f"{path} is not a vlc dataset manifest")
-    if manifest.get("format_version", 0) > FORMAT_VERSION:
-        raise UserError(f"{path} has format version {manifest['format_version']}; this vlcdata reads up to "
-                        f"{FORMAT_VERSION}: upgrade vlc")
+        manifest = safejson.load_file(path)
+    except DataError as exc:
+        raise UserError(str(exc)) from None
+    problem = manifest_problem(manifest, Path(out_dir))
+    if problem:
+        raise UserError(f"{path} {problem}")
     return manifest

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from vlcdata.core import limits as limits_mod
 from vlcdata.dataset.manifest import read_manifest
 from vlcdata.formats import get_format
 
 
-def validate_dataset(directory: Path, quiet: bool = False) -> list[str]:
-    """Problems found (empty list: the directory matches its manifest)."""
+def validate_dataset(directory: Path, quiet: bool = False, limits: limits_mod.Limits | None = None) -> list[str]:
+    """Problems found (empty list: the directory matches its manifest), reading within `limits`."""
     directory = Path(directory)
-    manifest = read_manifest(directory)
-    return get_format(manifest["storage"]).validate(directory, manifest, quiet)
+    with limits_mod.use(limits):
+        manifest = read_manifest(directory)
+        return get_format(manifest["storage"]).validate(directory, manifest, quiet)

@@ -51,6 +51,22 @@ class StoredEpisode(Protocol):
         ...
 
 
+DATASET_FILES = {"manifest.json", "README.md", "contact_sheet.png"}  # every format writes these beside its files
+STATE_DIR = ".vlcdata"  # the pipeline's state (fingerprint, completion records, staging): not dataset files
+
+
+def unlisted_files(directory: Path, listed: set[str], known: set[str] = DATASET_FILES) -> list[str]:
+    """Files in the dataset directory that neither the manifest lists nor the dataset writes beside them."""
+    problems = []
+    for p in sorted(Path(directory).rglob("*")):
+        rel = p.relative_to(directory).as_posix()
+        if rel.split("/")[0] == STATE_DIR or rel in listed or rel in known or (p.is_dir() and not p.is_symlink()):
+            continue
+        kind = "a stray shard" if p.name.endswith(".tar") else "a file"
+        problems.append(f"{rel}: {kind} the manifest does not list (readers that glob the directory would take it)")
+    return problems
+
+
 def file_problems(directory: Path, entry: dict[str, Any]) -> list[str]:
     """A manifest file entry against the disk: missing, or its size and checksum differ (both reported)."""
     path = Path(directory) / entry["file"]

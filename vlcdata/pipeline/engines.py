@@ -24,7 +24,8 @@ class Engine(Protocol):
 
 
 def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
-    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}")
+    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
+                       exc.errno if isinstance(exc, OSError) else None)
 
 
 class InlineEngine:

@@ -1,14 +1,14 @@
 """A dataset job: check OUT, run the units not yet done on an engine, finalize the format, post-steps, manifest.
 
-A rerun skips units whose completion record and files are intact, so an interrupted run resumes without
-redoing or duplicating work; the manifest is written last, so a dataset being (re)written never looks
-complete. OUT's fingerprint (`.vlcdata/run.json`) refuses a different dataset in the same directory.
+A rerun skips units whose completion record is intact and whose files still have the recorded size and
+checksum, so an interrupted run resumes without redoing or duplicating work; the manifest is written
+last, so a dataset being (re)written never looks complete. What OUT may hold, the lock and `--overwrite`
+are `vlcdata.pipeline.outdir`'s. A run that stores no episode fails: an empty dataset is never "done".
 """
 
 from __future__ import annotations
 
-import json
-import shutil
+import errno
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -17,16 +17,18 @@ from typing import Any
 
 from tqdm import tqdm
 
-from vlcdata.core.errors import UserError
-from vlcdata.core.fsutil import atomic_write_json, cleanup_tmp
+from vlcdata.core import limits as limits_mod
+from vlcdata.core import safejson
+from vlcdata.core.errors import DataError
+from vlcdata.core.fsutil import UnsafePath, atomic_write_json, checked_path, sha256_file
 from vlcdata.dataset.manifest import MANIFEST, build_manifest
 from vlcdata.formats import make_sink
 from vlcdata.pipeline.engines import Engine, make_engine
-from vlcdata.pipeline.units import STATE_DIR, Source, UnitFailure, UnitRecord, UnitTask, WorkUnit, done_path
-
-RUN_FILE = "run.json"
+from vlcdata.pipeline.outdir import RUN_FILE, prepare_out_dir  # noqa: F401 - RUN_FILE: the job's public names
+from vlcdata.pipeline.units import Source, UnitFailure, UnitRecord, UnitTask, WorkUnit, done_path
 
 PostStep = Callable[[Path, dict[str, Any]], Any]  # (out_dir, manifest): runs after finalize, before the manifest
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
 class RunFailed(Exception):
@@ -54,6 +56,8 @@ class DatasetJob:
     quiet: bool = False
     desc: str = "units"
     post_steps: tuple[PostStep, ...] = ()  # e.g. (vlcdata.dataset.card.write_card,)
+    inputs: tuple[tuple[str, Any], ...] = ()  # (option, path) of every input: OUT must lie apart from them
+    limits: limits_mod.Limits = field(default_factory=limits_mod.Limits)
 
 
 def frame_info(frames: int, resolution: int, **extra: Any) -> dict[str, Any]:
@@ -61,61 +65,47 @@ def frame_info(frames: int, resolution: int, **extra: Any) -> dict[str, Any]:
     return {"stored_frames": frames, "height": resolution, "width": resolution, **extra}
 
 
-def _record_intact(out_dir: Path, record: dict[str, Any], unit: WorkUnit) -> bool:
-    if record.get("uid") != unit.uid or record.get("payload") != unit.payload:
+_SUMMARY_FIELDS = {"key": str, "split": str, "dataset": str, "task": str, "success": bool, "captioned": bool,
+                   "num_frames": int, "num_steps": int}
+
+
+def _record_intact(out_dir: Path, record: Any, unit: WorkUnit) -> bool:
+    """The record is this unit's, well formed, and every file it lists is on disk with its size and sha256."""
+    if not isinstance(record, dict) or record.get("index") != unit.index or record.get("uid") != unit.uid \
+            or record.get("payload") != unit.payload:
         return False
-    for f in record["files"]:
-        p = out_dir / f["file"]
-        if not p.is_file() or p.stat().st_size != f["bytes"]:
+    files, episodes, rejected = record.get("files"), record.get("episodes"), record.get("rejected")
+    if not (isinstance(files, list) and isinstance(episodes, list) and isinstance(rejected, list)):
+        return False
+    if not all(isinstance(e, dict) and all(isinstance(e.get(k), t) for k, t in _SUMMARY_FIELDS.items())
+               for e in episodes) or not all(isinstance(r, dict) for r in rejected):
+        return False
+    for f in files:
+        if not isinstance(f, dict) or not isinstance(f.get("file"), str) or not isinstance(f.get("bytes"), int):
+            return False
+        try:
+            p = checked_path(out_dir, f["file"])
+        except UnsafePath:
+            return False
+        if not p.is_file() or p.is_symlink() or p.stat().st_size != f["bytes"] or sha256_file(p) != f.get("sha256"):
             return False
     return True
 
 
 def load_done(out_dir: Path, units: list[WorkUnit]) -> dict[int, UnitRecord]:
-    """Completion records of units that need no rerun."""
+    """Completion records of units that need no rerun; a damaged or stale record means: run the unit again."""
     done = {}
     for unit in units:
         path = done_path(out_dir, unit.index)
         if not path.is_file():
             continue
         try:
-            record = json.loads(path.read_text())
-        except json.JSONDecodeError:
+            record = safejson.load_file(path)
+        except DataError:
             continue
         if _record_intact(out_dir, record, unit):
             done[unit.index] = record
     return done
-
-
-def prepare_out_dir(out_dir: Path, fingerprint: dict[str, Any], overwrite: bool = False) -> None:
-    """Create or reopen OUT for this job; refuse a directory that holds something else."""
-    out_dir = Path(out_dir)
-    run_file = out_dir / STATE_DIR / RUN_FILE
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UserError(f"--out {out_dir} exists and is not a directory")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
-        if overwrite:
-            shutil.rmtree(out_dir)
-        elif not run_file.is_file():
-            raise UserError(f"--out {out_dir} is not empty and holds no vlcdata run; choose a new directory")
-        else:
-            previous = json.loads(run_file.read_text()).get("fingerprint")
-            if previous != fingerprint:
-                diff = sorted(k for k in set(previous or {}) | set(fingerprint)
-                              if (previous or {}).get(k) != fingerprint.get(k))
-                raise UserError(
-                    f"--out {out_dir} holds a different dataset (differs in: {', '.join(diff)}); "
-                    "use a new --out, or --overwrite to replace it"
-                )
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / STATE_DIR).mkdir(exist_ok=True)
-        atomic_write_json(run_file, {"fingerprint": fingerprint})
-    except PermissionError:
-        raise UserError(f"--out {out_dir} is not writable") from None
-    except OSError as exc:
-        raise UserError(f"--out {out_dir}: {exc.strerror}") from None
-    cleanup_tmp(out_dir)
 
 
 class _Progress:
@@ -148,27 +138,45 @@ def execute(units: list[WorkUnit], task: UnitTask, engine: Engine, out_dir: Path
         done[outcome["index"]] = outcome
         progress.update(outcome)
     progress.bar.close()
+    full = [f for f in failures if f.errno in DISK_FULL]
+    if full:
+        raise RunFailed(f"no space left on the device of {out_dir}: {len(failures)} of {len(units)} units could "
+                        f"not be written (first: {full[0].uid}); free space and rerun to resume")
     if failures:
         raise RunFailed(f"{len(failures)} of {len(units)} units failed (rerun to resume); first: {failures[0]}")
     return [done[u.index] for u in units]
 
 
 def write_dataset(job: DatasetJob) -> dict[str, Any]:
-    """Run a whole job: check OUT, run units, finalize the sink, run the post-steps, write the manifest last."""
+    """Run a whole job: check and lock OUT, run units, finalize the sink, run the post-steps, write the
+    manifest last."""
     out_dir = Path(job.out_dir)
     engine = make_engine(job.engine, job.workers, job.ray_address)
-    prepare_out_dir(out_dir, job.fingerprint, job.overwrite)
+    with limits_mod.use(job.limits), prepare_out_dir(out_dir, job.fingerprint, job.overwrite, job.inputs):
+        try:
+            return _write_locked(job, out_dir, engine)
+        except OSError as exc:  # finalize, post-steps, manifest: the machine failed, not the input
+            where = exc.filename or out_dir
+            hint = "free space and rerun" if exc.errno in DISK_FULL else "fix it and rerun"
+            raise RunFailed(f"cannot write {where} ({exc.strerror or exc}); {hint} to resume") from None
+
+
+def _write_locked(job: DatasetJob, out_dir: Path, engine: Engine) -> dict[str, Any]:
     (out_dir / MANIFEST).unlink(missing_ok=True)  # a dataset being (re)written must not look complete
     sink = make_sink(job.storage, **job.sink_options)
-    records = execute(job.units, UnitTask(job.source, sink, out_dir), engine, out_dir, desc=job.desc,
+    records = execute(job.units, UnitTask(job.source, sink, out_dir, job.limits), engine, out_dir, desc=job.desc,
                       quiet=job.quiet)
     manifest = build_manifest(records, storage=job.storage, command=job.command,
-                              config=job.fingerprint, frame_info=job.frame_info, sources=job.sources)
+                              config=job.fingerprint, frame_info=job.frame_info, sources=job.sources,
+                              limits=job.limits.as_dict())
     totals = manifest["totals"]
     seen = totals["episodes"] + totals["rejected"]
+    first = (f"; first: {manifest['rejected'][0]['item']}: {manifest['rejected'][0]['reason']}"
+             if manifest["rejected"] else "")
+    if totals["episodes"] == 0:
+        raise RunFailed(f"no episode was stored ({totals['rejected']} items rejected{first})")
     if seen and totals["rejected"] / seen > job.max_bad:
-        raise RunFailed(f"{totals['rejected']} of {seen} items were bad (> --max-bad {job.max_bad:g}); "
-                        f"first: {manifest['rejected'][0]['item']}: {manifest['rejected'][0]['reason']}")
+        raise RunFailed(f"{totals['rejected']} of {seen} items were bad (> --max-bad {job.max_bad:g}){first}")
     sink.finalize(out_dir, records)
     for step in job.post_steps:
         step(out_dir, manifest)

@@ -5,15 +5,26 @@ per-unit sink, lets the source read the unit into a `UnitWriter` (episodes to `a
 `reject`), commits the unit's files and writes its completion record last. The record is what a rerun
 trusts to skip the unit and what the manifest is assembled from. Engines (`vlcdata.pipeline.engines`)
 only decide where `run_unit` runs; sources only read. This module imports neither.
+
+One item may take at most `item_seconds` (`vlcdata.core.limits`): the writer arms a timer between items
+(never while the sink writes), and an item past it raises `ItemTimeout`, a `DataError`, inside the
+source, which rejects that item like any other bad one; a source that cannot go on after it ends the unit
+there, the rest of the unit listed as rejected. The timer interrupts Python code only (SIGALRM, main
+thread); a C call that never returns is out of its reach.
 """
 
 from __future__ import annotations
 
+import signal
+import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from vlcdata.core import limits as limits_mod
 from vlcdata.core.episode import Episode
+from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import atomic_write_json
 from vlcdata.formats.base import Sink, UnitSink
 
@@ -32,22 +43,76 @@ class WorkUnit:
     payload: dict[str, Any] = field(default_factory=dict)  # JSON-serialisable: everything read_unit needs
 
 
-class UnitWriter:
-    """What a source writes one unit to: episodes to the sink, bad items to the reject list."""
+class ItemTimeout(DataError):
+    """One item took longer than `item_seconds`; raised inside the source, where it rejects that item."""
 
-    def __init__(self, unit: WorkUnit, sink_unit: UnitSink) -> None:
+
+class _ItemTimer:
+    """SIGALRM `seconds` after the last `restart()`; inert off the main thread or with seconds <= 0."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds = float(seconds)
+        self.active = (self.seconds > 0 and hasattr(signal, "setitimer")
+                       and threading.current_thread() is threading.main_thread())
+        self._previous: Any = None
+        self._outer: tuple[float, float] = (0.0, 0.0)
+        self._entered = 0.0
+
+    def _fire(self, signum: int, frame: Any) -> None:
+        raise ItemTimeout(f"took longer than {self.seconds:g} s (limit item_seconds)")
+
+    def __enter__(self) -> _ItemTimer:
+        if self.active:
+            self._previous = signal.signal(signal.SIGALRM, self._fire)
+            self._outer = signal.setitimer(signal.ITIMER_REAL, self.seconds)  # e.g. pytest-timeout's alarm
+            self._entered = time.monotonic()
+        return self
+
+    def restart(self) -> None:
+        if self.active:
+            signal.setitimer(signal.ITIMER_REAL, self.seconds)
+
+    def stop(self) -> None:
+        if self.active:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.active:
+            self.stop()
+            signal.signal(signal.SIGALRM, self._previous if self._previous is not None else signal.SIG_DFL)
+            delay, interval = self._outer
+            if delay > 0:  # give an outer alarm back what is left of it
+                signal.setitimer(signal.ITIMER_REAL, max(delay - (time.monotonic() - self._entered), 1e-3), interval)
+
+
+class UnitWriter:
+    """What a source writes one unit to: episodes to the sink, bad items to the reject list.
+
+    An episode the sink refuses (a DataError: e.g. a name that is not safe) is rejected, not a crash;
+    a sink raises DataError only before it has written anything of that episode."""
+
+    def __init__(self, unit: WorkUnit, sink_unit: UnitSink, timer: _ItemTimer | None = None) -> None:
         self.unit = unit
         self._sink = sink_unit
+        self._timer = timer or _ItemTimer(0)
         self.episodes: list[dict[str, Any]] = []
         self.rejected: list[dict[str, Any]] = []
 
     def add(self, episode: Episode) -> None:
-        self._sink.write(episode)
-        self.episodes.append(episode.summary())
+        self._timer.stop()  # never interrupt the sink mid-write
+        try:
+            self._sink.write(episode)
+        except DataError as exc:
+            self.rejected.append({"unit": self.unit.uid, "item": episode.key, "reason": str(exc)})
+        else:
+            self.episodes.append(episode.summary())
+        self._timer.restart()
 
     def reject(self, item: str, reason: str, **tags: Any) -> None:
         """A bad item, skipped; `tags` (e.g. dataset=...) go into the manifest's entry for it."""
+        self._timer.stop()
         self.rejected.append({"unit": self.unit.uid, "item": item, "reason": reason, **tags})
+        self._timer.restart()
 
 
 class Source(Protocol):
@@ -70,6 +135,7 @@ class UnitFailure:
     index: int
     uid: str
     error: str  # "ExceptionType: message"
+    errno: int | None = None  # for an OSError (ENOSPC: the disk is full)
 
     def __str__(self) -> str:
         return f"{self.uid}: {self.error}"
@@ -79,16 +145,23 @@ def done_path(out_dir: Path, index: int) -> Path:
     return Path(out_dir) / STATE_DIR / DONE_DIR / f"{index:06d}.json"
 
 
-def run_unit(unit: WorkUnit, source: Source, sink: Sink, out_dir: Path) -> UnitRecord:
-    """Run one unit and write its completion record (the record is written last)."""
-    sink_unit = sink.open_unit(out_dir, unit.index)
-    writer = UnitWriter(unit, sink_unit)
-    try:
-        source.read_unit(unit, writer)
-        files = sink_unit.commit()
-    except BaseException:
-        sink_unit.abort()
-        raise
+def run_unit(unit: WorkUnit, source: Source, sink: Sink, out_dir: Path,
+             limits: limits_mod.Limits | None = None) -> UnitRecord:
+    """Run one unit within `limits` and write its completion record (the record is written last)."""
+    with limits_mod.use(limits) as lim:
+        sink_unit = sink.open_unit(out_dir, unit.index)
+        try:
+            with _ItemTimer(lim.item_seconds) as timer:
+                writer = UnitWriter(unit, sink_unit, timer)
+                try:
+                    source.read_unit(unit, writer)
+                except ItemTimeout as exc:  # the source could not go on past a slow item: end the unit here
+                    writer.rejected.append({"unit": unit.uid, "item": f"{unit.uid} (rest of the unit)",
+                                            "reason": str(exc)})
+            files = sink_unit.commit()
+        except BaseException:
+            sink_unit.abort()
+            raise
     record = {
         "index": unit.index,
         "uid": unit.uid,
@@ -108,6 +181,7 @@ class UnitTask:
     source: Source
     sink: Sink
     out_dir: Path
+    limits: limits_mod.Limits | None = None  # None: the defaults (or what the calling process installed)
 
     def __call__(self, unit: WorkUnit) -> UnitRecord:
-        return run_unit(unit, self.source, self.sink, self.out_dir)
+        return run_unit(unit, self.source, self.sink, self.out_dir, self.limits)

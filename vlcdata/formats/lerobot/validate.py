@@ -3,7 +3,9 @@
 Checks what LeRobot's reader relies on (rows of the episodes table are episodes 0..N-1; per-frame rows in
 global `index` order; timestamps = frame_index / fps; every split a contiguous range; each episode's
 frames at its `from_timestamp` in the MP4) plus this project's promises (manifest files intact, counts,
-stored frames per episode, no all-black episode). Every frame of every video is decoded once.
+stored frames per episode, no all-black episode). Every frame of every video is decoded once. Strict like
+the WebDataset validator: each episode's `vlc/*` record must match the Episode schema (`core.schema`),
+frames must have the manifest's size, and no file may sit in the dataset that it does not account for.
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from vlcdata.formats.base import file_problems
+from vlcdata.core import safejson
+from vlcdata.core.errors import DataError
+from vlcdata.core.schema import metadata_problems
+from vlcdata.formats.base import DATASET_FILES, file_problems, unlisted_files
 from vlcdata.formats.lerobot import layout as fmt
 
 
@@ -38,8 +43,10 @@ def _read_dir(directory: Path, sub: str) -> list[dict[str, Any]] | None:
     return rows
 
 
-def _check_video(path: Path, fps: int, spans: list[tuple[int, int, int]]) -> list[str]:
-    """Decode the whole file: frame count, pts = i / fps, and no all-black episode. spans: (episode, from, to)."""
+def _check_video(path: Path, fps: int, spans: list[tuple[int, int, int]],
+                 size: tuple[int | None, int | None] = (None, None)) -> list[str]:
+    """Decode the whole file: frame count, pts = i / fps, frame size, and no all-black episode.
+    spans: (episode, from, to); size: (height, width) every frame must have."""
     problems = []
     try:
         with av.open(str(path)) as container:
@@ -49,6 +56,10 @@ def _check_video(path: Path, fps: int, spans: list[tuple[int, int, int]]) -> lis
             for i, frame in enumerate(container.decode(stream)):
                 if abs(frame.pts * tb - i / fps) > 1e-4:
                     problems.append(f"{path.name}: frame {i} at {frame.pts * tb:.4f} s, expected {i / fps:.4f} s")
+                    break
+                if all(size) and (frame.height, frame.width) != size:
+                    problems.append(f"{path.name}: frame {i} is {frame.width}x{frame.height}, manifest says "
+                                    f"{size[1]}x{size[0]}")
                     break
                 maxima.append(int(frame.to_ndarray(format="rgb24").max()))
     except (av.error.FFmpegError, OSError) as exc:
@@ -63,13 +74,44 @@ def _check_video(path: Path, fps: int, spans: list[tuple[int, int, int]]) -> lis
     return problems
 
 
+def _episode_meta(ep: dict[str, Any], height: Any, width: Any) -> dict[str, Any]:
+    """The Episode metadata an episodes-table row of ours holds, as stored (no conversions: validate types)."""
+    try:
+        extra = json.loads(ep.get("vlc/extra") or "{}")
+    except (TypeError, ValueError, RecursionError):
+        extra = ep.get("vlc/extra")
+    meta = {"key": ep.get("vlc/key"), "source": ep.get("vlc/source"), "dataset": ep.get("vlc/dataset"),
+            "split": ep.get("vlc/split"), "caption": ep.get("vlc/caption"), "success": ep.get("success"),
+            "task": ep.get("vlc/task"), "frame_steps": ep.get("vlc/frame_steps"), "num_steps": ep.get("vlc/num_steps"),
+            "fps": ep.get("vlc/source_fps"), "embodiment": ep.get("vlc/embodiment"), "camera": ep.get("vlc/camera"),
+            "group": ep.get("vlc/group"), "extra": extra, "num_frames": ep.get("length"), "height": height,
+            "width": width}
+    return {k: v for k, v in meta.items() if v is not None or k in ("caption", "group")}
+
+
+def _known_files(episodes: list[dict[str, Any]]) -> set[str]:
+    """The metadata and data files the episodes table points at, plus the fixed metadata files."""
+    known = {fmt.INFO, fmt.STATS, fmt.TASKS}
+    for ep in episodes:
+        for template, prefix in ((fmt.DATA_PATH, "data"), (fmt.EPISODES_PATH, "meta/episodes")):
+            chunk, file = ep.get(f"{prefix}/chunk_index"), ep.get(f"{prefix}/file_index")
+            if isinstance(chunk, int) and isinstance(file, int):
+                known.add(template.format(chunk_index=chunk, file_index=file))
+    return known
+
+
 def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = False) -> list[str]:
     """Problems found (empty list: the LeRobot dataset matches its manifest)."""
     directory = Path(directory)
     problems = _check_files(directory, manifest)
     if not (directory / fmt.INFO).is_file():
         return [*problems, f"{fmt.INFO}: missing (the run's finalize step did not finish: rerun it)"]
-    info = json.loads((directory / fmt.INFO).read_text())
+    try:
+        info = safejson.load_file(directory / fmt.INFO, fmt.INFO)
+    except DataError as exc:
+        return [*problems, str(exc)]
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict) or not isinstance(info.get("fps"), int):
+        return [*problems, f"{fmt.INFO}: not LeRobot metadata (needs features and an integer fps)"]
     if info.get("codebase_version") != fmt.CODEBASE_VERSION:
         problems.append(f"{fmt.INFO}: codebase_version {info.get('codebase_version')}, expected {fmt.CODEBASE_VERSION}")
     totals = manifest["totals"]
@@ -84,7 +126,16 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
     data = pa.concat_tables([pq.read_table(p, columns=["index", "frame_index", "timestamp"]) for p in data_paths])
     fps = int(info["fps"])
     stored = manifest.get("frames", {}).get("stored_frames")
-    video_keys = [k for k, ft in info["features"].items() if ft["dtype"] == "video"]
+    size = (manifest.get("frames", {}).get("height"), manifest.get("frames", {}).get("width"))
+    video_keys = [k for k, ft in info["features"].items() if isinstance(ft, dict) and ft.get("dtype") == "video"]
+    for k in video_keys:
+        shape = info["features"][k].get("shape")
+        if all(size) and (not isinstance(shape, list) or tuple(shape[:2]) != size):
+            problems.append(f"{fmt.INFO}: {k} has shape {shape}, manifest says {size[0]}x{size[1]}")
+    if not all(size) and video_keys and isinstance(info["features"][video_keys[0]].get("shape"), list):
+        size = tuple(info["features"][video_keys[0]]["shape"][:2])
+    problems.extend(unlisted_files(directory, {f["file"] for f in manifest["shards"]},
+                                   DATASET_FILES | _known_files(episodes)))
     tasks = pq.read_table(directory / fmt.TASKS).to_pylist() if (directory / fmt.TASKS).is_file() else []
     task_names = {t["task_index"]: t.get("__index_level_0__") for t in tasks}
     if not tasks:
@@ -98,6 +149,7 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
     videos: dict[str, list[tuple[int, int, int]]] = {}
     for i, ep in enumerate(episodes):
         name = f"episode {i}"
+        problems.extend(f"{name}: {p}" for p in metadata_problems(_episode_meta(ep, *size)))
         if ep["episode_index"] != i:
             problems.append(f"meta/episodes row {i} holds episode {ep['episode_index']}")
             break
@@ -143,5 +195,5 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
         for (a, _, a_stop), (b, b_start, _) in zip(ordered, ordered[1:], strict=False):
             if b_start < a_stop:
                 problems.append(f"{rel}: episodes {a} and {b} overlap in the video")
-        problems.extend(_check_video(path, fps, spans))
+        problems.extend(_check_video(path, fps, spans, size))
     return problems

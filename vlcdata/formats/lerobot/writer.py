@@ -34,9 +34,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vlcdata.core import safejson
 from vlcdata.core.episode import Episode
-from vlcdata.core.errors import UserError
-from vlcdata.core.fsutil import atomic_path, atomic_write_json, sha256_file
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.fsutil import atomic_path, atomic_write_json, checked_path, sha256_file
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot.stats import array_stats, frame_histogram, histogram_stats
 from vlcdata.formats.lerobot.video import CODEC, GOP, PIX_FMT, VideoEncoder
@@ -57,12 +58,16 @@ class LeRobotUnit:
     def __init__(self, out_dir: Path, unit_index: int, sink: LeRobotSink) -> None:
         self.out_dir, self.unit_index, self.sink = Path(out_dir), unit_index, sink
         self.video_rel = fmt.video_rel_path(sink.video_key, unit_index)
-        self.encoder = VideoEncoder(self.out_dir / self.video_rel, sink.fps, codec=sink.codec, gop=sink.gop,
-                                    crf=sink.crf)
+        self.encoder = VideoEncoder(checked_path(self.out_dir, self.video_rel), sink.fps, codec=sink.codec,
+                                    gop=sink.gop, crf=sink.crf)
         self.episodes: list[dict[str, Any]] = []
         self.hist = np.zeros((3, 256), np.int64)  # the unit's pixel histogram: exact dataset-wide stats
 
     def write(self, episode: Episode) -> None:
+        size = episode.frames.shape[1:3]
+        if self.encoder.frames and size != (self.encoder.height, self.encoder.width):  # refused before writing
+            raise DataError(f"{episode.key}: frames are {size[1]}x{size[0]}, this unit's video is "
+                            f"{self.encoder.width}x{self.encoder.height} (a LeRobot dataset has one frame size)")
         first = self.encoder.add(episode.frames)
         hist = frame_histogram(episode.frames)
         self.episodes.append({
@@ -78,7 +83,7 @@ class LeRobotUnit:
             self.encoder.abort()
             return []
         video = self.encoder.close()
-        staging = self.out_dir / staging_rel_path(self.unit_index)
+        staging = checked_path(self.out_dir, staging_rel_path(self.unit_index))
         atomic_write_json(staging, {
             "unit": self.unit_index,
             "video_key": self.sink.video_key,
@@ -113,7 +118,7 @@ def load_unit_records(out_dir: Path, records: list[dict[str, Any]]) -> list[dict
     for rec in sorted(records, key=lambda r: r["index"]):
         for f in rec["files"]:
             if f.get("role") == "staging":
-                units.append(json.loads((Path(out_dir) / f["file"]).read_text()))
+                units.append(safejson.load_file(checked_path(Path(out_dir), f["file"])))
     return units
 
 

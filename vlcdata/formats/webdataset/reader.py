@@ -2,13 +2,14 @@
 
 Validate, the card, the scorer, the evaluators and the trainer's stream all read tars through
 `iter_tar_samples`, so sample grouping and frame order are defined once and no webdataset internals
-decide what a training run sees.
+decide what a training run sees. Tars come from anywhere, so reading is bounded (`vlcdata.core.limits`):
+a member over `tar_member_bytes` (a sparse 1 GiB member in a 10 kB tar, say) is refused from its header,
+before any byte of it is read, and a JPEG over `image_pixels` from its header, before it is decoded.
 """
 
 from __future__ import annotations
 
 import io
-import json
 import tarfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -18,14 +19,20 @@ from typing import IO, Any
 import numpy as np
 from PIL import Image
 
+from vlcdata.core import limits, safejson
 from vlcdata.core.errors import DataError
 
 
 def decode_jpeg(data: bytes) -> np.ndarray:
     try:
-        with Image.open(io.BytesIO(data)) as im:
+        with Image.open(io.BytesIO(data), formats=("JPEG",)) as im:
+            w, h = im.size
+            if w * h > limits.current().image_pixels:
+                raise DataError(f"JPEG of {w}x{h} pixels, over the limit image_pixels={limits.current().image_pixels}")
             im.load()
             return np.asarray(im.convert("RGB"))
+    except DataError:
+        raise
     except Exception as exc:  # PIL raises many types for bad data
         raise DataError(f"undecodable JPEG ({exc})") from None
 
@@ -41,6 +48,7 @@ class TarEpisode:
 
     meta: dict[str, Any]
     encoded_frames: list[bytes]
+    shard: str = ""  # the tar it came from, named in error messages
 
     @property
     def key(self) -> str:
@@ -51,9 +59,21 @@ class TarEpisode:
         return len(self.encoded_frames)
 
     def frames(self, positions: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
-        """Decode the frames at `positions` (all if None) as uint8 N x H x W x 3."""
+        """Decode the frames at `positions` (all if None) as uint8 N x H x W x 3 (DataError naming the shard,
+        the episode and the frame if one does not decode or the sizes differ)."""
         idx = range(self.num_frames) if positions is None else positions
-        return np.stack([decode_jpeg(self.encoded_frames[int(i)]) for i in idx])
+        where = f"{self.shard}: " if self.shard else ""
+        out = []
+        for i in idx:
+            try:
+                out.append(decode_jpeg(self.encoded_frames[int(i)]))
+            except DataError as exc:
+                raise DataError(f"{where}episode {self.key} frame {int(i)}: {exc}") from None
+            if out[-1].shape != out[0].shape:
+                raise DataError(f"{where}episode {self.key} frame {int(i)} is {out[-1].shape[1]}x{out[-1].shape[0]}, "
+                                f"frame {int(idx[0])} is {out[0].shape[1]}x{out[0].shape[0]}: frames of one episode "
+                                "must share one size")
+        return np.stack(out)
 
 
 def iter_tar_samples(source: Path | str | IO[bytes], name: str | None = None) -> Iterator[tuple[str, dict[str, bytes]]]:
@@ -66,11 +86,15 @@ def iter_tar_samples(source: Path | str | IO[bytes], name: str | None = None) ->
     name = name or (getattr(source, "name", "stream") if is_stream else Path(source).name)
     current: str | None = None
     members: dict[str, bytes] = {}
+    max_bytes = limits.current().tar_member_bytes
     try:
         with (tarfile.open(fileobj=source, mode="r|*") if is_stream else tarfile.open(source, "r")) as tar:
             for info in tar:
                 if not info.isfile():
                     continue
+                if info.size > max_bytes or info.issparse():
+                    raise DataError(f"{name}: member {info.name[:100]} is {'a sparse member of ' * info.issparse()}"
+                                    f"{info.size} bytes, over the limit tar_member_bytes={max_bytes}")
                 key, _, ext = info.name.partition(".")
                 fh = tar.extractfile(info)
                 data = fh.read() if fh else b""
@@ -91,11 +115,10 @@ def parse_sample(key: str, members: dict[str, bytes], name: str) -> TarEpisode:
     """One sample's members as a TarEpisode (DataError without valid KEY.json)."""
     if "json" not in members:
         raise DataError(f"{name}: sample {key} has no {key}.json")
-    try:
-        meta = json.loads(members["json"])
-    except json.JSONDecodeError:
-        raise DataError(f"{name}: sample {key} has invalid JSON metadata") from None
-    return TarEpisode(meta, [members[e] for e in frame_extensions(members)])
+    meta = safejson.loads(members["json"], f"{name}: sample {key}.json")
+    if not isinstance(meta, dict) or not isinstance(meta.get("key"), str):
+        raise DataError(f"{name}: sample {key}.json is a JSON {type(meta).__name__}, not episode metadata")
+    return TarEpisode(meta, [members[e] for e in frame_extensions(members)], name)
 
 
 def iter_stored(path: Path) -> Iterator[TarEpisode]:

@@ -1,30 +1,102 @@
-"""Check a WebDataset dataset against its manifest: every shard's size and checksum, episode counts, frames."""
+"""Check a WebDataset dataset against its manifest, strictly: what a trainer would read must be exactly what
+the manifest lists.
+
+Per shard: size and checksum; every member a regular file named `KEY.json` or `KEY.fNNN.jpg` within the
+member-size limit; every sample's KEY.json an Episode record (`core.schema`) whose key, split, frame count
+and frame size agree with the tar and the manifest; every frame decodes, at the manifest's size. Beside
+the shards: no file the manifest does not list (a stray `{split}-*.tar` would be globbed by the trainer).
+"""
 
 from __future__ import annotations
 
+import re
+import tarfile
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
+from vlcdata.core import limits
+from vlcdata.core.episode import MAX_KEY
 from vlcdata.core.errors import DataError
-from vlcdata.formats.base import file_problems
-from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.core.schema import metadata_problems
+from vlcdata.formats.base import file_problems, unlisted_files
+from vlcdata.formats.webdataset.reader import iter_tar_samples, parse_sample
+
+_MEMBER = re.compile(rf"^[A-Za-z0-9_\-]{{1,{MAX_KEY}}}\.(json|f\d{{3,}}\.jpg)$")
 
 
-def _check_shard(path: Path, expected: dict[str, Any], stored_frames: int | None) -> list[str]:
-    problems = []
+def _member_problems(path: Path) -> list[str]:
+    """Headers only (no member data is read): types, names, sizes, duplicates."""
+    problems, seen = [], set()
+    max_bytes = limits.current().tar_member_bytes
+    try:
+        with tarfile.open(path, "r") as tar:
+            for info in tar:
+                name = info.name[:120]
+                if not info.isfile() or info.issparse():
+                    problems.append(f"{path.name}: member {name} is not a regular file")
+                elif info.size > max_bytes:
+                    problems.append(f"{path.name}: member {name} is {info.size} bytes, over the limit "
+                                    f"tar_member_bytes={max_bytes}")
+                if not _MEMBER.match(info.name):
+                    problems.append(f"{path.name}: member {name} is not named KEY.json or KEY.fNNN.jpg")
+                if info.name in seen:
+                    problems.append(f"{path.name}: member {name} appears twice")
+                seen.add(info.name)
+    except (tarfile.TarError, EOFError, OSError) as exc:
+        return [f"{path.name}: unreadable tar ({exc})"]
+    return problems
+
+
+def _check_shard(path: Path, expected: dict[str, Any], frames_info: dict[str, Any],
+                 keys: dict[str, str]) -> list[str]:
+    problems = _member_problems(path)
+    if problems:
+        return problems
+    stored = frames_info.get("stored_frames")
+    size = (frames_info.get("height"), frames_info.get("width"))
     n = 0
     try:
-        for ep in iter_stored(path):
+        for member_key, members in iter_tar_samples(path):
             n += 1
-            if stored_frames and ep.num_frames != stored_frames:
-                problems.append(f"{path.name}: {ep.key} has {ep.num_frames} frames, manifest says {stored_frames}")
-            frames = ep.frames()
+            name = f"{path.name}: episode {member_key}"
+            try:
+                ep = parse_sample(member_key, members, path.name)
+            except DataError as exc:
+                problems.append(str(exc))
+                continue
+            bad = metadata_problems(ep.meta)
+            if not bad and ep.meta["key"] != member_key:
+                bad = [f"its KEY.json says key {ep.meta['key']}"]
+            if bad:
+                problems.extend(f"{name}: {p}" for p in bad)
+                continue
+            meta = ep.meta
+            if meta["key"] in keys:
+                problems.append(f"{name}: also in {keys[meta['key']]} (a duplicated episode)")
+            keys.setdefault(meta["key"], path.name)
+            if expected.get("split") is not None and meta["split"] != expected["split"]:
+                problems.append(f"{name}: split {meta['split']} in a shard of split {expected['split']}")
+            if meta["num_frames"] != ep.num_frames:
+                problems.append(f"{name}: {ep.num_frames} frame members, its metadata says {meta['num_frames']}")
+            if stored and ep.num_frames != stored:
+                problems.append(f"{name}: {ep.num_frames} frames, manifest says {stored}")
+            if all(size) and (meta["height"], meta["width"]) != size:
+                problems.append(f"{name}: metadata says {meta['width']}x{meta['height']}, manifest says "
+                                f"{size[1]}x{size[0]}")
+            try:
+                frames = ep.frames()
+            except DataError as exc:
+                problems.append(str(exc))
+                continue
+            if all(size) and frames.shape[1:3] != size:
+                problems.append(f"{name}: frames are {frames.shape[2]}x{frames.shape[1]}, manifest says "
+                                f"{size[1]}x{size[0]}")
             if frames.max() == 0:
-                problems.append(f"{path.name}: {ep.key} has all-black frames")
+                problems.append(f"{name}: all-black frames")
     except DataError as exc:
-        return [str(exc)]
+        return [*problems, str(exc)]
     if n != expected["episodes"]:
         problems.append(f"{path.name}: {n} episodes, manifest says {expected['episodes']}")
     return problems
@@ -33,15 +105,16 @@ def _check_shard(path: Path, expected: dict[str, Any], stored_frames: int | None
 def validate_webdataset(directory: Path, manifest: dict[str, Any], quiet: bool = False) -> list[str]:
     """Problems found (empty list: the shards match the manifest)."""
     directory = Path(directory)
-    problems: list[str] = []
-    stored_frames = manifest.get("frames", {}).get("stored_frames")
+    problems: list[str] = unlisted_files(directory, {s["file"] for s in manifest["shards"]})
+    frames_info = manifest.get("frames", {})
+    keys: dict[str, str] = {}
     total = 0
     for shard in tqdm(manifest["shards"], desc="shards", unit="shard", disable=quiet):
         path = directory / shard["file"]
         problems.extend(file_problems(directory, shard))
         if not path.is_file():
             continue
-        problems.extend(_check_shard(path, shard, stored_frames))
+        problems.extend(_check_shard(path, shard, frames_info, keys))
         total += shard["episodes"]
     if total != manifest["totals"]["episodes"]:
         problems.append(f"shards hold {total} episodes, manifest totals say {manifest['totals']['episodes']}")

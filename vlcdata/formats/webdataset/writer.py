@@ -1,7 +1,9 @@
 """WebDataset writer: `{split}-{unit:06d}.tar`, one sample per episode (KEY.json + KEY.fNNN.jpg).
 
 Tars are byte-reproducible: fixed member order, mtime 0, no user names, deterministic JPEG encoding.
-Each tar is written under a temporary name and renamed when complete.
+Each tar is written under a temporary name and renamed when complete. Split and key come from data, so
+both are checked against safe patterns and the shard path must lie under OUT (`checked_path`) before
+anything of an episode is written; an unsafe one is a DataError, and the pipeline rejects that episode.
 """
 
 from __future__ import annotations
@@ -15,10 +17,16 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from vlcdata.core.episode import Episode
-from vlcdata.core.fsutil import commit_file, sha256_file, tmp_path_for
+from vlcdata.core.episode import SAFE_KEY, Episode, check_name
+from vlcdata.core.errors import DataError
+from vlcdata.core.fsutil import UnsafePath, checked_path, commit_file, sha256_file, tmp_path_for
 
 JPEG_QUALITY = 95
+USTAR_NAME = 100  # the longest member name a USTAR tar holds without extensions
+
+
+def shard_name(split: str, unit_index: int) -> str:
+    return f"{split}-{unit_index:06d}.tar"
 
 
 def frame_member(key: str, i: int) -> str:
@@ -81,9 +89,17 @@ class WebDatasetUnit:
         self.tars: dict[str, _SplitTar] = {}
 
     def write(self, episode: Episode) -> None:
+        check_name(episode.key, "key", SAFE_KEY)
+        check_name(episode.split, f"{episode.key}: split")
+        if len(frame_member(episode.key, episode.num_frames - 1)) > USTAR_NAME:
+            raise DataError(f"{episode.key}: member names would exceed the {USTAR_NAME} characters of a tar")
         tar = self.tars.get(episode.split)
         if tar is None:
-            tar = self.tars[episode.split] = _SplitTar(self.out_dir / f"{episode.split}-{self.unit_index:06d}.tar")
+            try:
+                path = checked_path(self.out_dir, shard_name(episode.split, self.unit_index))
+            except UnsafePath as exc:
+                raise DataError(f"{episode.key}: shard path {exc}") from None
+            tar = self.tars[episode.split] = _SplitTar(path)
         tar.add(episode, self.quality)
 
     def commit(self) -> list[dict[str, Any]]:

@@ -14,6 +14,21 @@ file from elsewhere must never reach `pickle.load`. `load_demo` uses a restricte
   protocol-2 bytes) and a safe `copyreg._reconstructor` (protocol 0/1 objects) limited to stand-ins.
 
 Any other global is refused with `UnsafePickleError` (a `DataError`: the episode is skipped and listed).
+
+What the allowlist may still be asked to do is bounded too (`vlcdata.core.limits`), each breach a DataError:
+
+- size: a file over `pickle_bytes` is refused before it is read;
+- allocation: every allowlisted function is reached through `_Guarded`, which checks its arguments first
+  (an array or bytearray over `pickle_array_bytes`, such as the 30-byte `bytearray(10**9)`, is refused
+  before it exists); arrays are rebuilt as `_PickledArray`, whose `__setstate__` checks the declared shape,
+  dtype and data length before numpy sees them (object arrays are refused: a short list segfaults numpy);
+- attribute writes: pickle's BUILD sets attributes on whatever object is on its stack. Guarded functions
+  and stand-in classes refuse it, so a pickle cannot rewrite `__defaults__` (or anything else) on an
+  allowlisted function or class;
+- shape: the loaded object is walked once, iteratively; more than `pickle_nodes` objects (shared ones
+  counted each time they are reached: a 644-byte "billion laughs" of nested lists is 10^9 of them) or
+  nesting deeper than `pickle_depth` is refused, so nothing downstream (repr, hashing, JSON) can explode
+  or recurse too deep.
 """
 
 from __future__ import annotations
@@ -28,16 +43,26 @@ from typing import Any
 
 import numpy as np
 
+from vlcdata.core import limits
 from vlcdata.core.errors import DataError
-
-MAX_PICKLE_BYTES = 512 << 20  # low_dim_obs.pkl files are a few MB; refuse absurd ones before reading
 
 
 class UnsafePickleError(DataError):
     """The pickle references a global outside the allowlist; nothing it names was called."""
 
 
-class StandIn:
+class _ClosedClass(type):
+    """Stand-in classes cannot be changed after definition (a pickle's BUILD would otherwise set class
+    attributes such as properties or `__setstate__` for every later load in the process)."""
+
+    def __setattr__(cls, name: str, value: Any) -> None:
+        raise UnsafePickleError(f"refused setting {name} on the stand-in class {cls.__name__}")
+
+    def __delattr__(cls, name: str) -> None:
+        raise UnsafePickleError(f"refused deleting {name} on the stand-in class {cls.__name__}")
+
+
+class StandIn(metaclass=_ClosedClass):
     """A plain attribute bag standing in for a class we refuse to import.
 
     Accepts any constructor arguments (kept in `_args`) and any pickled state, and has no behaviour.
@@ -127,6 +152,124 @@ def _numpy_attr(module_names: tuple[str, ...], name: str) -> Any:
     raise ImportError(f"numpy has no {name}")
 
 
+def _nbytes(shape: Any, dtype: Any) -> int:
+    """Bytes an array of this shape and dtype needs; UnsafePickleError for anything but data shapes."""
+    if isinstance(shape, int):
+        shape = (shape,)
+    if not isinstance(shape, (tuple, list)) or not all(isinstance(d, int) and d >= 0 for d in shape):
+        raise UnsafePickleError(f"refused array shape {str(shape)[:60]}")
+    dt = dtype if isinstance(dtype, np.dtype) else np.dtype(dtype)
+    if dt.hasobject:
+        raise UnsafePickleError("refused an object array (only numeric arrays are read from low_dim_obs.pkl)")
+    n = dt.itemsize
+    for d in shape:
+        n *= d
+    return n
+
+
+def _check_alloc(nbytes: int, what: str) -> None:
+    cap = limits.current().pickle_array_bytes
+    if nbytes > cap:
+        raise UnsafePickleError(f"refused {what} of {nbytes} bytes (over the limit pickle_array_bytes={cap})")
+
+
+class _PickledArray(np.ndarray):
+    """What `_reconstruct` builds: an ndarray whose pickled state is checked before numpy applies it."""
+
+    def __setstate__(self, state: Any) -> None:
+        if not isinstance(state, tuple) or len(state) not in (4, 5):
+            raise UnsafePickleError("refused array state that is not numpy's")
+        shape, dtype, data = state[-4], state[-3], state[-1]
+        if not isinstance(dtype, np.dtype):
+            raise UnsafePickleError("refused array state without a dtype")
+        nbytes = _nbytes(shape, dtype)
+        _check_alloc(nbytes, "an array")
+        if not isinstance(data, (bytes, bytearray, str)) or len(data) != nbytes:
+            raise UnsafePickleError(f"refused array data of {len(data) if hasattr(data, '__len__') else '?'} "
+                                    f"bytes for {nbytes} bytes of shape {tuple(shape)}")
+        super().__setstate__(state)
+
+
+class _Guarded:
+    """An allowlisted function as a pickle sees it: called through `check(*args)`; BUILD refused."""
+
+    __slots__ = ("name", "fn", "check")
+
+    def __init__(self, name: str, fn: Any, check: Any = None) -> None:
+        object.__setattr__(self, "name", name)
+        object.__setattr__(self, "fn", fn)
+        object.__setattr__(self, "check", check)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if self.fn is None:
+            raise UnsafePickleError(f"refused calling {self.name} (only a marker in numpy pickles)")
+        if self.check is not None:
+            self.check(*args, **kwargs)
+        return self.fn(*args, **kwargs)
+
+    def __setstate__(self, state: Any) -> None:
+        raise UnsafePickleError(f"refused setting attributes on {self.name}")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise UnsafePickleError(f"refused setting {name} on {self.name}")
+
+    def __reduce__(self) -> Any:
+        raise UnsafePickleError(f"{self.name} is not picklable")
+
+
+_NDARRAY_MARKER = _Guarded("numpy.ndarray", None)
+
+
+def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
+    """numpy's `_reconstruct(ndarray, shape, dtype)`, bounded, building a `_PickledArray`."""
+    if subtype is not _NDARRAY_MARKER:
+        raise UnsafePickleError("refused _reconstruct of anything but numpy.ndarray")
+    _check_alloc(_nbytes(shape, dtype), "an array")
+    return np.ndarray.__new__(_PickledArray, shape, dtype)
+
+
+def _check_scalar(dtype: Any, data: Any = None) -> None:
+    if not isinstance(dtype, np.dtype) or dtype.hasobject or not isinstance(data, (bytes, str)) \
+            or len(data) != dtype.itemsize:
+        raise UnsafePickleError("refused a numpy scalar that is not plain numeric data")
+
+
+def _check_frombuffer(buf: Any, dtype: Any, shape: Any, order: Any = "C") -> None:
+    if not isinstance(buf, (bytes, bytearray, memoryview)):
+        raise UnsafePickleError("refused _frombuffer without a byte buffer")
+    _nbytes(shape, dtype)
+
+
+def _check_dtype(obj: Any, *args: Any) -> None:
+    if not isinstance(obj, str) or len(obj) > 32 or any(not isinstance(a, (bool, int)) for a in args):
+        raise UnsafePickleError(f"refused dtype {str(obj)[:40]!r}")
+
+
+def _check_bytearray(*args: Any) -> None:
+    if args and not isinstance(args[0], (bytes, str)):  # bytearray(10**9) allocates a GB from 30 bytes
+        raise UnsafePickleError(f"refused bytearray({type(args[0]).__name__}); only bytes are rebuilt")
+
+
+def _check_encode(obj: Any, encoding: str = "utf-8", *rest: Any) -> None:
+    if not isinstance(obj, str) or encoding not in ("latin1", "latin-1"):
+        raise UnsafePickleError("refused _codecs.encode of anything but latin1 text")
+
+
+def _check_iterable(*args: Any) -> None:
+    if args and not isinstance(args[0], (list, tuple, set, frozenset)):
+        raise UnsafePickleError("refused a set built from anything but a list")
+
+
+def _check_complex(*args: Any) -> None:
+    if not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in args):
+        raise UnsafePickleError("refused complex of anything but numbers")
+
+
+def _check_ordered_dict(*args: Any) -> None:
+    if args and not isinstance(args[0], (list, tuple)):
+        raise UnsafePickleError("refused OrderedDict built from anything but a list of pairs")
+
+
 def _safe_reconstructor(cls: Any, base: Any, state: Any) -> Any:
     """`copyreg._reconstructor` for protocol 0/1 pickles, limited to stand-in classes on `object`."""
     if not (isinstance(cls, type) and issubclass(cls, StandIn)) or base is not object:
@@ -143,20 +286,23 @@ def _build_allowlist() -> dict[tuple[str, str], Any]:
     allowed[("pyrep.const", "RenderMode")] = RenderMode
     multiarray = ("numpy._core.multiarray", "numpy.core.multiarray")
     numeric = ("numpy._core.numeric", "numpy.core.numeric")
+    scalar = _Guarded("numpy scalar", _numpy_attr(multiarray, "scalar"), _check_scalar)
+    frombuffer = _Guarded("numpy _frombuffer", _numpy_attr(numeric, "_frombuffer"), _check_frombuffer)
+    reconstruct = _Guarded("numpy _reconstruct", _reconstruct)
     for spelling in ("numpy._core", "numpy.core"):
-        allowed[(f"{spelling}.multiarray", "_reconstruct")] = _numpy_attr(multiarray, "_reconstruct")
-        allowed[(f"{spelling}.multiarray", "scalar")] = _numpy_attr(multiarray, "scalar")
-        allowed[(f"{spelling}.numeric", "_frombuffer")] = _numpy_attr(numeric, "_frombuffer")
-    allowed[("numpy", "ndarray")] = np.ndarray
-    allowed[("numpy", "dtype")] = np.dtype
-    allowed[("builtins", "set")] = set
-    allowed[("builtins", "frozenset")] = frozenset
-    allowed[("builtins", "bytearray")] = bytearray
-    allowed[("builtins", "complex")] = complex
+        allowed[(f"{spelling}.multiarray", "_reconstruct")] = reconstruct
+        allowed[(f"{spelling}.multiarray", "scalar")] = scalar
+        allowed[(f"{spelling}.numeric", "_frombuffer")] = frombuffer
+    allowed[("numpy", "ndarray")] = _NDARRAY_MARKER
+    allowed[("numpy", "dtype")] = _Guarded("numpy.dtype", np.dtype, _check_dtype)
+    allowed[("builtins", "set")] = _Guarded("set", set, _check_iterable)
+    allowed[("builtins", "frozenset")] = _Guarded("frozenset", frozenset, _check_iterable)
+    allowed[("builtins", "bytearray")] = _Guarded("bytearray", bytearray, _check_bytearray)
+    allowed[("builtins", "complex")] = _Guarded("complex", complex, _check_complex)
     allowed[("builtins", "object")] = object  # only ever a marker argument of _reconstructor
-    allowed[("collections", "OrderedDict")] = collections.OrderedDict
-    allowed[("_codecs", "encode")] = codecs.encode
-    allowed[("copyreg", "_reconstructor")] = _safe_reconstructor
+    allowed[("collections", "OrderedDict")] = _Guarded("OrderedDict", collections.OrderedDict, _check_ordered_dict)
+    allowed[("_codecs", "encode")] = _Guarded("_codecs.encode", codecs.encode, _check_encode)
+    allowed[("copyreg", "_reconstructor")] = _Guarded("copyreg._reconstructor", _safe_reconstructor)
     # protocol 0-2 pickles spell builtins and copyreg the Python 2 way
     for (mod, name), obj in list(allowed.items()):
         py2 = {"builtins": "__builtin__", "copyreg": "copy_reg"}.get(mod)
@@ -166,6 +312,57 @@ def _build_allowlist() -> dict[tuple[str, str], Any]:
 
 
 _ALLOWED = _build_allowlist()
+_LEAVES = (str, bytes, bytearray, int, float, complex, bool, type(None), np.ndarray, np.generic, np.dtype)
+
+
+def check_shape(obj: Any) -> None:
+    """UnsafePickleError when the loaded object has more than `pickle_nodes` nodes counted as a tree (shared
+    objects once per reference) or nests deeper than `pickle_depth`. Iterative, linear in distinct objects:
+    each container's subtree size and height are computed once and reused wherever it is shared."""
+    lim = limits.current()
+    size: dict[int, int] = {}
+    height: dict[int, int] = {}
+    on_path: set[int] = set()
+    keep: list[Any] = []  # ids stay valid while we hold the objects
+    stack: list[tuple[Any, bool]] = [(obj, False)]
+    while stack:
+        node, expanded = stack.pop()
+        nid = id(node)
+        if expanded:
+            kids = [k for k in _children(node) if not isinstance(k, _LEAVES)]
+            size[nid] = min(1 + sum(size.get(id(k), 1) for k in kids) + _leaf_count(node), lim.pickle_nodes + 1)
+            height[nid] = 1 + max((height.get(id(k), 0) for k in kids), default=0)
+            on_path.discard(nid)
+            if size[nid] > lim.pickle_nodes:
+                raise UnsafePickleError(f"refused a pickle of more than {lim.pickle_nodes} objects "
+                                        "(limit pickle_nodes; shared objects count once per reference)")
+            if height[nid] > lim.pickle_depth:
+                raise UnsafePickleError(f"refused a pickle nested deeper than {lim.pickle_depth} levels "
+                                        "(limit pickle_depth)")
+            continue
+        if nid in size or nid in on_path:  # done already (shared), or a cycle back to an ancestor
+            continue
+        on_path.add(nid)
+        keep.append(node)
+        stack.append((node, True))
+        if len(on_path) > lim.pickle_depth:
+            raise UnsafePickleError(f"refused a pickle nested deeper than {lim.pickle_depth} levels "
+                                    "(limit pickle_depth)")
+        stack.extend((k, False) for k in _children(node) if not isinstance(k, _LEAVES) and id(k) not in size)
+
+
+def _children(node: Any) -> list[Any]:
+    if isinstance(node, dict):
+        return [*node.keys(), *node.values()]
+    if isinstance(node, (list, tuple, set, frozenset)):
+        return list(node)
+    if isinstance(node, StandIn):
+        return list(node.__dict__.values())
+    return []
+
+
+def _leaf_count(node: Any) -> int:
+    return sum(1 for k in _children(node) if isinstance(k, _LEAVES))
 
 
 class RestrictedUnpickler(pickle.Unpickler):
@@ -185,9 +382,11 @@ class RestrictedUnpickler(pickle.Unpickler):
 
 
 def loads_restricted(data: bytes) -> Any:
-    """Unpickle bytes with the allowlist; any failure is a DataError."""
+    """Unpickle bytes with the allowlist and the limits; any failure is a DataError."""
     try:
-        return RestrictedUnpickler(io.BytesIO(data)).load()
+        obj = RestrictedUnpickler(io.BytesIO(data)).load()
+        check_shape(obj)
+        return obj
     except DataError:
         raise
     except RecursionError:
@@ -199,10 +398,11 @@ def loads_restricted(data: bytes) -> Any:
 def load_demo(path: Path) -> Demo:
     """The `Demo` stand-in stored in an RLBench/VLMbench `low_dim_obs.pkl` (DataError if it is not one)."""
     path = Path(path)
+    cap = limits.current().pickle_bytes
     try:
         size = path.stat().st_size
-        if size > MAX_PICKLE_BYTES:
-            raise DataError(f"{path.name} is {size} bytes; refusing pickles over {MAX_PICKLE_BYTES} bytes")
+        if size > cap:
+            raise DataError(f"{path.name} is {size} bytes, over the limit pickle_bytes={cap}")
         data = path.read_bytes()
     except OSError as exc:
         raise DataError(f"cannot read {path.name} ({exc.strerror})") from None

@@ -180,8 +180,11 @@ def init_seed_hash(demo: Demo) -> str | None:
     seed = demo.__dict__.get("random_seed")
     if not isinstance(seed, tuple) or len(seed) < 2 or not isinstance(seed[1], np.ndarray):
         return None
+    rest = tuple(seed[2:8])  # numpy's RNG state: (name, keys, pos, has_gauss, cached_gaussian): plain numbers
+    if not all(isinstance(v, (int, float)) and abs(v) < 2**64 for v in rest):
+        return None  # anything else is not an RNG state; never repr() what a pickle built
     h = hashlib.sha1(np.ascontiguousarray(seed[1]).tobytes())
-    h.update(repr(tuple(seed[2:])).encode())
+    h.update(repr(rest).encode())
     return h.hexdigest()[:16]
 
 

@@ -1,0 +1,83 @@
+"""Bounds on untrusted input: how much one item of a dataset may cost before it is rejected.
+
+Every check that reads data someone else made (a pickle, a tar member, a JPEG, a JSON document, one item's
+time) asks `current()` for its bound and raises `DataError` past it, so the item is rejected with a reason
+and the run goes on. The defaults are far above anything a real dataset needs and far below what exhausts
+a worker. A run installs its limits with `use()` in every process that reads (the job hands them to each
+unit); users raise one with `--bound NAME=VALUE` (`parse_limits`). docs/design.md lists them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from vlcdata.core.errors import UserError
+
+MiB = 1 << 20
+
+
+@dataclass(frozen=True)
+class Limits:
+    pickle_bytes: int = 64 * MiB  # one low_dim_obs.pkl file (real ones are a few MB)
+    pickle_array_bytes: int = 256 * MiB  # one array or bytearray a pickle asks to allocate
+    pickle_nodes: int = 1_000_000  # objects in an unpickled tree, a shared object counted each time it is reached
+    pickle_depth: int = 100  # nesting of lists/dicts/objects in a pickle
+    item_seconds: float = 600.0  # reading (or simulating) one item; 0 turns the limit off
+    tar_member_bytes: int = 64 * MiB  # one member of a WebDataset tar (a 224 px JPEG is ~20 kB)
+    image_pixels: int = 4096 * 4096  # one decoded JPEG/PNG frame (width x height)
+    json_bytes: int = 256 * MiB  # one JSON document (KEY.json, manifest, run.json, done record)
+    json_depth: int = 64  # nesting of a JSON document
+    json_number_digits: int = 100  # characters of one JSON number
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+DEFAULT = Limits()
+_current = DEFAULT
+
+
+def current() -> Limits:
+    """The limits in force in this process."""
+    return _current
+
+
+@contextmanager
+def use(limits: Limits | None) -> Iterator[Limits]:
+    """Install `limits` (None: keep the current ones) for the block; workers call this per unit."""
+    global _current
+    previous = _current
+    _current = limits or previous
+    try:
+        yield _current
+    finally:
+        _current = previous
+
+
+def parse_limits(values: list[str] | None) -> Limits:
+    """`--bound NAME=VALUE` options (VALUE may be 2e9, 64M, 1G) -> Limits; UserError names the choices."""
+    kinds = {f.name: f.type for f in fields(Limits)}
+    changes: dict[str, Any] = {}
+    for text in values or []:
+        name, sep, raw = text.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or name not in kinds:
+            raise UserError(f"--bound {text!r}: expected NAME=VALUE with NAME one of {', '.join(kinds)}")
+        try:
+            value = _number(raw.strip())
+        except ValueError:
+            raise UserError(f"--bound {text!r}: {raw.strip()!r} is not a number") from None
+        if value < 0:
+            raise UserError(f"--bound {text!r}: must be >= 0")
+        changes[name] = float(value) if kinds[name] in (float, "float") else int(value)
+    return replace(DEFAULT, **changes)
+
+
+def _number(raw: str) -> float:
+    units = {"k": 1 << 10, "m": MiB, "g": 1 << 30}
+    if raw[-1:].lower() in units:
+        return float(raw[:-1]) * units[raw[-1].lower()]
+    return float(raw)
