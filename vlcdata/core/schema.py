@@ -53,12 +53,13 @@ def metadata_problems(meta: Any) -> list[str]:
                 if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
     problems = []
     schema = dict(metadata_schema())
+    missing = [name for name in schema if name not in meta and name not in optional]
+    if missing:
+        more = ", ..." if len(missing) > 5 else ""
+        problems.append(f"missing field {missing[0]}" if len(missing) == 1 else
+                        f"missing {len(missing)} fields ({', '.join(missing[:5])}{more})")
     for name, kind in schema.items():
-        if name not in meta:
-            if name not in optional:
-                problems.append(f"missing field {name}")
-            continue
-        if _matches(meta[name], kind) is False:
+        if name in meta and _matches(meta[name], kind) is False:
             problems.append(f"field {name} is {type(meta[name]).__name__}, expected {_type_name(kind)}")
     unknown = sorted(set(meta) - set(schema))
     if unknown:

@@ -82,7 +82,8 @@ def _check_shard(path: Path, expected: dict[str, Any], frames_info: dict[str, An
                 problems.append(f"{name}: {ep.num_frames} frame members, its metadata says {meta['num_frames']}")
             if stored and ep.num_frames != stored:
                 problems.append(f"{name}: {ep.num_frames} frames, manifest says {stored}")
-            if all(size) and (meta["height"], meta["width"]) != size:
+            sized = not all(size) or (meta["height"], meta["width"]) == size
+            if not sized:
                 problems.append(f"{name}: metadata says {meta['width']}x{meta['height']}, manifest says "
                                 f"{size[1]}x{size[0]}")
             try:
@@ -90,7 +91,7 @@ def _check_shard(path: Path, expected: dict[str, Any], frames_info: dict[str, An
             except DataError as exc:
                 problems.append(str(exc))
                 continue
-            if all(size) and frames.shape[1:3] != size:
+            if sized and all(size) and frames.shape[1:3] != size:
                 problems.append(f"{name}: frames are {frames.shape[2]}x{frames.shape[1]}, manifest says "
                                 f"{size[1]}x{size[0]}")
             if frames.max() == 0:

@@ -1,0 +1,108 @@
+"""Hostile inputs of issue 12, built here: pickle bombs, a sparse tar member, a JPEG bomb, deep JSON."""
+
+from __future__ import annotations
+
+import io
+import pickle
+import subprocess
+import tarfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from vlmbench_fixture import fake_rlbench_modules
+
+
+def bytearray_bomb() -> bytes:
+    """`bytearray(10**9)` in 32 bytes: a GB allocated by an unbounded unpickler."""
+    return b"c__builtin__\nbytearray\n(J\x00\xca\x9a;tR."
+
+
+def nested_lists(levels: int = 9, width: int = 10) -> list:
+    """Each level a list of `width` references to the level below: `width ** levels` leaves, tiny pickle."""
+    node: list = []
+    for _ in range(levels):
+        node = [node] * width
+    return node
+
+
+def laughs_demo(levels: int = 9) -> bytes:
+    """A Demo whose random_seed carries the nested lists where the RNG state's numbers belong (the issue's
+    644-byte pickle whose repr() in the seed hash takes exponential time)."""
+    with fake_rlbench_modules("amsolver") as (Demo, Observation):
+        demo = Demo([Observation(step=i) for i in range(4)],
+                    random_seed=("MT19937", np.arange(4, dtype=np.uint32), nested_lists(levels)))
+        demo.high_level_instructions = ["Grasp the laughing cube."]
+        return pickle.dumps(demo, protocol=2)
+
+
+def deep_list(depth: int = 100_000) -> bytes:
+    """A list nested 100k deep (protocol 2: EMPTY_LIST x depth, APPEND x depth-1)."""
+    return b"\x80\x02" + b"]" * depth + b"a" * (depth - 1) + b"."
+
+
+def build_defaults() -> bytes:
+    """BUILD setting `__defaults__` on an allowlisted function (numpy's `_frombuffer`)."""
+    return b"\x80\x02cnumpy._core.numeric\n_frombuffer\nN}X\x0c\x00\x00\x00__defaults__K\x01\x85s\x86b."
+
+
+def object_array(claimed: int = 100_000_000) -> bytes:
+    """An object-dtype ndarray claiming `claimed` elements with an empty list: segfaults numpy's setstate."""
+    return (b"\x80\x02cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R"
+            b"(K\x01J" + claimed.to_bytes(4, "little") + b"\x85cnumpy\ndtype\nX\x02\x00\x00\x00O8\x89\x88\x87R"
+            b"(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK?tb\x89]tb.")
+
+
+def huge_array() -> bytes:
+    """`_reconstruct(ndarray, (10**7, 10**7), 'b')`: 90 TiB asked for by 70 bytes."""
+    return (b"\x80\x02cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nJ\x80\x96\x98\x00J\x80\x96\x98\x00"
+            b"\x86C\x01b\x87R.")
+
+
+def sparse_member_tar(path: Path, member: str, size: int = 1 << 30) -> Path:
+    """A ~10 kB GNU tar holding one sparse member of `size` bytes (GNU tar writes sparse members)."""
+    work = path.parent / f".sparse-{path.stem}"
+    work.mkdir()
+    with open(work / member, "wb") as fh:
+        fh.truncate(size)
+    subprocess.run(["tar", "--sparse", "--format=gnu", "-cf", str(path), "-C", str(work), member], check=True)
+    (work / member).unlink()
+    work.rmdir()
+    return path
+
+
+def jpeg_bomb(side: int = 9000) -> bytes:
+    """A flat JPEG of side x side pixels: small on disk, side*side*3 bytes decoded (232 MiB at 9000)."""
+    buf = io.BytesIO()
+    Image.new("RGB", (side, side), (90, 120, 30)).save(buf, format="JPEG", quality=10)
+    return buf.getvalue()
+
+
+def deep_json(depth: int = 100_000) -> str:
+    return "[" * depth + "]" * depth
+
+
+def long_number_json(digits: int = 5000) -> str:
+    return '{"format": "vlc-dataset", "format_version": ' + "1" * digits + "}"
+
+
+def rewrite_tar(path: Path, replace: dict[str, bytes]) -> None:
+    """Rewrite a shard with some members' contents replaced (same order, same headers otherwise)."""
+    with tarfile.open(path) as tar:
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for m, data in members:
+            data = replace.get(m.name, data)
+            m.size = len(data)
+            tar.addfile(m, io.BytesIO(data))
+
+
+def add_tar_member(path: Path, name: str, data: bytes) -> None:
+    with tarfile.open(path) as tar:
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for m, d in members:
+            tar.addfile(m, io.BytesIO(d))
+        info = tarfile.TarInfo(name)
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
