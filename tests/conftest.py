@@ -45,3 +45,15 @@ class ListedUnits:
 @pytest.fixture
 def make_episode():
     return synthetic_episode
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The fault campaign's counts (tests/test_faults.py), when it ran: the numbers the issue asks to quote."""
+    import sys
+
+    faults = sys.modules.get("test_faults")
+    lines = faults.summary_lines() if faults else []
+    if lines:
+        terminalreporter.write_sep("-", "fault campaign")
+        for line in lines:
+            terminalreporter.write_line(line)

@@ -21,7 +21,7 @@ from typing import Any
 
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
-from vlcdata.core.fsutil import atomic_write_json, cleanup_tmp, fsync_dir, make_dirs
+from vlcdata.core.fsutil import atomic_write_json, cleanup_tmp, fsync_dir, is_our_temporary, make_dirs
 from vlcdata.pipeline.units import STATE_DIR
 
 RUN_FILE = "run.json"
@@ -100,11 +100,12 @@ def read_run_file(out_dir: Path) -> dict[str, Any] | None:
 
 
 def _holds_data(out_dir: Path) -> bool:
-    """Anything in OUT besides an empty state dir and a lock (what a run killed before its fingerprint leaves)."""
+    """Anything in OUT besides a state dir holding only a lock and our temporaries: what a run killed before
+    its fingerprint was written leaves behind."""
     for entry in out_dir.iterdir():
         if entry.name != STATE_DIR or entry.is_symlink() or not entry.is_dir():
             return True
-        if any(p.name != LOCK_FILE for p in entry.iterdir()):
+        if any(p.name != LOCK_FILE and not (p.is_file() and is_our_temporary(p)) for p in entry.iterdir()):
             return True
     return False
 

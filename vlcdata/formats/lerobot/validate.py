@@ -102,7 +102,15 @@ def _known_files(episodes: list[dict[str, Any]]) -> set[str]:
 
 def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = False) -> list[str]:
     """Problems found (empty list: the LeRobot dataset matches its manifest)."""
-    directory = Path(directory)
+    try:
+        return _validate(Path(directory), manifest, quiet)
+    except (pa.ArrowException, OSError) as exc:  # a damaged parquet file: one problem, not a traceback
+        return [f"unreadable LeRobot metadata or data ({type(exc).__name__}: {str(exc)[:200]})"]
+    except (KeyError, TypeError) as exc:
+        return [f"LeRobot metadata lacks what this project writes ({type(exc).__name__}: {str(exc)[:200]})"]
+
+
+def _validate(directory: Path, manifest: dict[str, Any], quiet: bool) -> list[str]:
     problems = _check_files(directory, manifest)
     if not (directory / fmt.INFO).is_file():
         return [*problems, f"{fmt.INFO}: missing (the run's finalize step did not finish: rerun it)"]
@@ -120,7 +128,10 @@ def validate_lerobot(directory: Path, manifest: dict[str, Any], quiet: bool = Fa
     if info.get("total_frames") != totals["frames"]:
         problems.append(f"{fmt.INFO}: {info.get('total_frames')} frames, manifest says {totals['frames']}")
     episodes = _read_dir(directory, fmt.EPISODES_DIR)
-    data_paths = sorted((directory / "data").glob("*/*.parquet"))
+    referenced = sorted(rel for rel in _known_files(episodes or []) if rel.startswith("data/"))
+    problems.extend(f"{rel}: missing (the episodes table points at it)" for rel in referenced
+                    if not (directory / rel).is_file())
+    data_paths = [directory / rel for rel in referenced if (directory / rel).is_file()]
     if episodes is None or not data_paths:
         return [*problems, "meta/episodes or data parquet files missing"]
     data = pa.concat_tables([pq.read_table(p, columns=["index", "frame_index", "timestamp"]) for p in data_paths])

@@ -1,0 +1,558 @@
+"""Fault campaign (issue 12): kill -9 at random points, a torn file at every write site, a full disk, and every
+bad input of the issue; each run afterwards must give the uninterrupted run's bytes, or one clear error line.
+
+Counts (faults injected / survived / episodes lost / duplicated) are tallied per campaign and printed at the
+end of the session (tests/conftest.py). The default run keeps a fast subset: kills during `ingest lerobot`,
+every write site of both formats, injected ENOSPC, a real full tmpfs (where a mount namespace is allowed),
+and the bad inputs; the 20-kill campaigns of `generate metaworld`, `ingest openx` and `ingest lerobot` are slow.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import pytest
+from conftest import ListedUnits, synthetic_episode
+from typer.testing import CliRunner
+
+from vlcdata.cli import app
+from vlcdata.core import fsutil
+from vlcdata.core.errors import UserError
+from vlcdata.dataset.card import write_card
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
+from vlcdata.pipeline.units import WorkUnit
+
+REPO = Path(__file__).resolve().parents[1]
+TALLY: dict[str, Counter] = defaultdict(Counter)  # campaign -> injected, survived, lost, duplicated
+
+
+def summary_lines() -> list[str]:
+    """What conftest prints at the end of the session."""
+    lines = []
+    total = Counter()
+    for name, c in sorted(TALLY.items()):
+        total.update(c)
+        lines.append(f"{name:<34} injected {c['injected']:>4}  survived {c['survived']:>4}  "
+                     f"episodes lost {c['lost']}  duplicated {c['duplicated']}")
+    if TALLY:
+        lines.append(f"{'all':<34} injected {total['injected']:>4}  survived {total['survived']:>4}  "
+                     f"episodes lost {total['lost']}  duplicated {total['duplicated']}")
+    return lines
+
+
+# ---- comparing a dataset with the uninterrupted one -----------------------------------------------------------
+
+def digest(out: Path) -> dict[str, str]:
+    """sha256 of every dataset file (not the run's state; the manifest and card without the command line)."""
+    files = {}
+    for p in sorted(out.rglob("*")):
+        rel = p.relative_to(out).as_posix()
+        if not p.is_file() or rel.startswith(".vlcdata/"):
+            continue
+        if rel == "manifest.json":
+            m = json.loads(p.read_text())
+            m.pop("command", None)
+            files[rel] = json.dumps(m, sort_keys=True)
+        elif rel == "README.md":  # the card quotes the command, whose --out differs
+            files[rel] = "\n".join(line for line in p.read_text().splitlines() if " --out " not in line)
+        else:
+            files[rel] = fsutil.sha256_file(p)
+    return files
+
+
+def episode_keys(out: Path) -> list[str]:
+    m = json.loads((out / "manifest.json").read_text())
+    if m["storage"] == "lerobot":
+        from vlcdata.formats.lerobot.reader import iter_stored_lerobot
+        return [ep.key for ep in iter_stored_lerobot(out)]
+    return [ep.key for f in m["shards"] for ep in iter_stored(out / f["file"])]
+
+
+def score(campaign: str, injected: int, out: Path, clean: Path) -> None:
+    """Tally one comparison: `injected` faults survived when OUT equals the clean run byte for byte."""
+    keys, want = episode_keys(out), episode_keys(clean)
+    lost, dup = len(set(want) - set(keys)), len(keys) - len(set(keys))
+    same = digest(out) == digest(clean)
+    TALLY[campaign].update(injected=injected, survived=injected if same and not lost and not dup else 0,
+                           lost=lost, duplicated=dup)
+    assert lost == 0 and dup == 0, (lost, dup)
+    assert same, sorted(set(digest(out).items()) ^ set(digest(clean).items()))[:4]
+    assert not [p for p in out.rglob("*") if fsutil.is_our_temporary(p)]
+
+
+def snapshot(root: Path, skip: Path | None = None) -> dict[str, tuple[int, int]]:
+    """(size, mtime) of every file under root, except under `skip`."""
+    out = {}
+    for p in root.rglob("*"):
+        if p.is_file() and not (skip and (p == skip or skip in p.parents)):
+            st = p.stat()
+            out[p.relative_to(root).as_posix()] = (st.st_size, st.st_mtime_ns)
+    return out
+
+
+# ---- toy jobs (in-process: every write site, ENOSPC) ----------------------------------------------------------
+
+class Toy(ListedUnits):
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        for i in unit.payload["ids"]:
+            writer.add(synthetic_episode(i, split="val" if i % 4 == 3 else "train", success=i % 3 != 0,
+                                         num_frames=8, size=64))
+
+
+def toy_job(out: Path, storage: str) -> DatasetJob:
+    units = [WorkUnit(u, f"u{u}", {"ids": [3 * u, 3 * u + 1, 3 * u + 2]}) for u in range(3)]
+    return DatasetJob(out_dir=out, source=Toy(units), units=units, fingerprint={"toy": storage}, command="test",
+                      storage=storage, frame_info={"stored_frames": 8, "height": 64, "width": 64}, workers=0,
+                      quiet=True, post_steps=(write_card,))
+
+
+_COMMIT_USERS = ("vlcdata.core.fsutil", "vlcdata.formats.webdataset.writer", "vlcdata.formats.lerobot.video")
+
+
+def patch_commits(monkeypatch, hook) -> None:
+    """Route every commit_file (the one door of every write) through hook(tmp, final, real_commit)."""
+    real = fsutil.commit_file
+    for name in _COMMIT_USERS:
+        __import__(name)
+        monkeypatch.setattr(sys.modules[name], "commit_file", lambda tmp, final: hook(tmp, final, real))
+
+
+@pytest.fixture(scope="module")
+def clean_toys(tmp_path_factory) -> dict[str, Path]:
+    base = tmp_path_factory.mktemp("clean")
+    return {s: (write_dataset(toy_job(base / s, s)), base / s)[1] for s in ("webdataset", "lerobot")}
+
+
+@pytest.mark.parametrize("storage", ["webdataset", "lerobot"])
+def test_a_crash_at_every_write_site_leaves_a_torn_temporary_and_the_rerun_repairs_it(tmp_path, monkeypatch,
+                                                                                      clean_toys, storage):
+    """At each commit (every file any run writes), freeze OUT as a crash would leave it: everything written
+    so far plus the file being written, torn in half. Rerun each frozen copy; each must finish identical."""
+    frozen: list[tuple[str, Path]] = []
+
+    def freeze(tmp, final, real):
+        copy = tmp_path / f"crash{len(frozen):03d}"
+        shutil.copytree(tmp_path / "live", copy, symlinks=True)
+        torn = copy / Path(tmp).relative_to(tmp_path / "live")
+        torn.write_bytes(Path(tmp).read_bytes()[: Path(tmp).stat().st_size // 2])
+        frozen.append((Path(final).relative_to(tmp_path / "live").as_posix(), copy))
+        real(tmp, final)
+
+    with monkeypatch.context() as m:
+        patch_commits(m, freeze)
+        write_dataset(toy_job(tmp_path / "live", storage))
+    sites = [site for site, _ in frozen]
+    assert ".vlcdata/run.json" in sites and "manifest.json" in sites and "README.md" in sites
+    assert any(s.startswith(".vlcdata/done/") for s in sites)
+    assert any(s.endswith(".tar" if storage == "webdataset" else ".mp4") for s in sites)
+    for site, copy in frozen:
+        write_dataset(toy_job(copy, storage))
+        assert not (copy / site).with_name(f".tmp-{os.getpid()}-{Path(site).name}").exists()
+        score(f"torn temporary ({storage})", 1, copy, clean_toys[storage])
+        shutil.rmtree(copy)
+
+
+@pytest.mark.parametrize("storage", ["webdataset", "lerobot"])
+def test_every_torn_final_file_is_detected_and_repaired_or_refused(tmp_path, clean_toys, storage):
+    """Cut each file of a finished dataset in half (a disk that lost a write); rerun the same command."""
+    clean = clean_toys[storage]
+    files = [p.relative_to(clean).as_posix() for p in sorted(clean.rglob("*")) if p.is_file()]
+    assert len(files) >= 10
+    for rel in files:
+        copy = tmp_path / "copy"
+        shutil.copytree(clean, copy)
+        (copy / rel).write_bytes((copy / rel).read_bytes()[: (copy / rel).stat().st_size // 2])
+        if rel == ".vlcdata/run.json":  # the fingerprint itself: refuse, delete nothing
+            before = snapshot(copy)
+            with pytest.raises(UserError, match="damaged run fingerprint"):
+                write_dataset(toy_job(copy, storage))
+            assert snapshot(copy) == before
+            TALLY[f"torn final file ({storage})"].update(injected=1, survived=1)
+        else:
+            write_dataset(toy_job(copy, storage))
+            score(f"torn final file ({storage})", 1, copy, clean)
+        shutil.rmtree(copy)
+
+
+@pytest.mark.parametrize("storage", ["webdataset", "lerobot"])
+def test_a_full_disk_at_every_write_site_is_a_clear_error_and_a_rerun_with_space_completes(tmp_path, monkeypatch,
+                                                                                         clean_toys, storage):
+    sites = []
+    with monkeypatch.context() as m:
+        patch_commits(m, lambda tmp, final, real: (sites.append(final), real(tmp, final)))
+        write_dataset(toy_job(tmp_path / "count", storage))
+    for n in range(len(sites)):
+        out = tmp_path / f"full{n}"
+        calls = []
+
+        def full(tmp, final, real, n=n, calls=calls):
+            calls.append(final)
+            if len(calls) - 1 == n:
+                raise OSError(errno.ENOSPC, "No space left on device", str(final))
+            real(tmp, final)
+
+        with monkeypatch.context() as m:
+            patch_commits(m, full)
+            with pytest.raises((RunFailed, UserError)) as err:
+                write_dataset(toy_job(out, storage))
+        msg = str(err.value)
+        assert "\n" not in msg and ("no space left" in msg.lower()), msg
+        assert "rerun" in msg or msg.startswith("--out"), msg
+        assert not (out / "manifest.json").exists()
+        write_dataset(toy_job(out, storage))
+        score(f"ENOSPC injected ({storage})", 1, out, clean_toys[storage])
+
+
+def test_a_full_disk_is_one_error_line_from_the_command_line(tmp_path, monkeypatch, lerobot_source):
+    calls = []
+
+    def full(tmp, final, real):
+        calls.append(final)
+        if str(final).endswith(".tar") and len([c for c in calls if str(c).endswith(".tar")]) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(final))
+        real(tmp, final)
+
+    out = tmp_path / "out"
+    with monkeypatch.context() as m:
+        patch_commits(m, full)
+        res = CliRunner().invoke(app, lerobot_args(lerobot_source, out, workers=0))
+    assert res.exit_code == 1 and res.output.count("\n") == 1, res.output
+    assert res.output.startswith(f"error: no space left on the device of {out}: 1 of 6 units could not be "
+                                 "written (first: episodes-000002-000004); free space and rerun to resume")
+    assert CliRunner().invoke(app, lerobot_args(lerobot_source, out, workers=0)).exit_code == 0
+
+
+def _can_mount_tmpfs() -> bool:
+    if not shutil.which("unshare") or os.geteuid() != 0:
+        return False
+    res = subprocess.run(["unshare", "--mount", "sh", "-c", "mount -t tmpfs -o size=64k tmpfs /mnt"],
+                         capture_output=True)
+    return res.returncode == 0
+
+
+@pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs a private mount namespace (root, unshare)")
+def test_a_really_full_tmpfs_fails_clearly_and_resumes_after_it_grows(tmp_path, lerobot_source, clean_lerobot):
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    run = " ".join(f"'{a}'" for a in [sys.executable, "-m", "vlcdata.cli", *lerobot_args(lerobot_source, mnt / "out",
+                                                                                      workers=0)])
+    script = (f"set -u; mount -t tmpfs -o size=96k tmpfs {mnt}; {run} 2>{tmp_path}/err1; echo rc1=$?; "
+              f"mount -o remount,size=64m {mnt}; {run} 2>{tmp_path}/err2; echo rc2=$?; "
+              f"cp -a {mnt}/out {tmp_path}/result")
+    res = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", script], cwd=REPO,
+                         capture_output=True, text=True, timeout=600, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert "rc1=1" in res.stdout and "rc2=0" in res.stdout, (res.stdout, res.stderr)
+    err = (tmp_path / "err1").read_text().strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: no space left on the device of"), err
+    assert (tmp_path / "err2").read_text() == ""
+    score("full tmpfs (real ENOSPC)", 1, tmp_path / "result", clean_lerobot)
+
+
+# ---- kill -9 at random points ---------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def lerobot_source(tmp_path_factory) -> Path:
+    from test_lerobot import write_toy
+
+    src = tmp_path_factory.mktemp("lerobot-src") / "toy"
+    write_toy(src)
+    return src
+
+
+def lerobot_args(src: Path, out: Path, workers: int) -> list[str]:
+    return ["ingest", "lerobot", "--root", str(src), "--out", str(out), "--frames", "8", "--resolution", "32",
+            "--episodes-per-unit", "2", "--workers", str(workers), "--quiet"]
+
+
+def _cli(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "vlcdata.cli", *args], cwd=REPO, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")])})
+
+
+def clean_run(args: list[str]) -> float:
+    t0 = time.monotonic()
+    proc = _cli(args)
+    _, err = proc.communicate(timeout=900)
+    assert proc.returncode == 0, err
+    return time.monotonic() - t0
+
+
+def kill_campaign(name: str, make_args, clean: Path, seconds: float, base: Path, kills: int, *, chain: int = 5,
+                  seed: int = 0) -> None:
+    """`kills` SIGKILLs of the whole process group (workers too) at uniform random times over the clean run's
+    duration, in chains: each run of a chain resumes the previous, killed one; after a chain, one run to the
+    end, compared with the clean run. Nothing may be written outside OUT."""
+    rng = random.Random(seed)
+    injected = attempt = 0
+    sandbox_before = snapshot(base)
+    while injected < kills:
+        attempt += 1
+        assert attempt <= 4 * kills, "runs kept finishing before the kill"
+        out = base / f"{name}-{attempt}"
+        workers = 2 if attempt % 2 else 0
+        in_chain = 0
+        while in_chain < min(chain, kills - injected):
+            proc = _cli(make_args(out, workers))
+            deadline = time.monotonic() + rng.uniform(0.05, 1.0) * seconds
+            while proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if proc.poll() is not None:  # finished before the kill: no fault, end the chain
+                assert proc.returncode == 0, proc.stderr.read()
+                break
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            in_chain += 1
+        if in_chain == 0:
+            shutil.rmtree(out, ignore_errors=True)
+            continue
+        final = _cli(make_args(out, workers))
+        _, err = final.communicate(timeout=900)
+        assert final.returncode == 0, err
+        injected += in_chain
+        score(f"kill -9 ({name})", in_chain, out, clean)
+        shutil.rmtree(out)
+    after = snapshot(base)
+    assert {k: v for k, v in after.items() if k not in sandbox_before} == {}, "files written outside OUT"
+
+
+def test_kill_9_during_ingest_lerobot_fast_subset(tmp_path, lerobot_source, clean_lerobot):
+    kill_campaign("ingest lerobot, fast", lambda out, w: lerobot_args(lerobot_source, out, w), clean_lerobot,
+                  CLEAN_SECONDS["lerobot"], tmp_path, kills=4, chain=2, seed=1)
+
+
+CLEAN_SECONDS: dict[str, float] = {}
+
+
+@pytest.fixture(scope="module")
+def clean_lerobot(tmp_path_factory, lerobot_source) -> Path:
+    out = tmp_path_factory.mktemp("clean-lerobot") / "out"
+    CLEAN_SECONDS["lerobot"] = clean_run(lerobot_args(lerobot_source, out, workers=0))
+    return out
+
+
+@pytest.mark.slow
+def test_kill_9_at_20_random_points_during_ingest_lerobot(tmp_path, lerobot_source, clean_lerobot):
+    kill_campaign("ingest lerobot", lambda out, w: lerobot_args(lerobot_source, out, w), clean_lerobot,
+                  CLEAN_SECONDS["lerobot"], tmp_path, kills=20, seed=2)
+
+
+MW_ARGS = ["generate", "metaworld", "--tasks", "reach-v3,button-press-topdown-v3", "--successes", "2",
+           "--failures", "2", "--frames", "8", "--resolution", "64", "--val-fraction", "0.25", "--seed", "3",
+           "--episodes-per-unit", "1", "--quiet"]
+
+
+@pytest.mark.slow
+def test_kill_9_at_20_random_points_during_generate_metaworld(tmp_path):
+    clean = tmp_path / "clean"
+    seconds = clean_run([*MW_ARGS, "--workers", "0", "--out", str(clean)])
+    kill_campaign("generate metaworld", lambda out, w: [*MW_ARGS, "--workers", str(w), "--out", str(out)], clean,
+                  seconds, tmp_path / "runs", kills=20, seed=3)
+
+
+@pytest.mark.slow
+def test_kill_9_at_20_random_points_during_ingest_openx(tmp_path):
+    pytest.importorskip("tensorflow_datasets", reason="needs the openx extra")
+    import openx_fixtures as fx
+
+    data_dir = fx.build_all(tmp_path / "open_x")
+    args = ["ingest", "openx", "--data-dir", str(data_dir), "--datasets", "language", "--frames", "8",
+            "--resolution", "32", "--quiet"]
+    clean = tmp_path / "clean"
+    seconds = clean_run([*args, "--workers", "0", "--out", str(clean)])
+    kill_campaign("ingest openx", lambda out, w: [*args, "--workers", str(w), "--out", str(out)], clean, seconds,
+                  tmp_path / "runs", kills=20, seed=4)
+
+
+# ---- every bad input of the issue: one error line, exit 1 or 2, nothing written outside OUT --------------------
+
+def _wds(path: Path) -> Path:
+    units = [WorkUnit(u, f"u{u}", {"ids": [2 * u, 2 * u + 1]}) for u in range(2)]
+    job = toy_job(path, "webdataset")
+    job.units, job.source = units, Toy(units)
+    write_dataset(job)
+    return path
+
+
+def _relist(out: Path) -> None:
+    m = json.loads((out / "manifest.json").read_text())
+    for f in m["shards"]:
+        f["sha256"], f["bytes"] = fsutil.sha256_file(out / f["file"]), (out / f["file"]).stat().st_size
+    (out / "manifest.json").write_text(json.dumps(m))
+
+
+def _manifest_edit(edit):
+    def build(case: Path, src: Path):
+        out = _wds(case / "ds")
+        m = json.loads((out / "manifest.json").read_text())
+        (out / "manifest.json").write_text(edit(m) if callable(edit) else edit)
+        return ["validate", str(out)], out, 2
+    return build
+
+
+def _vlmbench_only(pickle_bytes: bytes):
+    def build(case: Path, src: Path):
+        from vlmbench_fixture import EpisodeSpec, VariationSpec, build_layout
+
+        root = build_layout(case / "root", [VariationSpec("train", "t", 0, successes=[EpisodeSpec(1)])])
+        (root / "train/t/variation0/episodes/episode0/low_dim_obs.pkl").write_bytes(pickle_bytes)
+        out = case / "out"
+        return ["ingest", "vlmbench", "--root", str(root), "--out", str(out), "--frames", "2", "--resolution", "16",
+                "--workers", "0", "--quiet"], out, 1
+    return build
+
+
+def _shard_edit(edit):
+    def build(case: Path, src: Path):
+        out = _wds(case / "ds")
+        shard = sorted(out.glob("train-*.tar"))[0]
+        key = next(iter_stored(shard)).key
+        edit(out, shard, key)
+        _relist(out)
+        return ["validate", str(out), "--quiet"], out, 1
+    return build
+
+
+def _overwrite_foreign(case: Path, src: Path):
+    (case / "thesis").mkdir()
+    (case / "thesis" / "main.tex").write_text("chapter 1")
+    return ["generate", "metaworld", "--tasks", "reach-v3", "--successes", "1", "--failures", "0", "--frames", "2",
+            "--resolution", "16", "--out", str(case / "thesis"), "--overwrite", "--quiet"], case / "thesis", 2
+
+
+def _out_contains_root(case: Path, src: Path):
+    shutil.copytree(src, case / "parent" / "src")
+    return ["ingest", "lerobot", "--root", str(case / "parent" / "src"), "--out", str(case / "parent"),
+            "--overwrite", "--quiet"], case / "parent", 2
+
+
+def _out_is_root(case: Path, src: Path):
+    from vlmbench_fixture import EpisodeSpec, VariationSpec, build_layout
+
+    root = build_layout(case / "x", [VariationSpec("train", "t", 0, successes=[EpisodeSpec(1)])])
+    return ["ingest", "vlmbench", "--root", str(root), "--out", str(root), "--overwrite", "--quiet"], root, 2
+
+
+def _split_escape(case: Path, src: Path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = case / "src"
+    shutil.copytree(src, root)
+    path = next((root / "meta" / "episodes").rglob("*.parquet"))
+    table = pq.read_table(path)
+    i = table.schema.get_field_index("vlc/split")
+    pq.write_table(table.set_column(i, "vlc/split", pa.array(["../../escape"] * len(table))), path)
+    return ["ingest", "lerobot", "--root", str(root), "--out", str(case / "a" / "b" / "out"), "--frames", "8",
+            "--resolution", "32", "--workers", "0", "--quiet"], case / "a" / "b" / "out", 1
+
+
+def _corrupt_run_json(case: Path, src: Path):
+    out = case / "out"
+    args = lerobot_args(src, out, workers=0)
+    assert CliRunner().invoke(app, args).exit_code == 0
+    (out / ".vlcdata" / "run.json").write_text('{"fingerprint": {"source": ')
+    return args, out, 2
+
+
+def _mixed_sizes(case: Path, src: Path):
+    import hostile
+    import numpy as np
+
+    from vlcdata.formats.webdataset.writer import encode_jpeg
+
+    out = _wds(case / "ds")
+    shard = sorted(out.glob("train-*.tar"))[0]
+    key = next(iter_stored(shard)).key
+    hostile.rewrite_tar(shard, {f"{key}.f004.jpg": encode_jpeg(np.full((16, 16, 3), 9, np.uint8))})
+    _relist(out)
+    return ["card", str(out)], out, 1
+
+
+def _concurrent(case: Path, src: Path):
+    out = case / "out"
+    (out / ".vlcdata").mkdir(parents=True)
+    return lerobot_args(src, out, workers=0), out, 2
+
+
+HOLD_LOCK = ("import fcntl, os, time\nfd = os.open({lock!r}, os.O_RDWR | os.O_CREAT)\n"
+             "fcntl.flock(fd, fcntl.LOCK_EX)\nprint('locked', flush=True)\ntime.sleep(60)")
+
+
+def _bad_input_cases():
+    import hostile
+
+    return {
+        "--overwrite on a foreign directory": _overwrite_foreign,
+        "--out contains --root": _out_contains_root,
+        "--out is --root": _out_is_root,
+        "split ../../escape from the data": _split_escape,
+        "pickle bytearray(10**9)": _vlmbench_only(hostile.bytearray_bomb()),
+        "pickle billion laughs": _vlmbench_only(hostile.laughs_demo()),
+        "pickle 100k-deep list": _vlmbench_only(hostile.deep_list()),
+        "pickle BUILD __defaults__": _vlmbench_only(hostile.build_defaults()),
+        "pickle object array": _vlmbench_only(hostile.object_array()),
+        "manifest is a list": _manifest_edit("[1, 2]"),
+        "manifest without storage": _manifest_edit(lambda m: json.dumps({k: v for k, v in m.items()
+                                                                         if k != "storage"})),
+        "manifest shard without sha256": _manifest_edit(lambda m: json.dumps(
+            {**m, "shards": [{k: v for k, v in f.items() if k != "sha256"} for f in m["shards"]]})),
+        "manifest string version": _manifest_edit(lambda m: json.dumps({**m, "format_version": "1"})),
+        "manifest nested 100k deep": _manifest_edit(hostile.deep_json()),
+        "manifest number of 5000 digits": _manifest_edit(hostile.long_number_json()),
+        "corrupt run.json": _corrupt_run_json,
+        "frames of mixed sizes in one episode": _mixed_sizes,
+        "sparse 1 GiB tar member": _shard_edit(lambda out, shard, key: hostile.sparse_member_tar(
+            shard.with_name("x.tar"), f"{key}.f000.jpg").replace(shard)),
+        "JPEG bomb (232 MiB decoded)": _shard_edit(lambda out, shard, key: hostile.rewrite_tar(
+            shard, {f"{key}.f001.jpg": hostile.jpeg_bomb()})),
+        "KEY.json is [1,2]": _shard_edit(lambda out, shard, key: hostile.rewrite_tar(
+            shard, {f"{key}.json": b"[1, 2]"})),
+        "stray shard beside the listed ones": _shard_edit(lambda out, shard, key: shutil.copy(
+            shard, out / "train-000099.tar")),
+        "second concurrent run": _concurrent,
+    }
+
+
+@pytest.mark.parametrize("name", list(_bad_input_cases()))
+def test_every_bad_input_is_one_error_line_and_writes_nothing_outside_out(tmp_path, lerobot_source, name):
+    case = tmp_path / "case"
+    case.mkdir()
+    args, out, code = _bad_input_cases()[name](case, lerobot_source)
+    holder = None
+    if name == "second concurrent run":
+        holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK.format(lock=str(out / ".vlcdata" / "lock"))],
+                                  stdout=subprocess.PIPE, text=True)
+        assert holder.stdout.readline().strip() == "locked"
+    before_outside, before_out = snapshot(case, skip=out), snapshot(out) if out.exists() else {}
+    try:
+        res = CliRunner().invoke(app, args)
+    finally:
+        if holder:
+            holder.kill()
+            holder.wait()
+    lines = res.output.strip().splitlines()
+    validate_found = args[0] == "validate" and code == 1
+    ok = (res.exit_code == code and "Traceback" not in res.output
+          and (res.exception is None or isinstance(res.exception, SystemExit)))
+    if validate_found:  # validate's report: one `invalid:` line per problem
+        ok = ok and bool(lines) and all(line.startswith("invalid: ") for line in lines)
+    else:
+        ok = ok and len(lines) == 1 and lines[0].startswith("error: ")
+    outside_same = snapshot(case, skip=out) == before_outside
+    refused_untouched = code != 2 or snapshot(out) == before_out if out.exists() else True
+    TALLY["bad inputs"].update(injected=1, survived=int(ok and outside_same and refused_untouched))
+    assert ok, (res.exit_code, res.output)
+    assert outside_same, "something was written outside --out"
+    assert refused_untouched, "a refused run changed --out"
