@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from vlcdata.core.errors import UserError
+from vlcdata.core.errors import DataError, UserError
 
 MiB = 1 << 20
 
@@ -55,6 +55,13 @@ def use(limits: Limits | None) -> Iterator[Limits]:
         yield _current
     finally:
         _current = previous
+
+
+def check_image(width: int, height: int, what: str = "image") -> None:
+    """DataError for a picture over `image_pixels`, from its header, before it is decoded."""
+    cap = current().image_pixels
+    if width * height > cap:
+        raise DataError(f"{what} of {width}x{height} pixels, over the limit image_pixels={cap}")
 
 
 def parse_limits(values: list[str] | None) -> Limits:

@@ -142,6 +142,9 @@ def prepare_out_dir(out_dir: Path, fingerprint: dict[str, Any], overwrite: bool 
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir} exists and is not a directory")
     check_inputs(out_dir, inputs)
+    if (out_dir / STATE_DIR).is_symlink():
+        raise UserError(f"--out {out_dir}: {STATE_DIR} is a symlink, so this is not a vlcdata output; choose "
+                        "another --out")
     try:
         existing = out_dir.is_dir() and _holds_data(out_dir)
         run = read_run_file(out_dir) if existing else None

@@ -158,7 +158,8 @@ def _cleanup_stale(out_dir: Path, pattern_dir: str, keep: set[str]) -> None:
     if not base.is_dir():
         return
     for p in base.glob("*/*.parquet"):
-        if p.relative_to(out_dir).as_posix() not in keep:
+        rel = p.relative_to(out_dir).as_posix()
+        if rel not in keep and checked_path(out_dir, rel):  # never through a symlink leading out of OUT
             p.unlink()
 
 
@@ -218,7 +219,7 @@ class LeRobotSink:
             table = pa.table({k: pa.array(v[start:stop]) for k, v in frame_cols.items()})
             table = table.cast(pa.schema([(k, _arrow_type(features[k]["dtype"])) for k in frame_cols]))
             table = table.replace_schema_metadata({b"huggingface": _hf_metadata(features, list(frame_cols))})
-            _write_parquet(out_dir / rel, table)
+            _write_parquet(checked_path(out_dir, rel), table)
             keep_data.add(rel)
         _cleanup_stale(out_dir, "data", keep_data)
 
@@ -231,13 +232,13 @@ class LeRobotSink:
             stop = min(start + EPISODES_PER_META_FILE, len(eps))
             rows = [self._episode_row(eps[i], i, ep_rows[i], ep_stats[i], video_key, fps, (chunk, file))
                     for i in range(start, stop)]
-            _write_parquet(out_dir / rel, pa.Table.from_pylist(rows))
+            _write_parquet(checked_path(out_dir, rel), pa.Table.from_pylist(rows))
             keep_meta.add(rel)
         _cleanup_stale(out_dir, fmt.EPISODES_DIR, keep_meta)
 
-        _write_parquet(out_dir / fmt.TASKS, tasks_table(tasks))
-        atomic_write_json(out_dir / fmt.STATS, self._dataset_stats(units, eps, frame_cols, video_key))
-        atomic_write_json(out_dir / fmt.INFO, self._info(eps, tasks, features, fps))
+        _write_parquet(checked_path(out_dir, fmt.TASKS), tasks_table(tasks))
+        atomic_write_json(checked_path(out_dir, fmt.STATS), self._dataset_stats(units, eps, frame_cols, video_key))
+        atomic_write_json(checked_path(out_dir, fmt.INFO), self._info(eps, tasks, features, fps))
 
     def _features(self, video_key: str, height: int, width: int, fps: int, codec: str) -> dict[str, Any]:
         video = {

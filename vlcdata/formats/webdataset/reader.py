@@ -26,9 +26,7 @@ from vlcdata.core.errors import DataError
 def decode_jpeg(data: bytes) -> np.ndarray:
     try:
         with Image.open(io.BytesIO(data), formats=("JPEG",)) as im:
-            w, h = im.size
-            if w * h > limits.current().image_pixels:
-                raise DataError(f"JPEG of {w}x{h} pixels, over the limit image_pixels={limits.current().image_pixels}")
+            limits.check_image(*im.size, "JPEG")
             im.load()
             return np.asarray(im.convert("RGB"))
     except DataError:

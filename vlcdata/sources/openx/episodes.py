@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from vlcdata.core import limits
 from vlcdata.core.episode import Episode, make_key
 from vlcdata.core.errors import DataError
 from vlcdata.core.frames import to_square
@@ -55,9 +56,12 @@ def decode_frame(data: bytes, res: int, aspect: str, bgr: bool) -> np.ndarray:
     these are mild downscales (the JPEG decoder already shrinks large frames by powers of two)."""
     try:
         with Image.open(io.BytesIO(data)) as im:
+            limits.check_image(*im.size)
             if im.format == "JPEG":
                 im.draft("RGB", _draft_size(*im.size, res, aspect))
             im = im.convert("RGB")
+    except DataError:
+        raise
     except Exception as exc:  # PIL raises many types on bad data
         raise DataError(f"undecodable image ({type(exc).__name__})") from None  # no object repr: stable manifest
     arr = to_square(im, res, aspect, Image.Resampling.BILINEAR)

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from vlcdata.core import limits
 from vlcdata.core.episode import Episode, make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.frames import to_square
@@ -147,8 +148,11 @@ def discover_units(root: Path, splits: list[str] | None, *, camera: str, frames:
 def read_png(path: Path, size: int) -> np.ndarray:
     try:
         with Image.open(path) as im:
+            limits.check_image(*im.size, f"{path.parent.name}/{path.name}: PNG")
             im.load()
             return to_square(im, size, "crop")
+    except DataError:
+        raise
     except Exception as exc:  # PIL raises many types for bad files (OSError, SyntaxError, DecompressionBomb...)
         raise DataError(f"{path.parent.name}/{path.name}: undecodable PNG ({exc})") from None
 
