@@ -42,9 +42,11 @@ def summary_lines() -> list[str]:
     lines = []
     total = Counter()
     for name, c in sorted(TALLY.items()):
-        total.update(c)
+        total.update({k: v for k, v in c.items() if k != "mid_run"})
+        where = (f"  ({c['mid_run']} landed after the run opened OUT, {c['injected'] - c['mid_run']} "
+                 "while it started)") if name.startswith("kill") else ""
         lines.append(f"{name:<34} injected {c['injected']:>4}  survived {c['survived']:>4}  "
-                     f"episodes lost {c['lost']}  duplicated {c['duplicated']}")
+                     f"episodes lost {c['lost']}  duplicated {c['duplicated']}{where}")
     if TALLY:
         lines.append(f"{'all':<34} injected {total['injected']:>4}  survived {total['survived']:>4}  "
                      f"episodes lost {total['lost']}  duplicated {total['duplicated']}")
@@ -314,6 +316,9 @@ def kill_campaign(name: str, make_args, clean: Path, seconds: float, base: Path,
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             in_chain += 1
+            lock = out / ".vlcdata" / "lock"  # holds the pid of the run that opened OUT
+            opened = lock.is_file() and lock.read_text().strip() == str(proc.pid)
+            TALLY[f"kill -9 ({name})"].update(mid_run=int(opened))
         if in_chain == 0:
             shutil.rmtree(out, ignore_errors=True)
             continue

@@ -29,6 +29,8 @@ from vlcdata.pipeline.units import WorkUnit
 from vlcdata.sources.vlmbench.safe_pickle import UnsafePickleError, loads_restricted
 
 REPO = Path(__file__).resolve().parents[1]
+# this process's peak RSS in MB; VmHWM, not ru_maxrss, which keeps the high-water mark of the forking parent
+PEAK_MB = "int(next(line for line in open('/proc/self/status') if line.startswith('VmHWM')).split()[1]) // 1024"
 
 
 class Units(ListedUnits):
@@ -113,9 +115,9 @@ def test_a_pickle_bomb_costs_one_episode_not_the_unit(tmp_path, bomb):
 
 def test_the_30_byte_bytearray_pickle_does_not_take_a_gigabyte(tmp_path):
     root = _layout_with(tmp_path / "root", hostile.bytearray_bomb())
-    code = ("import resource, sys\nfrom vlcdata.cli import app\n"
+    code = ("import sys\nfrom vlcdata.cli import app\n"
             "try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n    code = e.code\n"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024, code)")
+            f"print({PEAK_MB}, code)")
     res = subprocess.run([sys.executable, "-c", code, "ingest", "vlmbench", "--root", str(root), "--out",
                           str(tmp_path / "out"), "--frames", "4", "--resolution", "16", "--workers", "0",
                           "--max-bad", "0.5", "--quiet"], capture_output=True, text=True, timeout=300, cwd=REPO)
@@ -140,9 +142,8 @@ def test_validate_a_sparse_member_shard_without_taking_memory(tmp_path):
     m = small_dataset(out)
     hostile.sparse_member_tar(out / m["shards"][0]["file"], "synthetic_toy_train_0.f000.jpg")
     relist(out, m)
-    code = ("import resource, sys\nfrom vlcdata.cli import app\n"
-            "try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n    print(resource.getrusage("
-            "resource.RUSAGE_SELF).ru_maxrss // 1024, e.code)")
+    code = ("import sys\nfrom vlcdata.cli import app\n"
+            f"try:\n    app(sys.argv[1:])\nexcept SystemExit as e:\n    print({PEAK_MB}, e.code)")
     res = subprocess.run([sys.executable, "-c", code, "validate", str(out), "--quiet"], capture_output=True,
                          text=True, timeout=300, cwd=REPO)
     peak_mb, exit_code = res.stdout.split()[-2:]
