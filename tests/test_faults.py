@@ -294,8 +294,10 @@ def clean_run(args: list[str]) -> float:
 def kill_campaign(name: str, make_args, clean: Path, seconds: float, base: Path, kills: int, *, chain: int = 5,
                   seed: int = 0) -> None:
     """`kills` SIGKILLs of the whole process group (workers too) at uniform random times over the clean run's
-    duration, in chains: each run of a chain resumes the previous, killed one; after a chain, one run to the
-    end, compared with the clean run. Nothing may be written outside OUT."""
+    duration, counted from the start (a quarter) or from the moment the run holds OUT's lock (the rest, so
+    short runs are not all killed while importing), in chains: each run of a chain resumes the previous,
+    killed one; after a chain, one run to the end, compared with the clean run. Nothing may be written
+    outside OUT."""
     rng = random.Random(seed)
     injected = attempt = 0
     sandbox_before = snapshot(base)
@@ -307,6 +309,10 @@ def kill_campaign(name: str, make_args, clean: Path, seconds: float, base: Path,
         in_chain = 0
         while in_chain < min(chain, kills - injected):
             proc = _cli(make_args(out, workers))
+            if rng.random() < 0.75:  # most kills count from the moment the run holds OUT: they land in its work
+                lock = out / ".vlcdata" / "lock"
+                while proc.poll() is None and not (lock.is_file() and lock.read_text().strip() == str(proc.pid)):
+                    time.sleep(0.01)
             deadline = time.monotonic() + rng.uniform(0.05, 1.0) * seconds
             while proc.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.01)
