@@ -99,8 +99,8 @@ def ingest(*args: str):
     return CliRunner().invoke(app, ["ingest", "lerobot", *args])
 
 
-def one_line_error(res, message: str) -> None:
-    assert res.exit_code == 2, res.output
+def one_line_error(res, message: str, code: int = 2) -> None:
+    assert res.exit_code == code, res.output
     assert res.output.startswith("error: ") and res.output.count("\n") == 1, res.output
     assert message in res.output and "Traceback" not in res.output, res.output
 
@@ -147,7 +147,7 @@ def test_camera_choices_and_a_camera_without_files(groot: Path, tmp_path: Path) 
     res = ingest("--root", str(groot), "--out", str(tmp_path / "b"), "--camera", MISSING, "--workers", "0",
                  "--quiet")
     assert res.exit_code == 1 and "Traceback" not in res.output, res.output
-    assert "3 of 3 items were bad" in res.output and "video file missing" in res.output
+    assert "no episode was stored (3 items rejected" in res.output and "video file missing" in res.output
 
 
 def _broken(groot: Path, tmp_path: Path, rel: str, content: str | bytes) -> Path:
@@ -217,11 +217,12 @@ def test_a_camera_key_that_leaves_the_root_rejects_its_episodes(groot: Path, tmp
     assert eps.camera == PRESENT  # not a camera whose files exist
     res = ingest("--root", str(root), "--camera", "../../../etc", "--out", str(tmp_path / "o"), "--workers", "0",
                  "--max-bad", "1", "--quiet")
-    assert res.exit_code == 0, res.output
-    m = read_manifest(tmp_path / "o")
-    assert m["totals"]["episodes"] == 0
-    assert [r["reason"] for r in m["rejected"]] == [
-        f"path 'videos/chunk-000/../../../etc/episode_00000{i}.mp4' is not under the dataset root" for i in range(3)]
+    reasons = [f"path 'videos/chunk-000/../../../etc/episode_00000{i}.mp4' is not under the dataset root"
+               for i in range(3)]
+    # nothing stored: one error line naming the first reason, exit 1; every episode's reason is in the records
+    one_line_error(res, f"no episode was stored (3 items rejected; first: episode 0: {reasons[0]})", code=1)
+    records = sorted((tmp_path / "o" / ".vlcdata" / "done").glob("*.json"))
+    assert [r["reason"] for p in records for r in json.loads(p.read_text())["rejected"]] == reasons
 
 
 def test_v3_defects(tmp_path: Path) -> None:

@@ -41,9 +41,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vlcdata.core import safejson
 from vlcdata.core.episode import VECTOR_FIELDS, Episode
-from vlcdata.core.errors import UserError
-from vlcdata.core.fsutil import atomic_path, atomic_write_json, sha256_file
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.fsutil import atomic_path, atomic_write_json, checked_path, sha256_file
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot.stats import array_stats, frame_histogram, histogram_stats
 from vlcdata.formats.lerobot.video import CODEC, GOP, PIX_FMT, VideoEncoder
@@ -64,12 +65,16 @@ class LeRobotUnit:
     def __init__(self, out_dir: Path, unit_index: int, sink: LeRobotSink) -> None:
         self.out_dir, self.unit_index, self.sink = Path(out_dir), unit_index, sink
         self.video_rel = fmt.video_rel_path(sink.video_key, unit_index)
-        self.encoder = VideoEncoder(self.out_dir / self.video_rel, sink.fps, codec=sink.codec, gop=sink.gop,
-                                    crf=sink.crf)
+        self.encoder = VideoEncoder(checked_path(self.out_dir, self.video_rel), sink.fps, codec=sink.codec,
+                                    gop=sink.gop, crf=sink.crf)
         self.episodes: list[dict[str, Any]] = []
         self.hist = np.zeros((3, 256), np.int64)  # the unit's pixel histogram: exact dataset-wide stats
 
     def write(self, episode: Episode) -> None:
+        size = episode.frames.shape[1:3]
+        if self.encoder.frames and size != (self.encoder.height, self.encoder.width):  # refused before writing
+            raise DataError(f"{episode.key}: frames are {size[1]}x{size[0]}, this unit's video is "
+                            f"{self.encoder.width}x{self.encoder.height} (a LeRobot dataset has one frame size)")
         first = self.encoder.add(episode.frames)
         hist = frame_histogram(episode.frames)
         self.episodes.append({
@@ -85,7 +90,7 @@ class LeRobotUnit:
             self.encoder.abort()
             return []
         video = self.encoder.close()
-        staging = self.out_dir / staging_rel_path(self.unit_index)
+        staging = checked_path(self.out_dir, staging_rel_path(self.unit_index))
         atomic_write_json(staging, {
             "unit": self.unit_index,
             "video_key": self.sink.video_key,
@@ -120,7 +125,7 @@ def load_unit_records(out_dir: Path, records: list[dict[str, Any]]) -> list[dict
     for rec in sorted(records, key=lambda r: r["index"]):
         for f in rec["files"]:
             if f.get("role") == "staging":
-                units.append(json.loads((Path(out_dir) / f["file"]).read_text()))
+                units.append(safejson.load_file(checked_path(Path(out_dir), f["file"])))
     return units
 
 
@@ -164,7 +169,8 @@ def _cleanup_stale(out_dir: Path, pattern_dir: str, keep: set[str]) -> None:
     if not base.is_dir():
         return
     for p in base.glob("*/*.parquet"):
-        if p.relative_to(out_dir).as_posix() not in keep:
+        rel = p.relative_to(out_dir).as_posix()
+        if rel not in keep and checked_path(out_dir, rel):  # never through a symlink leading out of OUT
             p.unlink()
 
 
@@ -225,7 +231,7 @@ class LeRobotSink:
             table = pa.table({k: _column(v[start:stop]) for k, v in frame_cols.items()})
             table = table.cast(pa.schema([(k, _arrow_type(features[k])) for k in frame_cols]))
             table = table.replace_schema_metadata({b"huggingface": _hf_metadata(features, list(frame_cols))})
-            _write_parquet(out_dir / rel, table)
+            _write_parquet(checked_path(out_dir, rel), table)
             keep_data.add(rel)
         _cleanup_stale(out_dir, "data", keep_data)
 
@@ -238,13 +244,13 @@ class LeRobotSink:
             stop = min(start + EPISODES_PER_META_FILE, len(eps))
             rows = [self._episode_row(eps[i], i, ep_rows[i], ep_stats[i], video_key, fps, (chunk, file), dims)
                     for i in range(start, stop)]
-            _write_parquet(out_dir / rel, pa.Table.from_pylist(rows))
+            _write_parquet(checked_path(out_dir, rel), pa.Table.from_pylist(rows))
             keep_meta.add(rel)
         _cleanup_stale(out_dir, fmt.EPISODES_DIR, keep_meta)
 
-        _write_parquet(out_dir / fmt.TASKS, tasks_table(tasks))
-        atomic_write_json(out_dir / fmt.STATS, self._dataset_stats(units, eps, frame_cols, video_key))
-        atomic_write_json(out_dir / fmt.INFO, self._info(eps, tasks, features, fps))
+        _write_parquet(checked_path(out_dir, fmt.TASKS), tasks_table(tasks))
+        atomic_write_json(checked_path(out_dir, fmt.STATS), self._dataset_stats(units, eps, frame_cols, video_key))
+        atomic_write_json(checked_path(out_dir, fmt.INFO), self._info(eps, tasks, features, fps))
 
     def _features(self, video_key: str, height: int, width: int, fps: int, codec: str,
                   dims: dict[str, int]) -> dict[str, Any]:

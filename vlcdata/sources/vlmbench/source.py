@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from vlcdata.core import limits
 from vlcdata.core.episode import Episode, make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.frames import to_square
@@ -147,8 +148,11 @@ def discover_units(root: Path, splits: list[str] | None, *, camera: str, frames:
 def read_png(path: Path, size: int) -> np.ndarray:
     try:
         with Image.open(path) as im:
+            limits.check_image(*im.size, f"{path.parent.name}/{path.name}: PNG")
             im.load()
             return to_square(im, size, "crop")
+    except DataError:
+        raise
     except Exception as exc:  # PIL raises many types for bad files (OSError, SyntaxError, DecompressionBomb...)
         raise DataError(f"{path.parent.name}/{path.name}: undecodable PNG ({exc})") from None
 
@@ -180,8 +184,11 @@ def init_seed_hash(demo: Demo) -> str | None:
     seed = demo.__dict__.get("random_seed")
     if not isinstance(seed, tuple) or len(seed) < 2 or not isinstance(seed[1], np.ndarray):
         return None
+    rest = tuple(seed[2:8])  # numpy's RNG state: (name, keys, pos, has_gauss, cached_gaussian): plain numbers
+    if not all(isinstance(v, (int, float)) and abs(v) < 2**64 for v in rest):
+        return None  # anything else is not an RNG state; never repr() what a pickle built
     h = hashlib.sha1(np.ascontiguousarray(seed[1]).tobytes())
-    h.update(repr(tuple(seed[2:])).encode())
+    h.update(repr(rest).encode())
     return h.hexdigest()[:16]
 
 
