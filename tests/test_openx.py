@@ -207,6 +207,25 @@ def test_user_errors_are_one_line(oxe_dir, tmp_path):
         assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, (args, res.output)
 
 
+def test_dataset_info_cannot_name_files_outside_its_builder(oxe_dir, tmp_path):
+    """dataset_info.json is data: a filepathTemplate climbing out of the builder dir is refused, nothing read."""
+    import json
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(oxe_dir / "bridge_dataset", data / "bridge_dataset")
+    info_path = next((data / "bridge_dataset").glob("*/dataset_info.json"))
+    info = json.loads(info_path.read_text())
+    for split in info["splits"]:
+        split["filepathTemplate"] = "../../../elsewhere/{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
+    info_path.write_text(json.dumps(info))
+    res = run("--data-dir", str(data), "--datasets", "bridge_dataset", "--out", str(tmp_path / "o"))
+    assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+    assert res.output.startswith("error: bridge_dataset: dataset_info.json names file ") and \
+        "outside its builder directory" in res.output and res.output.count("\n") == 1, res.output
+    assert not (tmp_path / "o").exists()
+
+
 def test_missing_extra_gives_install_hint(tmp_path):
     code = ("import sys; sys.modules['tensorflow'] = None; sys.modules['tensorflow_datasets'] = None\n"
             "from vlcdata.cli import main\n"

@@ -169,6 +169,17 @@ def test_a_jpeg_bomb_is_refused_before_decoding_and_named(tmp_path):
         assert decode_jpeg(bomb).shape == (9000, 9000, 3)  # raised, it decodes
 
 
+def test_a_lerobot_embedded_image_bomb_is_refused_before_decoding():
+    """LeRobot `image` features embed their bytes in parquet: the same pixel bound holds before decoding."""
+    from vlcdata.formats.lerobot.reader import _decode_image
+
+    bomb = hostile.jpeg_bomb()
+    with pytest.raises(DataError, match=r"embedded image of 9000x9000 pixels, over the limit image_pixels=16777216"):
+        _decode_image({"bytes": bomb, "path": None})
+    small = encode_jpeg(np.full((4, 6, 3), 200, np.uint8))
+    assert _decode_image({"bytes": small, "path": None}).shape == (4, 6, 3)
+
+
 def test_corrupted_jpeg_and_mixed_frame_sizes_name_shard_and_episode(tmp_path):
     out = tmp_path / "ds"
     m = small_dataset(out)

@@ -32,6 +32,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
+from vlcdata.core import limits
 from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import layout as fmt
@@ -295,7 +296,10 @@ def _decode_image(value: Any) -> np.ndarray:
         raise DataError("image feature without embedded bytes")
     try:
         with Image.open(io.BytesIO(data)) as im:
+            limits.check_image(*im.size, "embedded image")  # from the header, before decoding
             return np.asarray(im.convert("RGB"))
+    except DataError:
+        raise
     except Exception as exc:  # PIL raises many types on bad data
         raise DataError(f"undecodable image ({type(exc).__name__})") from None
 

@@ -11,8 +11,9 @@ Records are read in file order, so episode order and keys are deterministic.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
-from vlcdata.core.errors import DataError
+from vlcdata.core.errors import DataError, UserError
 from vlcdata.pipeline.units import UnitWriter, WorkUnit
 from vlcdata.sources.openx.builders import FoundDataset, import_tf, open_builder
 from vlcdata.sources.openx.catalog import DatasetSpec
@@ -28,14 +29,28 @@ class FilePlan:
     episodes: int
 
 
+def _inside(path: str, root: str) -> bool:
+    """Whether a file named by dataset_info.json lies inside the builder directory (local paths and URLs)."""
+    if "://" in root or "://" in path:
+        parts = path.split("/")
+        return path.startswith(root.rstrip("/") + "/") and ".." not in parts and "." not in parts[1:]
+    return Path(path).resolve().is_relative_to(Path(root).resolve())
+
+
 def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
-    """One entry per TFRecord file of every split, in split then shard order (from dataset_info.json)."""
+    """One entry per TFRecord file of every split, in split then shard order (from dataset_info.json).
+
+    dataset_info.json is data: its `filepathTemplate` (and split names) must not name files outside the
+    builder directory, or the run would read whatever they point at."""
     builder = open_builder(found.builder_dir)
     plans = []
     for split in sorted(builder.info.splits.keys()):
         info = builder.info.splits[split]
         lengths = list(info.shard_lengths) or [None] * len(info.filepaths)
         for path, n in zip(info.filepaths, lengths, strict=True):
+            if not _inside(str(path), found.builder_dir):
+                raise UserError(f"{spec.name}: dataset_info.json names file {path}, outside its builder directory "
+                                f"{found.builder_dir}")
             plans.append(FilePlan(spec.name, found.version, split, str(path), int(n or 0)))
     return plans
 
