@@ -9,9 +9,13 @@ Differences from CleanRL that change speed, not the algorithm:
 - the actor loss reads the Q networks through detached weights, so its backward computes no Q weight grads;
 - the entropy coefficient stays a tensor (no `.item()` host syncs in the update) and the alpha loss reuses
   the actor step's log-probabilities; targets are updated with one fused `lerp_` over all tensors;
-- the replay buffer is one preallocated tensor on the training device, sampled with `torch.randint`;
+- the replay buffer is one preallocated tensor on the training device, sampled with `torch.randint`; the
+  transitions of a step (one per env) are staged on the host and copied in as one block (non-blocking,
+  from pinned memory, on a GPU);
 - what the run logs (losses, Q values, alpha) is kept as device tensors after each update (`last_stats`), and
-  read on the host only every `log_every` steps (`vlcmodel.eval.sac_metrics`): no host syncs in the update.
+  read on the host only every `log_every` steps (`vlcmodel.eval.sac_metrics`): no host syncs in the update;
+- `update_mode`: "eager" (CPU and GPU), "compile" (`torch.compile` of the two losses) or "graph" (GPU: the
+  whole update replayed as a CUDA graph with capturable Adam, `vlcmodel.eval.sac_graph`).
 
 Settings (and their defaults) are declared once, in `vlcmodel.eval.sac_config`.
 """
@@ -30,7 +34,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from vlcdata.core.fsutil import atomic_write_json, staged_dir
-from vlcmodel.eval.sac_config import SACConfig
+from vlcmodel.eval.sac_config import UPDATE_MODES, SACConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -98,13 +102,15 @@ class Actor(nn.Module):
         return action, log_prob.sum(-1), torch.tanh(mean) * self.action_scale + self.action_bias
 
 
-def _adam(params: Any, lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel (one kernel for all tensors) where this torch has it for the device."""
+def _adam(params: Any, lr: float, capturable: bool = False) -> torch.optim.Adam:
+    """Adam with the fused kernel (one kernel for all tensors) where this torch has it for the device;
+    `capturable` keeps its step counts on the device so a CUDA graph can replay `step()`."""
     params = list(params)
+    extra = {"capturable": True} if capturable else {}
     try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
+        return torch.optim.Adam(params, lr=lr, fused=True, **extra)
     except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(params, lr=lr)
+        return torch.optim.Adam(params, lr=lr, **extra)
 
 
 class SACAgent:
@@ -112,29 +118,43 @@ class SACAgent:
 
     def __init__(self, obs_dim: int, act_dim: int, low: np.ndarray, high: np.ndarray, cfg: SACConfig,
                  device: torch.device | str = "cpu") -> None:
+        if cfg.update_mode not in UPDATE_MODES:
+            raise ValueError(f"update_mode {cfg.update_mode!r}: choose one of {', '.join(UPDATE_MODES)}")
         self.cfg = cfg
         self.device = torch.device(device)
+        graph = cfg.update_mode == "graph"
+        if graph and self.device.type != "cuda":
+            raise ValueError("update_mode 'graph' needs a CUDA device (CUDA graphs); use eager on the CPU")
         self.actor = Actor(obs_dim, act_dim, cfg.hidden, cfg.layers, low, high).to(self.device)
         self.qf = QEnsemble(obs_dim, act_dim, cfg.hidden, cfg.layers).to(self.device)
         self.qf_target = QEnsemble(obs_dim, act_dim, cfg.hidden, cfg.layers).to(self.device)
         self.qf_target.load_state_dict(self.qf.state_dict())
         self.qf_target.requires_grad_(False)
-        self.q_opt = _adam(self.qf.parameters(), cfg.q_lr)
-        self.actor_opt = _adam(self.actor.parameters(), cfg.policy_lr)
+        self.q_opt = _adam(self.qf.parameters(), cfg.q_lr, graph)
+        self.actor_opt = _adam(self.actor.parameters(), cfg.policy_lr, graph)
         self.target_entropy = -float(act_dim)
         self.log_alpha = torch.zeros(1, device=self.device, requires_grad=cfg.autotune)
         if not cfg.autotune:
             self.log_alpha.data.fill_(math.log(cfg.alpha))
-        self.alpha_opt = _adam([self.log_alpha], cfg.q_lr)
+        self.alpha_opt = _adam([self.log_alpha], cfg.q_lr, graph)
         self._q_params = list(self.qf.parameters())
         self._target_params = list(self.qf_target.parameters())
         self.num_updates = 0
         self.last_stats: dict[str, torch.Tensor] = {}  # device tensors of the latest update, read when logging
         self._q_loss_fn = self._q_loss
         self._actor_loss_fn = self._actor_loss
-        if cfg.compile:
+        if cfg.update_mode == "compile":
             self._q_loss_fn = torch.compile(self._q_loss)
             self._actor_loss_fn = torch.compile(self._actor_loss)
+        self._graphed: Any = None
+        self._reset_graphs()
+
+    def _reset_graphs(self) -> None:
+        """(Re)build the CUDA-graph runner: graphs hold the addresses of the optimiser state they captured."""
+        if self.cfg.update_mode == "graph":
+            from vlcmodel.eval.sac_graph import GraphedUpdate
+
+            self._graphed = GraphedUpdate(self)
 
     # -- losses (pure tensor code, optionally compiled) --
     def _q_loss(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
@@ -155,15 +175,25 @@ class SACAgent:
     def update(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
                done: torch.Tensor, global_step: int) -> None:
         """One CleanRL training iteration at `global_step` (Q step; delayed actor/alpha steps; target update)."""
+        actor_step = global_step % self.cfg.policy_frequency == 0
+        target_step = global_step % self.cfg.target_network_frequency == 0
+        if self._graphed is not None:
+            self._graphed(obs, act, rew, next_obs, done, actor_step, target_step)
+        else:
+            self.update_step(obs, act, rew, next_obs, done, actor_step, target_step, self.last_stats)
+        self.num_updates += 1
+
+    def update_step(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
+                    done: torch.Tensor, actor_step: bool, target_step: bool, stats: dict[str, torch.Tensor]) -> None:
+        """The tensor work of one update (what a CUDA graph captures): no host syncs, stats into `stats`."""
         cfg = self.cfg
-        stats = self.last_stats
         alpha = self.log_alpha.detach().exp()
         q_loss, stats["q_values"] = self._q_loss_fn(obs, act, rew, next_obs, done, alpha)
         self.q_opt.zero_grad(set_to_none=True)
         q_loss.backward()
         self.q_opt.step()
         stats["q_loss"] = q_loss.detach()
-        if global_step % cfg.policy_frequency == 0:
+        if actor_step:
             for _ in range(cfg.policy_frequency):
                 actor_loss, logp = self._actor_loss_fn(obs, alpha)
                 self.actor_opt.zero_grad(set_to_none=True)
@@ -178,10 +208,9 @@ class SACAgent:
                     alpha = self.log_alpha.detach().exp()
                     stats["alpha_loss"] = alpha_loss.detach()
         stats["alpha"] = alpha
-        if global_step % cfg.target_network_frequency == 0:
+        if target_step:
             with torch.no_grad():
                 torch._foreach_lerp_(self._target_params, self._q_params, cfg.tau)
-        self.num_updates += 1
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
@@ -219,10 +248,17 @@ class SACAgent:
                     state.setdefault(int(idx), {})[k] = v.reshape(()) if k == "step" else v
             sd["state"] = state
             opt.load_state_dict(sd)
+        self._reset_graphs()  # the optimisers' state tensors are new: graphs must be captured again
 
 
 class ReplayBuffer:
-    """Transitions as rows of one preallocated tensor: [obs | action | reward | next_obs | done]."""
+    """Transitions as rows of one preallocated tensor: [obs | action | reward | next_obs | done].
+
+    `add_batch` builds a step's rows (one per env) on the host and copies them in as one block: straight into
+    the storage on the CPU; on a GPU from a pinned staging tensor with a non-blocking copy, which the CUDA
+    stream orders before the next `sample` (no host sync; the caching host allocator keeps the staging
+    memory until the copy is done).
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu",
                  initial: int = 65_536) -> None:
@@ -231,7 +267,6 @@ class ReplayBuffer:
         self.data = torch.zeros(min(capacity, initial), self.width, dtype=torch.float32, device=device)
         self.pos = 0
         self.size = 0
-        self._row = torch.zeros(self.width, dtype=torch.float32)
 
     def _reserve(self, rows: int) -> None:
         """Storage grows by doubling up to `capacity` (small runs never allocate the full million rows)."""
@@ -242,17 +277,32 @@ class ReplayBuffer:
             self.data = grown
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, done: bool) -> None:
-        self._reserve(self.pos + 1)
+        """One transition."""
+        self.add_batch(np.asarray(obs)[None], np.asarray(action)[None], np.array([reward], dtype=np.float64),
+                       np.asarray(next_obs)[None], np.array([done]))
+
+    def add_batch(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+                  dones: np.ndarray) -> None:
+        """K transitions (rows in this order): obs [K, O], actions [K, A], rewards [K], next_obs [K, O], dones [K]."""
+        k = len(obs)
+        if k > self.capacity:
+            raise ValueError(f"{k} transitions > buffer capacity {self.capacity}")
+        on_gpu = self.data.device.type == "cuda"
+        staged = torch.empty(k, self.width, dtype=torch.float32, pin_memory=on_gpu)
+        rows = staged.numpy()  # numpy casts float64 -> float32 like a scalar assignment (round to nearest)
         o, a = self.obs_dim, self.act_dim
-        row = self._row
-        row[:o] = torch.from_numpy(np.asarray(obs, dtype=np.float32))
-        row[o:o + a] = torch.from_numpy(np.asarray(action, dtype=np.float32))
-        row[o + a] = float(reward)
-        row[o + a + 1:2 * o + a + 1] = torch.from_numpy(np.asarray(next_obs, dtype=np.float32))
-        row[-1] = float(done)
-        self.data[self.pos].copy_(row, non_blocking=False)
-        self.pos = (self.pos + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        rows[:, :o] = obs
+        rows[:, o:o + a] = actions
+        rows[:, o + a] = rewards
+        rows[:, o + a + 1:2 * o + a + 1] = next_obs
+        rows[:, -1] = dones
+        self._reserve(min(self.pos + k, self.capacity))
+        first = min(k, self.capacity - self.pos)  # rows before the ring wraps around
+        self.data[self.pos:self.pos + first].copy_(staged[:first], non_blocking=on_gpu)
+        if first < k:
+            self.data[: k - first].copy_(staged[first:], non_blocking=on_gpu)
+        self.pos = (self.pos + k) % self.capacity
+        self.size = min(self.size + k, self.capacity)
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, ...]:
         idx = torch.randint(0, self.size, (batch_size,), device=self.data.device, generator=generator)
@@ -279,7 +329,7 @@ class RunState:
     episodes: int = 0
     evaluations: list[dict[str, Any]] = field(default_factory=list)
     np_rng: dict[str, Any] = field(default_factory=dict)
-    normalizer: dict[str, float] | None = None
+    normalizer: dict[str, Any] | None = None  # per-env lists (a single-env run of before: floats)
     buffer_pos: int = 0
 
 

@@ -11,6 +11,8 @@ from typing import Any
 
 from vlcdata.core.settings import setting
 
+UPDATE_MODES = ("eager", "compile", "graph")
+
 
 @dataclass(kw_only=True)
 class SACConfig:
@@ -29,7 +31,11 @@ class SACConfig:
     alpha: float = setting(0.2, "Entropy coefficient (its start value is 1 with --autotune).", min=0.0)
     autotune: bool = setting(True, "Tune the entropy coefficient automatically (target entropy -|A|).")
     buffer_size: int = setting(1_000_000, "Replay buffer capacity (transitions).", min=1)
-    compile: bool = setting(False, "torch.compile the SAC losses (GPU: faster updates).")
+    updates_per_step: float = setting(1.0, "Updates per environment step (per transition: N envs -> N x this "
+                                      "updates per vector step; 1/N is CleanRL's one update per vector step).",
+                                      min=0.0)
+    update_mode: str = setting("eager", "How an update runs: eager, compile (torch.compile the losses) or graph "
+                               "(CUDA only: the whole update replayed as a CUDA graph).")
 
 
 @dataclass(kw_only=True)
@@ -51,11 +57,21 @@ class RunConfig:
     resolution: int = setting(224, "Render size for the critic (default: the critic's input size).", cli_default=None)
     sac: SACConfig = setting(default_factory=SACConfig, cli=False)  # its own options
     log_every: int = setting(100, "Log losses, alpha and steps/s to metrics.jsonl every this many steps.", min=1)
+    num_envs: int = setting(1, "Training envs stepped together (one batched critic call and one policy call "
+                            "for all); --steps, --eval-every, --checkpoint-every count transitions of all envs.",
+                            min=1)
 
     def identity(self) -> dict[str, Any]:
-        """The settings a resumed run must share with the original (not the step count or how it is run)."""
+        """The settings a resumed run must share with the original (not the step count or how it is run).
+
+        num_envs and updates_per_step are left out at the values that reproduce the runs made before they
+        existed (1 and 1.0), so those runs still resume."""
         d = asdict(self)
         d.pop("steps")
         d.pop("log_every")
-        d["sac"].pop("compile")
+        d["sac"].pop("update_mode")
+        if d["num_envs"] == 1:
+            d.pop("num_envs")
+        if d["sac"]["updates_per_step"] == 1.0:
+            d["sac"].pop("updates_per_step")
         return d

@@ -1,5 +1,9 @@
 """One SAC run on a Meta-World task: environment interaction, periodic evaluation, checkpoint/resume.
 
+CleanRL-shaped: each iteration steps the N training envs once (`vlcmodel.eval.sac_envs`; N = 1 is the
+single-env loop, bit for bit), adds their N transitions to the replay buffer, then runs the updates owed
+(`updates_per_step` per transition once past `learning_starts`), each on a fresh replay batch.
+
 Layout of OUT (one task; several rewards and seeds side by side, so the summary can compare them):
   OUT/{reward}/seed{k}/curve.json        evaluations so far: [{step, success_rate, episodes}], + config
   OUT/{reward}/seed{k}/checkpoint/       agent.safetensors, buffer.npy, state.json (resume point)
@@ -10,6 +14,7 @@ Layout of OUT (one task; several rewards and seeds side by side, so the summary 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,54 +24,15 @@ import torch
 
 from vlcdata.core.errors import UserError
 from vlcdata.core.fsutil import atomic_write_json
-from vlcmodel.eval.envs import SceneEnv, caption_for, frame_renderer
+from vlcmodel.eval.envs import SceneEnv
 from vlcmodel.eval.sac import ReplayBuffer, RunState, SACAgent, load_checkpoint, save_checkpoint
 from vlcmodel.eval.sac_config import RunConfig, SACConfig
+from vlcmodel.eval.sac_envs import TrainEnvs
 from vlcmodel.eval.sac_metrics import METRICS_FILE, MetricsLog
 
-__all__ = ["REWARDS", "Evaluator", "RunConfig", "SACConfig", "TrainEnv", "run_dir", "train_run"]
+__all__ = ["REWARDS", "Evaluator", "RunConfig", "SACConfig", "TrainEnvs", "run_dir", "train_run", "updates_due"]
 
 REWARDS = ("sparse", "dense", "vlc")
-
-
-class TrainEnv:
-    """The training environment: scene sampled per episode, 200-step episodes, the chosen reward."""
-
-    def __init__(self, cfg: RunConfig, rng: np.random.Generator, device: torch.device) -> None:
-        self.cfg = cfg
-        self.rng = rng
-        self.scene_env = SceneEnv(cfg.task, cfg.seed)
-        self.env = self.scene_env.env
-        self.wrapper = None
-        if cfg.reward == "vlc":
-            from vlcmodel.checkpoint import load_critic
-            from vlcmodel.reward import VLCRewardWrapper
-
-            if not cfg.critic:
-                raise UserError("--reward vlc needs --critic DIR")
-            critic = load_critic(cfg.critic, device=str(device)).eval()
-            render = frame_renderer(self.env, cfg.resolution)
-            caption = cfg.caption or caption_for(cfg.task)
-            self.wrapper = VLCRewardWrapper(self.env, critic, caption, render, w_vlc=cfg.w_vlc,
-                                            w_sparse=cfg.w_sparse, gamma=cfg.sac.gamma,
-                                            max_steps=cfg.episode_steps + 1)
-        self.t = 0
-
-    def reset(self) -> np.ndarray:
-        self.scene_env.set_scene(int(self.rng.integers(self.scene_env.num_scenes)))
-        self.t = 0
-        if self.wrapper is not None:
-            obs, _ = self.wrapper.reset()
-            return obs
-        return self.scene_env.env.reset()[0]
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        target = self.wrapper if self.wrapper is not None else self.env
-        obs, reward, terminated, _trunc, info = target.step(action)
-        self.t += 1
-        if self.cfg.reward == "sparse":
-            reward = self.cfg.w_sparse * float(info.get("success", 0.0))
-        return obs, float(reward), bool(terminated), self.t >= self.cfg.episode_steps, info
 
 
 class Evaluator:
@@ -103,9 +69,23 @@ def run_dir(out: Path, reward: str, seed: int) -> Path:
     return out / reward / f"seed{seed}"
 
 
+def updates_due(transitions: int, cfg: SACConfig) -> int:
+    """Updates a run owes after this many transitions: `updates_per_step` for each one past `learning_starts`
+    (the single-env loop updated after every step past it)."""
+    past = transitions - 1 - cfg.learning_starts
+    return math.floor(past * cfg.updates_per_step) if past > 0 else 0
+
+
+def _crossed(before: int, after: int, every: int) -> bool:
+    """Did the step count pass a multiple of `every` in (before, after]?"""
+    return after // every > before // every
+
+
 def train_run(cfg: RunConfig, out: Path, device: torch.device,
               progress: Callable[[int, int, dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Train (or resume) one seed; returns its evaluations. Skips a run whose done.json covers cfg.steps."""
+    if cfg.steps % cfg.num_envs:
+        raise UserError(f"--steps {cfg.steps} is not a multiple of --num-envs {cfg.num_envs}")
     rdir = run_dir(out, cfg.reward, cfg.seed)
     ckpt = rdir / "checkpoint"
     done_file = rdir / "done.json"
@@ -119,11 +99,10 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    env = TrainEnv(cfg, rng, device)
+    envs = TrainEnvs(cfg, rng, device)
     evaluator = Evaluator(cfg)
-    space = env.env.action_space
-    obs_dim = int(env.env.observation_space.shape[0])
-    act_dim = int(space.shape[0])
+    space = envs.action_space
+    obs_dim, act_dim, n = envs.obs_dim, int(space.shape[0]), cfg.num_envs
     agent = SACAgent(obs_dim, act_dim, space.low, space.high, cfg.sac, device)
     buffer = ReplayBuffer(cfg.sac.buffer_size, obs_dim, act_dim, device)
     state = RunState()
@@ -132,46 +111,53 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
         if saved != cfg.identity():
             raise UserError(f"{rdir} holds a run with other settings; use another --out")
         rng.bit_generator.state = state.np_rng
-        if env.wrapper is not None and env.wrapper.normalizer is not None and state.normalizer:
-            env.wrapper.normalizer.load_state_dict(state.normalizer)
+        if envs.normalizer is not None and state.normalizer:
+            envs.normalizer.load_state_dict(state.normalizer)
 
     def write_curve() -> None:
         atomic_write_json(rdir / "curve.json", {"config": cfg.identity(), "evaluations": state.evaluations})
 
     metrics = MetricsLog(rdir / METRICS_FILE, state.step)
     action_rng = np.random.default_rng([cfg.seed, state.step])
-    obs = env.reset()
+    obs = envs.reset()
     next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    for step in range(state.step, cfg.steps):
+    step, updates = state.step, updates_due(state.step, cfg.sac)
+    while step < cfg.steps:
         if step < cfg.sac.learning_starts:
-            action = action_rng.uniform(space.low, space.high).astype(np.float32)
+            actions = action_rng.uniform(space.low, space.high, size=(n, act_dim)).astype(np.float32)
         else:
-            action = agent.act(obs)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        buffer.add(obs, action, reward, next_obs, terminated)
+            actions = agent.act(obs)
+        next_obs, rewards, terminated, truncated, success = envs.step(actions)
+        buffer.add_batch(obs, actions, rewards, next_obs, terminated)
         obs = next_obs
-        if step > cfg.sac.learning_starts:
-            agent.update(*buffer.sample(cfg.sac.batch_size), global_step=step)
-            if (step + 1) % cfg.log_every == 0:
-                metrics.write(step + 1, agent.last_stats, episodes=state.episodes)
-        if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
-            if not state.evaluations or state.evaluations[-1]["step"] < step + 1:
+        before, step = step, step + n
+        for _ in range(updates_due(step, cfg.sac) - updates):
+            agent.update(*buffer.sample(cfg.sac.batch_size), global_step=cfg.sac.learning_starts + 1 + updates)
+            updates += 1
+        if step - 1 > cfg.sac.learning_starts and _crossed(before, step, cfg.log_every) and agent.last_stats:
+            metrics.write(step, agent.last_stats, episodes=state.episodes)
+        if _crossed(before, step, cfg.eval_every) or step == cfg.steps:
+            if not state.evaluations or state.evaluations[-1]["step"] < step:
                 rate = evaluator(agent)
-                state.evaluations.append({"step": step + 1, "success_rate": rate, "episodes": cfg.eval_episodes})
+                state.evaluations.append({"step": step, "success_rate": rate, "episodes": cfg.eval_episodes})
                 write_curve()
-        if terminated or truncated:
-            state.episodes += 1
-            state.step = step + 1
+        ended = terminated | truncated
+        if ended.all():  # the envs' episodes end together (Meta-World never terminates): the resume point
+            state.episodes += n
+            state.step = step
             if state.step >= next_ckpt or state.step == cfg.steps:
                 state.np_rng = rng.bit_generator.state
                 state.buffer_pos = buffer.pos
-                if env.wrapper is not None and env.wrapper.normalizer is not None:
-                    state.normalizer = env.wrapper.normalizer.state_dict()
+                if envs.normalizer is not None:
+                    state.normalizer = envs.normalizer.state_dict()
                 save_checkpoint(ckpt, agent, buffer, state, cfg.identity())
                 next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-            obs = env.reset()
+            obs = envs.reset()
+        elif ended.any():
+            state.episodes += int(ended.sum())
+            obs[ended] = envs.reset(np.flatnonzero(ended))
         if progress is not None:
-            progress(step + 1, cfg.steps, info)
+            progress(step, cfg.steps, {"success": float(success.mean())})
     state.step = cfg.steps
     write_curve()
     atomic_write_json(done_file, {"config": cfg.identity(), "steps": cfg.steps, "evaluations": state.evaluations})
