@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import numpy as np
@@ -69,6 +70,61 @@ def test_update_reduces_td_error_and_checkpoint_roundtrip(tmp_path, one_thread):
         torch.testing.assert_close(a, b)
 
 
+# What main's single-env loop (commit fe59ca6, before `--num-envs`) wrote for the smoke runs below: sha256 of
+# the final buffer.npy bytes and of the final agent tensors (sorted names + bytes). One torch thread, on
+# torch 2.13.0+cpu with AVX512 kernels; the vlc runs with the tiny critic those tests build. Elsewhere the
+# float bits may differ, so the comparison is skipped there (and says so) rather than failing.
+PINNED_ON = {"torch": "2.13.0+cpu", "cpu": "AVX512",
+             "critic": "5a87861aeed9b77e02ea913d07bfa953588c11f798bfc42ec3d5f880d513391b"}
+PINNED = {
+    "sparse300": ("b530277496cc65ce91d5979f7c32941a70253c581cc16308eaeeae9aeb43d636",
+                  "3fdf7cbf2729cdc56ecea9d21c96225b7da1883119722eaf5db94066a03bee28"),
+    "vlc200": ("c70fd9c991d2176bf5c3145e9d0e47487a4f8a2bf94330252dcff0b2bd505e82",
+               "32cada68093a80b8a0160a836b91f6f79fac301ce3c49d8b000f54ff41ee4082"),
+    "vlc200to300": ("be86470b0f7b6c687c60a6e7b1fa8295b30730d4ec927787e6fbc59aaacdf9fd",
+                    "0522e7e03fcfa57241d45e06356c3ef55e5ca89006c00acf928a44993138dccf"),
+}
+PINNED_METRICS_SPARSE300 = [  # metrics.jsonl of main's sparse run (steps/s aside)
+    {"step": 200, "actor_loss": -5.162574291229248, "alpha": 0.9037978053092957, "alpha_loss": 6.07047176361084,
+     "q_loss": 0.10590997338294983, "q_values": [2.709537982940674, 2.708404302597046], "episodes": 1},
+    {"step": 300, "actor_loss": -5.602632522583008, "alpha": 0.8211634755134583, "alpha_loss": 5.5424652099609375,
+     "q_loss": 0.0752650648355484, "q_values": [3.3320043087005615, 3.348367691040039], "episodes": 2},
+]
+PINNED_NORMALIZER_VLC300 = {"discounted": -399.43890474017854, "mean": -278.89273709383, "var": 10879.24644484927,
+                            "count": 300.0001}
+
+
+def _tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        h.update(k.encode())
+        h.update(tensors[k].contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _run_digest(run) -> tuple[str, str]:
+    """(sha256 of the checkpoint's buffer bytes, sha256 of its agent tensors)."""
+    from safetensors.torch import load_file
+
+    buf = np.load(run / "checkpoint" / "buffer.npy")
+    return hashlib.sha256(buf.tobytes()).hexdigest(), _tensors_sha256(load_file(str(run / "checkpoint" /
+                                                                                   "agent.safetensors")))
+
+
+def _pinned_platform(critic_dir=None) -> str | None:
+    """None when this machine is the one the pins were made on; else why the bits may differ."""
+    here = {"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()}
+    for k, v in here.items():
+        if v != PINNED_ON[k]:
+            return f"pinned on {k} {PINNED_ON[k]}, this is {v}"
+    if critic_dir is not None:
+        from safetensors.torch import load_file
+
+        if _tensors_sha256(load_file(str(critic_dir / "model.safetensors"))) != PINNED_ON["critic"]:
+            return "the tiny test critic is not the one of the pinned runs (build_critic changed)"
+    return None
+
+
 def _cfg(reward: str, **kw) -> RunConfig:
     base = dict(task="reach-v3", reward=reward, seed=0, steps=300, episode_steps=100, eval_every=150,
                 eval_episodes=2, checkpoint_every=100, resolution=32,
@@ -96,6 +152,12 @@ def test_sac_smoke_state_rewards(tmp_path, reward, one_thread):
 
     log_alpha = load_file(str(run / "checkpoint" / "agent.safetensors"))["log_alpha"]
     assert rows[-1]["alpha"] == pytest.approx(float(log_alpha.exp()), rel=1e-6)
+    if reward == "sparse":  # the single-env loop of before, bit for bit
+        why = _pinned_platform()
+        if why:
+            pytest.skip(f"bit-for-bit pins not comparable here: {why}")
+        assert _run_digest(run) == PINNED["sparse300"]
+        assert [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows] == PINNED_METRICS_SPARSE300
 
 
 def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
@@ -110,19 +172,34 @@ def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     buf = np.load(tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "buffer.npy")
     rewards = buf[:, 39 + 4]
     assert rewards[0] == 0.0 and np.abs(rewards).sum() > 0  # r_1 = 0, then the critic's (normalised) reward
+    digest200 = _run_digest(tmp_path / "out" / "vlc" / "seed0")
+    # the checkpoint as the single-env loop of before wrote it: the normaliser's state as floats
+    state_file = tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "state.json"
+    state = json.loads(state_file.read_text())
+    assert "num_envs" not in state["config"] and "updates_per_step" not in state["config"]["sac"]
+    assert state["normalizer"]["count"] == [200.0001]
+    state["normalizer"] = {k: v[0] for k, v in state["normalizer"].items()}
+    state_file.write_text(json.dumps(state))
     # a run killed after its step-200 checkpoint logged a row past it and a torn line: resume drops both
     metrics = tmp_path / "out" / "vlc" / "seed0" / "metrics.jsonl"
     assert [r["step"] for r in read_metrics(metrics)] == [200]
     with open(metrics, "a") as fh:
         fh.write(json.dumps({"step": 250}) + "\n" + '{"step": 26')
-    # extending the run resumes from the checkpoint (the buffer keeps the first 200 transitions)
+    # extending the run resumes from that checkpoint (the buffer keeps the first 200 transitions)
     more = train_run(_cfg("vlc", steps=300, critic=str(tmp_path / "critic")), tmp_path / "out", torch.device("cpu"))
     assert [e["step"] for e in more] == [150, 200, 300]  # the old run's final evaluation is kept
     buf2 = np.load(tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "buffer.npy")
     np.testing.assert_array_equal(buf2[:200], buf)
     state = json.loads((tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "state.json").read_text())
-    assert state["step"] == 300 and state["normalizer"]["count"] > 200
+    assert state["step"] == 300 and state["normalizer"]["count"] == [300.0001]
     assert [r["step"] for r in read_metrics(metrics)] == [200, 300]
+    # the single-env loop of before, bit for bit: buffers, weights and the reward normaliser
+    why = _pinned_platform(tmp_path / "critic")
+    if why:
+        pytest.skip(f"bit-for-bit pins not comparable here: {why}")
+    assert digest200 == PINNED["vlc200"]
+    assert _run_digest(tmp_path / "out" / "vlc" / "seed0") == PINNED["vlc200to300"]
+    assert {k: v[0] for k, v in state["normalizer"].items()} == PINNED_NORMALIZER_VLC300
 
 
 def test_sac_options_come_from_the_config_dataclasses():

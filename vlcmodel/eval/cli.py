@@ -10,7 +10,7 @@ import typer
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.core.fsutil import atomic_write_json, atomic_write_text
 from vlcdata.core.settings import from_settings, settings_command
-from vlcmodel.eval.sac_config import RunConfig, SACConfig
+from vlcmodel.eval.sac_config import UPDATE_MODES, RunConfig, SACConfig
 
 eval_app = typer.Typer(
     help="Evaluate a critic: as an RL reward (SAC on Meta-World), model-based ranking, offline metrics.",
@@ -64,8 +64,9 @@ def sac(
     Writes OUT/REWARD/seedK/curve.json (evaluations) and metrics.jsonl (losses, Q values, alpha, steps/s) per
     seed, and OUT/summary.json + OUT/curves.png over every reward and seed found in OUT (mean and standard
     error; with dense runs present, the success of each reward at the step where dense first reaches 98%).
-    A rerun resumes from the last checkpoint; finished seeds are skipped. Every setting's default is in
-    vlcmodel/eval/sac_config.py.
+    A rerun resumes from the last checkpoint; finished seeds are skipped. --num-envs N steps N envs together
+    (one policy call and one batched critic call per step; N=1 is the single-env run, bit for bit), with
+    --updates-per-step updates per transition. Every setting's default is in vlcmodel/eval/sac_config.py.
 
     Examples:
 
@@ -74,6 +75,9 @@ def sac(
       vlcmodel eval sac --task drawer-open-v3 --reward sparse --steps 200000 --seeds 0,1,2 --out evals/drawer
 
       vlcmodel eval sac --task drawer-open-v3 --reward dense --steps 200000 --seeds 0,1,2 --out evals/drawer
+
+      vlcmodel eval sac --task drawer-open-v3 --reward vlc --critic runs/mw40/best --num-envs 8 --async-envs \
+        --device cuda --update-mode graph --out evals/drawer
     """
     import torch
     from tqdm import tqdm
@@ -87,6 +91,13 @@ def sac(
         raise UserError(f"--reward {reward!r}: choose one of {', '.join(REWARDS)}")
     caption_for(task)
     dev = _device(device)
+    mode = settings["update_mode"]
+    if mode not in UPDATE_MODES:
+        raise UserError(f"--update-mode {mode!r}: choose one of {', '.join(UPDATE_MODES)}")
+    if mode == "graph" and not dev.startswith("cuda"):
+        raise UserError("--update-mode graph needs a CUDA device (CUDA graphs); on the CPU use eager")
+    if settings["steps"] % settings["num_envs"]:
+        raise UserError(f"--steps {settings['steps']} is not a multiple of --num-envs {settings['num_envs']}")
     if threads:
         torch.set_num_threads(threads)
     resolution = settings["resolution"]

@@ -64,3 +64,49 @@ class SceneEnv:
 def frame_renderer(env: Any, size: int) -> Any:
     """A callable returning the corner camera's upright uint8 frame (size x size), as in the generated data."""
     return mw.FrameRenderer(env, camera="corner", size=size).render
+
+
+class RenderedSceneEnv:
+    """A `SceneEnv` as a gymnasium env for vector envs: `reset` starts the scene set in `scene`; with a
+    `resolution`, observations are {"state", "frame"} (the corner camera's uint8 frame after the step).
+
+    Built inside a vector env's worker process (gymnasium `AsyncVectorEnv`), which then holds the GL
+    context of its process: the frames come back through shared memory.
+    """
+
+    metadata: dict[str, Any] = {}
+    render_mode = None
+    spec = None
+
+    def __init__(self, task: str, base_seed: int, resolution: int | None = None) -> None:
+        import gymnasium as gym
+
+        self.scene_env = SceneEnv(task, base_seed)
+        env = self.scene_env.env
+        self.action_space = env.action_space
+        self.resolution = resolution
+        self.render_frame: Any = None  # made at the first reset: the vector env's probe copy never renders
+        state = gym.spaces.Box(-np.inf, np.inf, env.observation_space.shape, np.float64)
+        self.observation_space = state if resolution is None else gym.spaces.Dict(
+            {"state": state, "frame": gym.spaces.Box(0, 255, (resolution, resolution, 3), np.uint8)})
+        self.scene = 0
+        self.np_random = None
+
+    def _obs(self, state: np.ndarray) -> Any:
+        return state if self.render_frame is None else {"state": state, "frame": self.render_frame()}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        if self.resolution and self.render_frame is None:
+            self.render_frame = frame_renderer(self.scene_env.env, self.resolution)
+        return self._obs(self.scene_env.reset(self.scene)), {}
+
+    def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, _truncated, info = self.scene_env.env.step(action)
+        return self._obs(obs), float(reward), bool(terminated), False, {"success": float(info.get("success", 0.0))}
+
+    def close(self) -> None:
+        pass
+
+    @property
+    def unwrapped(self) -> RenderedSceneEnv:
+        return self

@@ -60,6 +60,8 @@ class RunConfig:
     num_envs: int = setting(1, "Training envs stepped together (one batched critic call and one policy call "
                             "for all); --steps, --eval-every, --checkpoint-every count transitions of all envs.",
                             min=1)
+    async_envs: bool = setting(False, "Step and render each training env in its own process (gymnasium "
+                               "AsyncVectorEnv): pays with a free CPU core per env; same results.")
 
     def identity(self) -> dict[str, Any]:
         """The settings a resumed run must share with the original (not the step count or how it is run).
@@ -69,6 +71,7 @@ class RunConfig:
         d = asdict(self)
         d.pop("steps")
         d.pop("log_every")
+        d.pop("async_envs")
         d["sac"].pop("update_mode")
         if d["num_envs"] == 1:
             d.pop("num_envs")

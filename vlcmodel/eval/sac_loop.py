@@ -99,65 +99,65 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
     np.random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    envs = TrainEnvs(cfg, rng, device)
-    evaluator = Evaluator(cfg)
-    space = envs.action_space
-    obs_dim, act_dim, n = envs.obs_dim, int(space.shape[0]), cfg.num_envs
-    agent = SACAgent(obs_dim, act_dim, space.low, space.high, cfg.sac, device)
-    buffer = ReplayBuffer(cfg.sac.buffer_size, obs_dim, act_dim, device)
-    state = RunState()
-    if ckpt.exists():
-        state, saved = load_checkpoint(ckpt, agent, buffer)
-        if saved != cfg.identity():
-            raise UserError(f"{rdir} holds a run with other settings; use another --out")
-        rng.bit_generator.state = state.np_rng
-        if envs.normalizer is not None and state.normalizer:
-            envs.normalizer.load_state_dict(state.normalizer)
+    with TrainEnvs(cfg, rng, device) as envs:
+        evaluator = Evaluator(cfg)
+        space = envs.action_space
+        obs_dim, act_dim, n = envs.obs_dim, int(space.shape[0]), cfg.num_envs
+        agent = SACAgent(obs_dim, act_dim, space.low, space.high, cfg.sac, device)
+        buffer = ReplayBuffer(cfg.sac.buffer_size, obs_dim, act_dim, device)
+        state = RunState()
+        if ckpt.exists():
+            state, saved = load_checkpoint(ckpt, agent, buffer)
+            if saved != cfg.identity():
+                raise UserError(f"{rdir} holds a run with other settings; use another --out")
+            rng.bit_generator.state = state.np_rng
+            if envs.normalizer is not None and state.normalizer:
+                envs.normalizer.load_state_dict(state.normalizer)
 
-    def write_curve() -> None:
-        atomic_write_json(rdir / "curve.json", {"config": cfg.identity(), "evaluations": state.evaluations})
+        def write_curve() -> None:
+            atomic_write_json(rdir / "curve.json", {"config": cfg.identity(), "evaluations": state.evaluations})
 
-    metrics = MetricsLog(rdir / METRICS_FILE, state.step)
-    action_rng = np.random.default_rng([cfg.seed, state.step])
-    obs = envs.reset()
-    next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    step, updates = state.step, updates_due(state.step, cfg.sac)
-    while step < cfg.steps:
-        if step < cfg.sac.learning_starts:
-            actions = action_rng.uniform(space.low, space.high, size=(n, act_dim)).astype(np.float32)
-        else:
-            actions = agent.act(obs)
-        next_obs, rewards, terminated, truncated, success = envs.step(actions)
-        buffer.add_batch(obs, actions, rewards, next_obs, terminated)
-        obs = next_obs
-        before, step = step, step + n
-        for _ in range(updates_due(step, cfg.sac) - updates):
-            agent.update(*buffer.sample(cfg.sac.batch_size), global_step=cfg.sac.learning_starts + 1 + updates)
-            updates += 1
-        if step - 1 > cfg.sac.learning_starts and _crossed(before, step, cfg.log_every) and agent.last_stats:
-            metrics.write(step, agent.last_stats, episodes=state.episodes)
-        if _crossed(before, step, cfg.eval_every) or step == cfg.steps:
-            if not state.evaluations or state.evaluations[-1]["step"] < step:
-                rate = evaluator(agent)
-                state.evaluations.append({"step": step, "success_rate": rate, "episodes": cfg.eval_episodes})
-                write_curve()
-        ended = terminated | truncated
-        if ended.all():  # the envs' episodes end together (Meta-World never terminates): the resume point
-            state.episodes += n
-            state.step = step
-            if state.step >= next_ckpt or state.step == cfg.steps:
-                state.np_rng = rng.bit_generator.state
-                state.buffer_pos = buffer.pos
-                if envs.normalizer is not None:
-                    state.normalizer = envs.normalizer.state_dict()
-                save_checkpoint(ckpt, agent, buffer, state, cfg.identity())
-                next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-            obs = envs.reset()
-        elif ended.any():
-            state.episodes += int(ended.sum())
-            obs[ended] = envs.reset(np.flatnonzero(ended))
-        if progress is not None:
-            progress(step, cfg.steps, {"success": float(success.mean())})
+        metrics = MetricsLog(rdir / METRICS_FILE, state.step)
+        action_rng = np.random.default_rng([cfg.seed, state.step])
+        obs = envs.reset()
+        next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        step, updates = state.step, updates_due(state.step, cfg.sac)
+        while step < cfg.steps:
+            if step < cfg.sac.learning_starts:
+                actions = action_rng.uniform(space.low, space.high, size=(n, act_dim)).astype(np.float32)
+            else:
+                actions = agent.act(obs)
+            next_obs, rewards, terminated, truncated, success = envs.step(actions)
+            buffer.add_batch(obs, actions, rewards, next_obs, terminated)
+            obs = next_obs
+            before, step = step, step + n
+            for _ in range(updates_due(step, cfg.sac) - updates):
+                agent.update(*buffer.sample(cfg.sac.batch_size), global_step=cfg.sac.learning_starts + 1 + updates)
+                updates += 1
+            if step - 1 > cfg.sac.learning_starts and _crossed(before, step, cfg.log_every) and agent.last_stats:
+                metrics.write(step, agent.last_stats, episodes=state.episodes)
+            if _crossed(before, step, cfg.eval_every) or step == cfg.steps:
+                if not state.evaluations or state.evaluations[-1]["step"] < step:
+                    rate = evaluator(agent)
+                    state.evaluations.append({"step": step, "success_rate": rate, "episodes": cfg.eval_episodes})
+                    write_curve()
+            ended = terminated | truncated
+            if ended.all():  # the envs' episodes end together (Meta-World never terminates): the resume point
+                state.episodes += n
+                state.step = step
+                if state.step >= next_ckpt or state.step == cfg.steps:
+                    state.np_rng = rng.bit_generator.state
+                    state.buffer_pos = buffer.pos
+                    if envs.normalizer is not None:
+                        state.normalizer = envs.normalizer.state_dict()
+                    save_checkpoint(ckpt, agent, buffer, state, cfg.identity())
+                    next_ckpt = (state.step // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+                obs = envs.reset()
+            elif ended.any():
+                state.episodes += int(ended.sum())
+                obs[ended] = envs.reset(np.flatnonzero(ended))
+            if progress is not None:
+                progress(step, cfg.steps, {"success": float(success.mean())})
     state.step = cfg.steps
     write_curve()
     atomic_write_json(done_file, {"config": cfg.identity(), "steps": cfg.steps, "evaluations": state.evaluations})
