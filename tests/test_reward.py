@@ -102,3 +102,83 @@ def test_wrapper_shifts_normalises_and_adds_sparse(critic):
     norm = ReturnNormalizer(0.99)
     expected = [norm(s - raw[0]) + 50.0 * float(t + 1 >= 3) for t, s in enumerate(raw)]
     np.testing.assert_allclose(rewards, expected, rtol=1e-4, atol=1e-5)
+
+
+def test_batched_scorer_equals_one_scorer_per_env(critic):
+    """N envs with their own captions, resetting at different times: each env's scores are the ones a
+    scorer of its own gives (one encoder call and one temporal call per step for all of them)."""
+    from vlcmodel.reward import BatchedEpisodeScorer
+
+    captions = ["Open the drawer", "Close the drawer", "Open the drawer"]
+    frames = _frames(3 * 20, seed=3).reshape(20, 3, 40, 40, 3)
+    batched = BatchedEpisodeScorer(critic, captions, 3, max_steps=2)  # small buffer: exercises growth too
+    singles = [EpisodeScorer(critic, c, max_steps=2) for c in captions]
+    got, want = [], []
+    for t in range(20):
+        if t == 7:  # env 1 starts a new episode; the others go on
+            batched.reset([1])
+            singles[1].reset()
+        got.append(batched.add_frames(frames[t]))
+        want.append([s.add_frame(frames[t, i]) for i, s in enumerate(singles)])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert batched.num_seen.tolist() == [20, 13, 20]
+    # a subset of envs: only their videos grow
+    batched.add_frames(frames[0, :1], envs=[2])
+    assert batched.num_seen.tolist() == [20, 13, 21]
+    assert batched.score_histories([2])[0] == pytest.approx(singles[2].add_frame(frames[0, 0]), rel=1e-5, abs=1e-6)
+
+
+def test_vector_normalizer_equals_one_normalizer_per_env():
+    from vlcmodel.reward import VectorReturnNormalizer
+
+    rng = np.random.default_rng(2)
+    vec, singles = VectorReturnNormalizer(3, 0.99), [ReturnNormalizer(0.99) for _ in range(3)]
+    for _ in range(40):
+        r, d = rng.normal(size=3), rng.random(3) < 0.1
+        got = vec(r, d)
+        assert got.tolist() == [n(float(ri), bool(di)) for n, ri, di in zip(singles, r, d, strict=True)]  # exact
+    assert vec.state_dict()["var"] == [n.state_dict()["var"] for n in singles]
+    restored = VectorReturnNormalizer(3, 0.99)
+    restored.load_state_dict(vec.state_dict())
+    assert restored(np.ones(3), np.zeros(3, bool)).tolist() == vec(np.ones(3), np.zeros(3, bool)).tolist()
+    with pytest.raises(ValueError, match="3 envs"):
+        VectorReturnNormalizer(2).load_state_dict(vec.state_dict())
+
+
+def test_batched_reward_equals_one_wrapper_per_env(critic):
+    """`BatchedVLCReward` over 2 envs gives each env what the single-env wrapper gives it."""
+    from vlcmodel.reward import BatchedVLCReward
+
+    class Brighter(_ToyEnv):
+        def frame(self):
+            return np.full((40, 40, 3), 20 * self.t + 7, dtype=np.uint8)
+
+    toys = [_ToyEnv(), Brighter()]  # the two videos differ
+    wrappers = [VLCRewardWrapper(t, critic, "Reach a goal", t.frame) for t in toys]
+    for w in wrappers:
+        w.reset()
+    batched = BatchedVLCReward(critic, "Reach a goal", 2)
+    batched.reset(np.stack([t.frame() for t in toys]))
+    for _ in range(6):
+        out = [w.step(np.zeros(1)) for w in wrappers]
+        success = np.array([o[4]["sparse_reward"] for o in out])
+        rewards, scores, _ = batched.step(np.stack([t.frame() for t in toys]), success, np.zeros(2, bool))
+        np.testing.assert_allclose(rewards, [o[1] for o in out], rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(scores, [o[4]["vlc_score"] for o in out], rtol=1e-5, atol=1e-6)
+    assert out[0][4]["vlc_score"] != pytest.approx(out[1][4]["vlc_score"], abs=1e-4)
+    assert rewards[0] != pytest.approx(rewards[1], abs=1e-4)
+
+
+@pytest.mark.gpu
+def test_batched_scorer_on_cuda_equals_cpu(critic):
+    """uint8 frames go to the GPU (pinned, non-blocking) and are normalised there: same scores as on the CPU."""
+    import copy
+
+    from vlcmodel.reward import BatchedEpisodeScorer
+
+    gpu_critic = copy.deepcopy(critic).cuda()
+    frames = _frames(2 * 15, seed=4).reshape(15, 2, 40, 40, 3)
+    cpu = BatchedEpisodeScorer(critic, "Open the drawer", 2)
+    gpu = BatchedEpisodeScorer(gpu_critic, "Open the drawer", 2)
+    for t in range(15):
+        np.testing.assert_allclose(gpu.add_frames(frames[t]), cpu.add_frames(frames[t]), rtol=1e-3, atol=1e-4)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -66,7 +67,7 @@ def frame_renderer(env: Any, size: int) -> Any:
     return mw.FrameRenderer(env, camera="corner", size=size).render
 
 
-class RenderedSceneEnv:
+class RenderedSceneEnv(gym.Env):
     """A `SceneEnv` as a gymnasium env for vector envs: `reset` starts the scene set in `scene`; with a
     `resolution`, observations are {"state", "frame"} (the corner camera's uint8 frame after the step).
 
@@ -74,13 +75,7 @@ class RenderedSceneEnv:
     context of its process: the frames come back through shared memory.
     """
 
-    metadata: dict[str, Any] = {}
-    render_mode = None
-    spec = None
-
     def __init__(self, task: str, base_seed: int, resolution: int | None = None) -> None:
-        import gymnasium as gym
-
         self.scene_env = SceneEnv(task, base_seed)
         env = self.scene_env.env
         self.action_space = env.action_space
@@ -90,7 +85,6 @@ class RenderedSceneEnv:
         self.observation_space = state if resolution is None else gym.spaces.Dict(
             {"state": state, "frame": gym.spaces.Box(0, 255, (resolution, resolution, 3), np.uint8)})
         self.scene = 0
-        self.np_random = None
 
     def _obs(self, state: np.ndarray) -> Any:
         return state if self.render_frame is None else {"state": state, "frame": self.render_frame()}
@@ -103,10 +97,3 @@ class RenderedSceneEnv:
     def step(self, action: np.ndarray) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, _truncated, info = self.scene_env.env.step(action)
         return self._obs(obs), float(reward), bool(terminated), False, {"success": float(info.get("success", 0.0))}
-
-    def close(self) -> None:
-        pass
-
-    @property
-    def unwrapped(self) -> RenderedSceneEnv:
-        return self
