@@ -7,8 +7,12 @@ paper's sizes: 3 hidden layers of 400 for actor and critics, batch 256, Meta-Wor
 4-d actions. Both run the same sequence of global steps (Q update every step, 2 actor + alpha updates every
 2nd step, target update every step) on the same batches.
 
+`--update-mode` picks how ours runs: eager, compile (`torch.compile` of the losses) or graph (CUDA: the
+whole update replayed as CUDA graphs with capturable Adam, `vlcmodel.eval.sac_graph`).
+
   python benchmarks/sac_update.py           # CPU: a few hundred updates each
   python benchmarks/sac_update.py --full    # more updates; uses CUDA when present
+  python benchmarks/sac_update.py --full --update-mode graph
 """
 
 from __future__ import annotations
@@ -135,11 +139,13 @@ def main() -> None:
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--updates", type=int, default=None)
     ap.add_argument("--device", default=None)
-    ap.add_argument("--compile", action="store_true", help="also torch.compile our losses")
+    ap.add_argument("--update-mode", default="eager", choices=["eager", "compile", "graph"],
+                    help="how our update runs (graph: CUDA only)")
     add_threads_option(ap)
     args = ap.parse_args()
     apply_threads(args)
-    device = args.device or ("cuda" if args.full and torch.cuda.is_available() else "cpu")
+    use_cuda = (args.full or args.update_mode == "graph") and torch.cuda.is_available()
+    device = args.device or ("cuda" if use_cuda else "cpu")
     n = args.updates or (2000 if args.full else 200)
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
@@ -149,7 +155,7 @@ def main() -> None:
     batches = [tuple(x.to(device) for x in b) for b in batches]
     batches = (batches * (n // len(batches) + 1))[:n]
     low, high = -np.ones(ACT, dtype=np.float32), np.ones(ACT, dtype=np.float32)
-    ours = SACAgent(OBS, ACT, low, high, SACConfig(compile=args.compile), device)
+    ours = SACAgent(OBS, ACT, low, high, SACConfig(update_mode=args.update_mode), device)
     base = CleanRLSAC(device)
     ups_base = ups_ours = 0.0
     for _ in range(2):  # interleaved rounds, best of each: robust to load changing on a shared machine
@@ -157,7 +163,8 @@ def main() -> None:
         ups_ours = max(ups_ours, measure(ours, batches, device))
     print(f"device {device}, torch threads {torch.get_num_threads()}, batch 256, 3x400 MLPs, {n} updates each")
     print(f"CleanRL-style update: {ups_base:.1f} updates/s ({1000 / ups_base:.1f} ms)")
-    print(f"ours (batched Q ensemble, fused Adam, no host syncs): {ups_ours:.1f} updates/s ({1000 / ups_ours:.1f} ms)")
+    print(f"ours (batched Q ensemble, fused Adam, no host syncs; {args.update_mode}): {ups_ours:.1f} updates/s "
+          f"({1000 / ups_ours:.1f} ms)")
     print(f"ratio: {ups_ours / ups_base:.2f}")
 
 
