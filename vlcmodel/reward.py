@@ -64,6 +64,23 @@ class BatchedEpisodeScorer:
         self._features = torch.empty(self.num_envs, max_steps, self._dim, device=self.device, dtype=self.text.dtype)
         self.num_seen = np.zeros(self.num_envs, dtype=np.int64)
         self._all = np.arange(self.num_envs)
+        self._history: tuple[torch.Tensor, torch.Tensor] | None = None  # [T + 1, n] indices and masks, on device
+
+    def _history_table(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`history_indices(t)` for every t the feature store can hold, on the device (built once per size)."""
+        size = self._features.shape[1]
+        if self._history is None or self._history[0].shape[0] != size + 1:
+            picked = [history_indices(max(t, 1), self.num_frames) for t in range(size + 1)]
+            self._history = (torch.from_numpy(np.stack([p[0] for p in picked])).to(self.device),
+                             torch.from_numpy(np.stack([p[1] for p in picked])).to(self.device))
+        return self._history
+
+    def _lockstep(self, envs: np.ndarray) -> int | None:
+        """The common history length when `envs` are all envs and all have seen as many frames (else None)."""
+        seen = self.num_seen
+        if len(envs) == self.num_envs and (envs == self._all).all() and (seen == seen[0]).all():
+            return int(seen[0])
+        return None
 
     def _envs(self, envs: Sequence[int] | np.ndarray | None) -> np.ndarray:
         return self._all if envs is None else np.asarray(envs, dtype=np.int64).reshape(-1)
@@ -92,8 +109,9 @@ class BatchedEpisodeScorer:
         while int(self.num_seen[envs].max()) >= self._features.shape[1]:
             self._grow()
         feats = self.encode(frames)
-        if len(envs) == 1:  # the common case of one env: plain indexing, no index tensors
-            self._features[int(envs[0]), int(self.num_seen[envs[0]])] = feats[0]
+        t = self._lockstep(envs)
+        if t is not None:  # every env at the same step: plain indexing, no index tensors to copy to the device
+            self._features[:, t] = feats
         else:
             rows = torch.from_numpy(envs).to(self.device)
             cols = torch.from_numpy(self.num_seen[envs]).to(self.device)
@@ -107,14 +125,15 @@ class BatchedEpisodeScorer:
         envs = self._envs(envs)
         if (self.num_seen[envs] == 0).any():
             raise ValueError("no frame added yet")
-        picked = [history_indices(int(n), self.num_frames) for n in self.num_seen[envs]]
-        idx = torch.from_numpy(np.stack([p[0] for p in picked])).to(self.device)  # [K, n]
-        mask = torch.from_numpy(np.stack([p[1] for p in picked])).to(self.device)  # [K, n]
-        if len(envs) == 1:
-            e = int(envs[0])
-            frames, text = self._features[e][idx], self.text[e : e + 1]  # [1, n, D], [1, D]
+        table_idx, table_mask = self._history_table()
+        t = self._lockstep(envs)
+        if t is not None:  # every env at the same step: one row of the table, no index tensors to copy
+            idx, mask = table_idx[t], table_mask[t][None].expand(len(envs), -1)  # [n], [K, n]
+            frames, text = self._features[:, idx], self.text  # [K, n, D], [K, D]
         else:
             rows = torch.from_numpy(envs).to(self.device)
+            steps = torch.from_numpy(self.num_seen[envs]).to(self.device)
+            idx, mask = table_idx[steps], table_mask[steps]  # [K, n]
             frames, text = self._features[rows[:, None], idx], self.text[rows]
         scores = self.critic.score_features(text, frames, mask)  # [K, n]
         last = last_valid_index(mask)
