@@ -7,7 +7,7 @@ lockstep, one batched critic call per step. Baseline: the same with one env (the
 alternate the two and each side keeps its best round (robust to load on a shared machine). Also printed:
 the cost of each part per env step (where the time goes) and, with `--async-envs`, the same N envs in a
 gymnasium AsyncVectorEnv; then the full loop with updates (`train_run`, `--updates-per-step` per transition,
-steps/s from its metrics.jsonl).
+steps/s from its metrics.jsonl, best of the rounds too).
 
 Critic: `--critic DIR` (a trained one), else `--clip NAME` built with random weights (default `tiny` with the
 MiniLM text tower at 64 px, the stand-in for the MW40 CPU recipe's critic; `vit-b32-random --image-size 224`
@@ -79,8 +79,11 @@ def parts_ms(envs: TrainEnvs, repeats: int, rng: np.random.Generator) -> dict[st
 
 
 def full_loop(args: argparse.Namespace, critic_dir: str, num_envs: int, out: Path) -> float:
-    """Env steps/s of the whole `train_run` loop past learning_starts (median of its metrics.jsonl rows)."""
+    """Env steps/s of a fresh `train_run` past learning_starts (median of its metrics.jsonl rows)."""
+    import shutil
+
     n = num_envs
+    shutil.rmtree(out / f"n{n}", ignore_errors=True)
     steps = max(args.loop_steps, args.loop_learning_starts + 24 * n) // n * n  # rows past the warm-up to time
     sac = SACConfig(learning_starts=args.loop_learning_starts, updates_per_step=args.updates_per_step,
                     update_mode=args.update_mode)
@@ -152,8 +155,11 @@ def main() -> None:
         if workers is not None:
             print(f"collection, N={n} as a gymnasium AsyncVectorEnv (a process per env): {best[f'{n} async']:.1f} "
                   f"env steps/s ({best[f'{n} async'] / best['1']:.2f}x N=1)")
-        if args.full_loop:
-            loop1, loopn = full_loop(args, critic_dir, 1, tmp), full_loop(args, critic_dir, n, tmp)
+        if args.full_loop:  # interleaved rounds, best of each, as for collection
+            loop1 = loopn = 0.0
+            for _ in range(args.rounds):
+                loop1 = max(loop1, full_loop(args, critic_dir, 1, tmp))
+                loopn = max(loopn, full_loop(args, critic_dir, n, tmp))
             print(f"full loop with updates ({args.updates_per_step:g} per transition, {args.update_mode}, batch 256, "
                   f"3x400 MLPs): N=1 {loop1:.1f}, N={n} {loopn:.1f} env steps/s ({loopn / loop1:.2f}x)")
         print(f"collection (env step + render + vlc reward): N=1 {best['1']:.1f} env steps/s, N={n} "
