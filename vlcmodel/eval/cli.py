@@ -76,8 +76,9 @@ def sac(
 
       vlcmodel eval sac --task drawer-open-v3 --reward dense --steps 200000 --seeds 0,1,2 --out evals/drawer
 
-      vlcmodel eval sac --task drawer-open-v3 --reward vlc --critic runs/mw40/best --num-envs 8 --async-envs \
-        --device cuda --update-mode graph --out evals/drawer
+      vlcmodel eval sac --task reach-v3 --reward vlc --critic runs/mw40/best --num-envs 8 --out evals/reach
+
+      vlcmodel eval sac --task reach-v3 --reward dense --device cuda --num-envs 8 --update-mode graph --out evals/reach
     """
     import torch
     from tqdm import tqdm
