@@ -58,24 +58,27 @@ def collect(envs: TrainEnvs, transitions: int, rng: np.random.Generator) -> floa
     return (transitions // n) * n / (time.perf_counter() - t0)
 
 
-def parts_ms(envs: TrainEnvs, repeats: int, rng: np.random.Generator) -> dict[str, float]:
-    """Median ms per env step of physics, rendering and the critic reward (in-process envs), measured apart."""
-    n, act, scenes, reward = envs.num_envs, envs.action_space, envs.scenes, envs.reward
-    envs.reset()
-    times: dict[str, list[float]] = {"physics": [], "render": [], "reward": []}
+def parts_ms(all_envs: list[TrainEnvs], repeats: int, rng: np.random.Generator) -> list[dict[str, float]]:
+    """Median ms per env step of physics, rendering and the critic reward (in-process envs), measured apart;
+    the env sets take turns at every repeat so they see the same machine load."""
+    times = [{"physics": [], "render": [], "reward": []} for _ in all_envs]
+    for envs in all_envs:
+        envs.reset()
     for _ in range(repeats):
-        actions = rng.uniform(act.low, act.high, (n, act.shape[0])).astype(np.float32)
-        t0 = time.perf_counter()
-        for i, se in enumerate(scenes.scene_envs):
-            se.env.step(actions[i])
-        t1 = time.perf_counter()
-        frames = scenes._frames(np.arange(n))
-        t2 = time.perf_counter()
-        reward.step(frames, np.zeros(n), np.zeros(n, bool))
-        t3 = time.perf_counter()
-        for k, seconds in zip(times, (t1 - t0, t2 - t1, t3 - t2), strict=True):
-            times[k].append(1000 * seconds / n)
-    return {k: statistics.median(v) for k, v in times.items()}
+        for envs, out in zip(all_envs, times, strict=True):
+            n, act, scenes = envs.num_envs, envs.action_space, envs.scenes
+            actions = rng.uniform(act.low, act.high, (n, act.shape[0])).astype(np.float32)
+            t0 = time.perf_counter()
+            for i, se in enumerate(scenes.scene_envs):
+                se.env.step(actions[i])
+            t1 = time.perf_counter()
+            frames = scenes._frames(np.arange(n))
+            t2 = time.perf_counter()
+            envs.reward.step(frames, np.zeros(n), np.zeros(n, bool))
+            t3 = time.perf_counter()
+            for k, seconds in zip(out, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+                out[k].append(1000 * seconds / n)
+    return [{k: statistics.median(v) for k, v in out.items()} for out in times]
 
 
 def full_loop(args: argparse.Namespace, critic_dir: str, num_envs: int, out: Path) -> float:
@@ -103,7 +106,7 @@ def main() -> None:
     ap.add_argument("--text-tower", default="minilm", help="text tower of the built critic ('none': CLIP's)")
     ap.add_argument("--num-envs", type=int, default=8)
     ap.add_argument("--steps", type=int, default=None, help="transitions per collection measurement")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--task", default="drawer-open-v3")
     ap.add_argument("--episode-steps", type=int, default=200)
     ap.add_argument("--async-envs", action="store_true", help="also measure the N envs as a gymnasium AsyncVectorEnv")
@@ -144,7 +147,7 @@ def main() -> None:
                 got[f"{n} async"] = collect(workers, steps, rng)
             print(f"round {rnd}: " + ", ".join(f"N={k} {v:.1f} steps/s" for k, v in got.items()), flush=True)
             best = {k: max(best[k], got.get(k, 0.0)) for k in best}
-        p1, pn = parts_ms(one, 20, rng), parts_ms(many, 20 if n <= 8 else 5, rng)
+        p1, pn = parts_ms([one, many], 20, rng)
         one.close(), many.close()
         if workers is not None:
             workers.close()
