@@ -7,7 +7,8 @@ Sawyer in software GL, whatever the frame size) and the critic. The critic is wh
 either here (`InProcessScenes`, the default: no processes to start, no copies; all renderers share the
 process's one GL context) or in a gymnasium `AsyncVectorEnv`, one process per env (`WorkerScenes`,
 `--async-envs`): that overlaps the renders on several cores, which pays on a machine with a free core per
-env and measured no faster on a shared 2-core one (README, "Evaluation"). Both give identical runs.
+env; on a shared 2-core one it swung from 0.4x to 1.7x of one env with the load, in process from 1.1x to
+1.5x (README, "Evaluation"). Both give identical runs.
 
 Episodes are `episode_steps` long and Meta-World never terminates, so the envs stay in lockstep: they all
 reset together, which is where the run checkpoints. Each env draws its scene from the run's generator at
