@@ -7,11 +7,15 @@
 - mw40:     train on MW40; offline metrics, the model-based table and SAC on the MW10 held-out tasks, 10 seeds.
 - openx:    ingest Open X-Embodiment, train, SAC on Meta-World with the Open X critic (cross-domain).
 - vlmbench: ingest VLMbench, train, offline metrics with group (1-of-N) accuracy on its test split.
+- mw40-cpu: MW40 -> MW10 on a 2-core CPU in under an hour: small-resolution data, the from-scratch conv critic
+            (+ the LOReL objective for a second row), offline metrics and 1-of-6 ranking, ROOT/results.md.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -37,6 +41,12 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "openx": {"root": "runs/openx", "data": "data/openx", "openx_dir": "/data/open_x", "datasets": "language",
               "clip": "openai/clip-vit-base-patch32", "train_steps": 200000, "batch_size": 64, "seeds": "0,1,2,3,4",
               "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8},
+    # measured on 2 shared cores (docs/critic-learning.md): the conv critic with grouped batches; --threads 1 plus one
+    # data worker keeps both cores busy without oversubscribing them
+    "mw40-cpu": {"root": "runs/mw40-cpu", "data": "", "successes": 8, "failures": 6, "test_successes": 4,
+                 "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 2000, "batch_size": 16,
+                 "train_lr": 1e-3, "val_every": 250, "threads": 1, "workers": 1, "data_workers": 2,
+                 "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
 }
@@ -169,4 +179,56 @@ def vlmbench(s: dict[str, Any]) -> Iterator[Step]:
                                       str(data / "test-*.tar"), "--out", str(root / "offline.json"), "--quiet"])
 
 
-RECIPES = {"demo": demo, "mw50": mw50, "mw40": mw40, "openx": openx, "vlmbench": vlmbench}
+def _cpu_train(s: dict[str, Any], name: str, data: Path, out: Path, extra: list[str]) -> Step:
+    return Step(name, VLCMODEL + ["train", "--shards", str(data / "mw40" / "train-*.tar"),
+                                  "--val-shards", str(data / "mw40" / "val-*.tar"), "--out", str(out),
+                                  "--clip", str(s["clip"]), "--text-tower", "minilm",
+                                  "--image-size", str(s["resolution"]), "--steps", str(s["train_steps"]),
+                                  "--batch-size", str(s["batch_size"]), "--lr", str(s["train_lr"]),
+                                  "--threads", str(s["threads"]), "--workers", str(s["workers"]),
+                                  "--val-every", str(s["val_every"]), "--save-every", str(s["val_every"]),
+                                  "--resume", "--quiet"] + extra)
+
+
+def _cpu_evals(s: dict[str, Any], prefix: str, base: Path, critic: Path, data: Path) -> Iterator[Step]:
+    for split, shards in (("mw40", data / "mw40" / "val-*.tar"), ("mw10", data / "mw10" / "test-*.tar")):
+        yield Step(f"{prefix}offline-{split}", VLCMODEL + ["eval", "offline", "--critic", str(critic), "--shards",
+                                                           str(shards), "--out", str(base / f"offline-{split}.json"),
+                                                           "--quiet"])
+    for split in ("mw40", "mw10"):
+        # --seed differs from the data's (0): the MW40 tasks are ranked from initial states never trained on
+        yield Step(f"{prefix}rank-{split}", VLCMODEL + ["eval", "rank", "--critic", str(critic), "--tasks", split,
+                                                        "--inits", str(s[f"rank_inits_{split}"]),
+                                                        "--seed", str(s["rank_seed"]),
+                                                        "--out", str(base / f"rank-{split}.json"), "--quiet"])
+
+
+def _digest(paths: list[Path]) -> str:
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.read_bytes() if p.is_file() else b"-")
+    return h.hexdigest()[:16]
+
+
+def mw40_cpu(s: dict[str, Any]) -> Iterator[Step]:
+    root = Path(s["root"])
+    data = Path(s["data"]) if s["data"] else root / "data"
+    common = ["--noise", "0.7", "--resolution", str(s["resolution"]), "--workers", str(s["data_workers"]), "--quiet"]
+    yield Step("data-mw40", VLCDATA + ["generate", "metaworld", "--split", "mw40", "--successes", str(s["successes"]),
+                                       "--failures", str(s["failures"]), "--out", str(data / "mw40")] + common)
+    yield Step("data-mw10", VLCDATA + ["generate", "metaworld", "--split", "mw10", "--split-name", "test",
+                                       "--successes", str(s["test_successes"]), "--failures", str(s["test_failures"]),
+                                       "--out", str(data / "mw10")] + common)
+    yield _cpu_train(s, "train", data, root / "critic", [])
+    yield from _cpu_evals(s, "", root, root / "critic" / "best", data)
+    if int(s["lorel"]):
+        yield _cpu_train(s, "train-lorel", data, root / "lorel" / "critic", ["--objective", "lorel"])
+        yield from _cpu_evals(s, "lorel-", root / "lorel", root / "lorel" / "critic" / "best", data)
+    inputs = [base / f"{k}.json" for base in (root, root / "lorel")
+              for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")]
+    # the digest of its inputs is part of the command: a rerun rewrites the table only when an input changed
+    yield Step("table", [sys.executable, "-m", "pipelines.results_table", "--root", str(root),
+                         "--inputs", _digest(inputs)])
+
+
+RECIPES = {"demo": demo, "mw50": mw50, "mw40": mw40, "openx": openx, "vlmbench": vlmbench, "mw40-cpu": mw40_cpu}

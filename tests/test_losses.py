@@ -85,3 +85,22 @@ def test_lorel_binary_classification_hand_values():
 def test_auroc_hand_value_with_ties():
     assert auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1], bool)) == pytest.approx(0.75)
     assert auroc(np.array([1.0, 1.0]), np.array([0, 1], bool)) == pytest.approx(0.5)
+
+
+def test_relative_ranking_cancels_a_position_only_score_and_ranks_the_lead_over_the_batch():
+    ramp = torch.arange(3, dtype=torch.float)  # a score that rises with t whatever the video
+    scores = ramp.expand(1, 3, 3).clone()  # [C=1, V=3, T=3]: video 0 is the caption's success
+    mask = torch.ones(3, 3, dtype=torch.bool)
+    positive = torch.tensor([0, -1, -1])
+    assert losses.relative_curves(scores, mask, positive).tolist() == [[0.0, 0.0, 0.0]]
+    # the success leads the two others by 1.0 at t=0, then 0.5, then 2.0: one drop of 0.5
+    scores[0, 0] += torch.tensor([1.0, 0.5, 2.0])
+    assert losses.relative_curves(scores, mask, positive).tolist() == [[1.0, 0.5, 2.0]]
+    absolute = losses.vlc_loss(scores, torch.tensor(0.0), mask, positive, alpha=2.0)
+    relative = losses.vlc_loss(scores, torch.tensor(0.0), mask, positive, alpha=2.0, ranking="relative")
+    assert absolute["rank"].item() == 0.0  # 1.0, 1.5, 4.0 never drops: the ramp hides the lost lead
+    assert relative["rank"].item() == pytest.approx(2.0 * 0.5 / 1)
+    # a padded frame of another video leaves the baseline at that t to the valid ones
+    mask[1, 2] = False
+    scores[0, 1, 2] = 100.0
+    assert losses.relative_curves(scores, mask, positive)[0, 2].item() == pytest.approx(4.0 - 2.0)

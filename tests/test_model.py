@@ -118,3 +118,47 @@ def test_pretrained_clip_directory_initialises_temporal_blocks_from_text_blocks(
     new_params = {id(p) for n, g in groups.items() if n.startswith("new") for p in g["params"]}
     assert id(critic.blocks[0].mlp.fc1.weight) in new_params  # temporal layers train at the full rate
     assert id(critic.vision.visual_projection.weight) not in new_params
+
+
+@pytest.mark.parametrize("name,kind", [("tiny", "clip"), ("conv", "conv")])
+def test_named_architectures_build_save_and_load_through_one_path(name, kind, tmp_path):
+    critic = build_critic(name, image_size=32).eval()
+    torch.nn.init.normal_(critic.head.weight, std=0.5)
+    assert critic.config.vision_kind == kind and critic.image_size == 32
+    save_critic(critic, tmp_path / name)
+    stored = json.loads((tmp_path / name / "config.json").read_text())["critic"]
+    assert stored["vision_kind"] == kind and stored["vision_config"]["image_size"] == 32
+    again = load_critic(tmp_path / name)
+    px = torch.randn(2, 12, 3, 32, 32)
+    with torch.no_grad():
+        a = critic.score_features(critic.encode_text(CAPTIONS), critic.encode_frames(px))
+        b = again.score_features(again.encode_text(CAPTIONS), again.encode_frames(px))
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert type(again.vision) is type(critic.vision)
+
+
+def test_conv_frame_encoder_keeps_the_layout_of_the_scene():
+    critic = build_critic("conv", image_size=64).eval()
+    frame = torch.zeros(1, 3, 64, 64)
+    left, right = frame.clone(), frame.clone()
+    left[..., 20:28, 4:12] = 2.0  # the same patch at two places of the frame
+    right[..., 20:28, 52:60] = 2.0
+    with torch.no_grad():
+        feats = critic.encode_frames(torch.stack([left, right], 1))[0]  # [2 frames, D]
+    assert feats.shape == (2, 64)
+    assert not torch.allclose(feats[0], feats[1], atol=1e-3)
+
+
+@torch.no_grad()
+def test_first_last_conditioning_scores_the_first_and_the_current_frame_only():
+    critic = build_critic("tiny", image_size=32, frame_conditioning="first_last").eval()
+    torch.nn.init.normal_(critic.head.weight, std=0.5)
+    frames = critic.encode_frames(torch.randn(1, 6, 3, 32, 32))
+    text = critic.encode_text(CAPTIONS[:1])
+    full = critic.score_features(text, frames)
+    for t in range(6):
+        pair = critic.score_features(text, frames[:, [0, t]])[:, -1]
+        torch.testing.assert_close(full[:, t], pair, rtol=1e-5, atol=1e-5)
+    changed = frames.clone()
+    changed[:, 2] = torch.randn_like(changed[:, 2])
+    torch.testing.assert_close(critic.score_features(text, changed)[:, 4], full[:, 4], rtol=1e-5, atol=1e-5)

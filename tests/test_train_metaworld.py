@@ -1,43 +1,59 @@
-"""End to end (slow): a small real Meta-World set from `vlcdata generate metaworld` trains a tiny critic
-that ranks held-out successes above failures better than chance.
+"""End to end (slow): on a small real Meta-World set from `vlcdata generate metaworld`, the critic set-up of
+issue 10 collapses (its scores stop depending on the video) and the current defaults do not.
 
   pytest tests/test_train_metaworld.py -m slow -s
 """
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from vlcmodel.train import TrainConfig, train
+from vlcmodel.validation import COLLAPSE_THRESHOLD
 
 ROOT = Path(__file__).resolve().parents[1]
+TASKS = "reach-v3,button-press-v3,drawer-open-v3,door-lock-v3,window-open-v3,plate-slide-v3"
+
+
+@pytest.fixture(scope="module")
+def metaworld(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("mw") / "data"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    cmd = [str(Path(sys.executable).with_name("vlcdata")), "generate", "metaworld", "--tasks", TASKS,
+           "--successes", "8", "--failures", "6", "--noise", "0.7", "--resolution", "64", "--val-fraction", "0.25",
+           "--workers", "2", "--quiet", "--out", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return out
+
+
+def _train(data: Path, out: Path, **kw) -> dict:
+    cfg = dict(out=str(out), shards=f"{data}/train-*.tar", val_shards=f"{data}/val-*.tar", text_tower="minilm",
+               image_size=64, batch_size=16, steps=200, lr=1e-3, workers=0, threads=1, save_every=200,
+               val_every=200, log_every=10, quiet=True, seed=0)
+    cfg.update(kw)
+    return train(TrainConfig(**cfg))
 
 
 @pytest.mark.slow
-def test_tiny_critic_on_generated_metaworld(tmp_path):
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    cmd = [str(Path(sys.executable).with_name("vlcdata")), "generate", "metaworld",
-           "--tasks", "reach-v3,button-press-v3",
-           "--successes", "16", "--failures", "16", "--failure-steps", "80", "--expert-max-steps", "200",
-           "--frames", "16", "--resolution", "64", "--val-fraction", "0.25", "--workers", "2", "--quiet",
-           "--out", str(tmp_path / "mw")]
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1500)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = tmp_path / "run"
-    last = train(TrainConfig(out=str(out), shards=f"{tmp_path}/mw/train-*.tar", val_shards=f"{tmp_path}/mw/val-*.tar",
-                             clip="tiny", image_size=64, batch_size=12, steps=150, warmup=3, lr=2e-3, workers=0,
-                             shuffle_buffer=16, save_every=150, val_every=150, log_every=1, quiet=True, seed=0))
-    losses = [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()
-              if "loss" in json.loads(line)]
-    print("\nmetaworld:", {k: round(v, 3) for k, v in last.items() if isinstance(v, float)})
-    assert np.mean(losses[-10:]) < np.mean(losses[:10])
-    # Marginal: this run gives AUROC 0.56 on 16 held-out videos; with 24+24 episodes per task and 300 steps the
-    # tiny random-weight critic got 0.49. Real Meta-World needs pretrained CLIP (--clip) to learn success reliably.
-    assert last["val_auroc"] > 0.5
+def test_old_setup_collapses_and_the_defaults_learn_success(metaworld, tmp_path, capsys):
+    # issue 10's run: tiny ViT, zero-initialised score head, alpha 33 from step 0, random batches
+    old = _train(metaworld, tmp_path / "old", clip="tiny", batch_sampler="random",
+                 model_overrides={"head_init_std": 0.0})
+    err = capsys.readouterr().err
+    new = _train(metaworld, tmp_path / "new", clip="conv")
+    print("\nold:", {k: round(v, 4) for k, v in old.items() if k.startswith("val_")})
+    print("new:", {k: round(v, 4) for k, v in new.items() if k.startswith("val_")})
+    # the old critic scores frame positions: the same curve for every video, and the trainer says so
+    assert old["val_video_dependence"] < COLLAPSE_THRESHOLD
+    assert "hardly depend on the video" in err
+    assert old["val_v2t_acc"] <= 2 / old["val_captions"]  # chance
+    # the defaults: final scores differ across videos at least as much as along one, and success is ranked
+    assert new["val_video_dependence"] > 0.5
+    assert new["val_auroc"] > 0.8
+    assert new["val_v2t_acc"] > 0.5

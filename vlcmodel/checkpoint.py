@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load_model, save_model
 
 from vlcdata.errors import UserError
+from vlcmodel.backbones import architecture, build_vision, vision_config
 from vlcmodel.model import CriticConfig, HFTextTower, VideoLanguageCritic
 
 FORMAT = "vlc-critic"
@@ -25,6 +26,7 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 TINY = "tiny"
 RANDOM_B32 = "vit-b32-random"  # ViT-B/32 shapes (CLIPConfig defaults) with random weights: benchmarks
+CONV = "conv"  # the from-scratch CPU frame encoder (vlcmodel.backbones)
 MINILM = "minilm"
 
 
@@ -76,16 +78,9 @@ def _clip_text_config(tokenizer: Any, embed_dim: int, max_len: int, **sizes: Any
 
 def _modules_from_config(config: CriticConfig) -> tuple[torch.nn.Module, torch.nn.Module]:
     """Randomly initialised backbones with the configured shapes (weights are loaded afterwards)."""
-    from transformers import (
-        AutoConfig,
-        AutoModel,
-        CLIPTextConfig,
-        CLIPTextModelWithProjection,
-        CLIPVisionConfig,
-        CLIPVisionModelWithProjection,
-    )
+    from transformers import AutoConfig, AutoModel, CLIPTextConfig, CLIPTextModelWithProjection
 
-    vision = CLIPVisionModelWithProjection(CLIPVisionConfig.from_dict(config.vision_config))
+    vision = build_vision(config.vision_kind, config.vision_config)
     if config.text_kind == "clip":
         text: torch.nn.Module = CLIPTextModelWithProjection(CLIPTextConfig.from_dict(config.text_config))
     else:
@@ -111,46 +106,39 @@ def _init_temporal_from_clip_text(critic: VideoLanguageCritic, clip_text: torch.
 
 
 def build_critic(clip: str = TINY, **overrides: Any) -> VideoLanguageCritic:
-    """A new critic. clip: "tiny" (random small CLIP, offline), "vit-b32-random", or a CLIP hub id / local dir.
+    """A new critic. clip: a named architecture of `vlcmodel.backbones` (tiny, conv, vit-b32-random: random
+    weights, offline) or a CLIP hub id / local dir (pretrained).
 
     overrides: CriticConfig fields (embed_dim, temporal_layers, image_size, text_tower, ...); text_tower
     "minilm" or any HF text-encoder directory replaces CLIP's text model with that (pretrained) encoder.
-    For tiny and vit-b32-random without a text tower, a random CLIP text model uses MiniLM's tokenizer.
+    A named architecture without a text tower gets a random CLIP text model with MiniLM's tokenizer.
     """
-    from transformers import CLIPTextModelWithProjection, CLIPVisionConfig, CLIPVisionModelWithProjection
-
     _quiet_hf()
     torch.manual_seed(int(overrides.pop("seed", 0)))
     text_tower = overrides.pop("text_tower", None)
     tower_dir = _resolve_text_tower(text_tower)
-    if clip in (TINY, RANDOM_B32):
-        tiny = clip == TINY
-        embed_dim = int(overrides.pop("embed_dim", 64 if tiny else 512))
-        image_size = int(overrides.pop("image_size", 64 if tiny else 224))
-        max_len = int(overrides.pop("max_text_len", 32))
-        if tiny:
-            vcfg = CLIPVisionConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
-                                    image_size=image_size, patch_size=16, projection_dim=embed_dim)
-            tsizes = dict(hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4)
-        else:
-            vcfg = CLIPVisionConfig(image_size=image_size, patch_size=32, projection_dim=embed_dim)
-            tsizes = {}
-        tokenizer = _auto_tokenizer(tower_dir or minilm_dir())
-        vision = CLIPVisionModelWithProjection(vcfg)
-        config = CriticConfig(clip=clip, embed_dim=embed_dim, image_size=image_size, max_text_len=max_len,
-                              vision_config=vcfg.to_dict(), **overrides)
-        if tower_dir is None:
-            tcfg = _clip_text_config(tokenizer, embed_dim, max_len, **tsizes)
-            from transformers import CLIPTextConfig
+    arch = architecture(clip)
+    if arch is None:
+        return _build_pretrained(clip, tower_dir, text_tower, overrides)
+    embed_dim = int(overrides.pop("embed_dim", arch["embed_dim"]))
+    image_size = int(overrides.pop("image_size", arch["image_size"]))
+    max_len = int(overrides.pop("max_text_len", 32))
+    config = CriticConfig(clip=clip, embed_dim=embed_dim, image_size=image_size, max_text_len=max_len,
+                          vision_kind=arch["vision_kind"],
+                          vision_config=vision_config(arch, embed_dim, image_size), **overrides)
+    vision = build_vision(config.vision_kind, config.vision_config)
+    tokenizer = _auto_tokenizer(tower_dir or minilm_dir())
+    if tower_dir is None:
+        from transformers import CLIPTextConfig, CLIPTextModelWithProjection
 
-            text: torch.nn.Module = CLIPTextModelWithProjection(CLIPTextConfig.from_dict(tcfg))
-            config.text_config, config.text_kind = tcfg, "clip"
-        else:
-            text = _load_hf_tower(tower_dir, embed_dim)
-            config.text_config, config.text_kind = text.encoder.config.to_dict(), "hf"
-            config.text_tower, config.pretrained_text = str(text_tower), True
-        return VideoLanguageCritic(config, vision, text, tokenizer)
-    return _build_pretrained(clip, tower_dir, text_tower, overrides)
+        tcfg = _clip_text_config(tokenizer, embed_dim, max_len, **arch["text"])
+        text: torch.nn.Module = CLIPTextModelWithProjection(CLIPTextConfig.from_dict(tcfg))
+        config.text_config, config.text_kind = tcfg, "clip"
+    else:
+        text = _load_hf_tower(tower_dir, embed_dim)
+        config.text_config, config.text_kind = text.encoder.config.to_dict(), "hf"
+        config.text_tower, config.pretrained_text = str(text_tower), True
+    return VideoLanguageCritic(config, vision, text, tokenizer)
 
 
 def _load_hf_tower(tower_dir: Path, embed_dim: int) -> HFTextTower:

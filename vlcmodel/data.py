@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from vlcdata import sampling
 from vlcdata.errors import UserError
 from vlcdata.readers import decode_jpeg
+from vlcmodel.batching import BatchSettings, Item, make_batches
 from vlcmodel.preprocess import resize_crop_uint8
 
 
@@ -159,15 +160,27 @@ def _batches_before(start_batches: int, worker: int, num_workers: int) -> int:
 class _BatchStream(IterableDataset):
     """Common part: epochs (infinite when repeat), skip for resume, decode, batch inside the worker."""
 
-    def __init__(self, settings: StreamSettings, batch_size: int, repeat: bool, start_batches: int = 0) -> None:
+    def __init__(self, settings: StreamSettings, batch_size: int, repeat: bool, start_batches: int = 0,
+                 batching: BatchSettings | None = None) -> None:
         super().__init__()
         self.settings = settings
         self.batch_size = batch_size
         self.repeat = repeat
         self.start_batches = start_batches
+        self.batching = batching  # None: consecutive items (validation); see vlcmodel.batching
 
     def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
         raise NotImplementedError
+
+    def _epochs(self) -> Iterator[Item]:
+        """Every item of this worker, epoch after epoch (one epoch without repeat), tagged with its epoch."""
+        for epoch in itertools.count() if self.repeat else [0]:
+            produced = False
+            for meta, num_stored, fetch in self.items(epoch):
+                produced = True
+                yield meta, num_stored, fetch, epoch
+            if not produced:
+                return  # this worker holds no data (fewer shards than workers)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         maker = SampleMaker(self.settings)
@@ -177,31 +190,23 @@ class _BatchStream(IterableDataset):
         worker = (worker + self.start_batches) % num_workers
         if torch.utils.data.get_worker_info() is not None:
             os.environ["WORKER"], os.environ["NUM_WORKERS"] = str(worker), str(num_workers)  # read by webdataset
-        skip = _batches_before(self.start_batches, worker, num_workers) * self.batch_size
-        batch: list[dict[str, Any]] = []
-        for epoch in itertools.count() if self.repeat else [0]:
-            produced = False
-            for meta, num_stored, fetch in self.items(epoch):
-                produced = True
-                if skip > 0:
-                    skip -= 1
-                    continue
-                batch.append(maker.make(meta, num_stored, fetch, epoch))
-                if len(batch) == self.batch_size:
-                    yield collate(batch)
-                    batch = []
-            if not produced:
-                return  # this worker holds no data (fewer shards than workers)
-        if batch:
-            yield collate(batch)
+        skip = _batches_before(self.start_batches, worker, num_workers)
+        rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+        batches = make_batches(self._epochs(), self.batch_size, self.batching, [self.settings.seed, rank, worker])
+        for items in batches:
+            if skip > 0:  # resume: the batch was composed as before, but nothing in it is decoded
+                skip -= 1
+                continue
+            yield collate([maker.make(meta, num_stored, fetch, epoch) for meta, num_stored, fetch, epoch in items])
 
 
 class ShardStream(_BatchStream):
     """Batches from WebDataset shards (see the module docstring)."""
 
     def __init__(self, urls: list[str], settings: StreamSettings, batch_size: int, *, repeat: bool = True,
-                 split_nodes: bool = True, shuffle_buffer: int = 256, start_batches: int = 0) -> None:
-        super().__init__(settings, batch_size, repeat, start_batches)
+                 split_nodes: bool = True, shuffle_buffer: int = 256, start_batches: int = 0,
+                 batching: BatchSettings | None = None) -> None:
+        super().__init__(settings, batch_size, repeat, start_batches, batching)
         if not urls:
             raise UserError("no shards matched")
         self.urls = list(urls)
@@ -244,8 +249,8 @@ class LeRobotStream(_BatchStream):
 
     def __init__(self, root: str, settings: StreamSettings, batch_size: int, *, camera: str | None = None,
                  repeat: bool = True, split_nodes: bool = True, splits: tuple[str, ...] | None = None,
-                 start_batches: int = 0) -> None:
-        super().__init__(settings, batch_size, repeat, start_batches)
+                 start_batches: int = 0, batching: BatchSettings | None = None) -> None:
+        super().__init__(settings, batch_size, repeat, start_batches, batching)
         self.root, self.camera, self.split_nodes, self.splits = root, camera, split_nodes, splits
         self._episodes: Any = None
 

@@ -60,13 +60,35 @@ def sequential_ranking_loss(paired: Tensor, mask: Tensor, alpha: float) -> Tenso
     return alpha * drops.sum() / paired.shape[0]
 
 
+RANKINGS = ("absolute", "relative")
+
+
+def relative_curves(scores: Tensor, mask: Tensor, positive: Tensor) -> Tensor:
+    """Each captioned success's curve with its caption minus, at every t, the mean curve of the batch's other
+    videos under that caption: [N, T]. A score that only rises with the frame position cancels out here."""
+    vids = torch.nonzero(positive >= 0).squeeze(1)
+    rows = scores[positive[vids]]  # [N, V, T]
+    others = mask[None, :, :].expand(len(vids), -1, -1).clone()
+    others[torch.arange(len(vids)), vids] = False
+    weight = others.to(rows.dtype)
+    baseline = (rows * weight).sum(1) / weight.sum(1).clamp(min=1.0)
+    return rows[torch.arange(len(vids)), vids] - baseline
+
+
 def vlc_loss(scores: Tensor, logit_scale: Tensor, mask: Tensor, positive: Tensor,
-             alpha: float = 33.0) -> dict[str, Tensor]:
-    """The paper's objective: contrastive (final-step scores) + alpha-weighted sequential ranking."""
+             alpha: float = 33.0, ranking: str = "absolute") -> dict[str, Tensor]:
+    """The paper's objective: contrastive (final-step scores) + alpha-weighted sequential ranking.
+
+    ranking "absolute" ranks S(v_1:t, c) itself (the paper); "relative" ranks the success's lead over the
+    batch's other videos under its caption (`relative_curves`), which a position-only score cannot satisfy.
+    """
     logits = final_scores(scores, mask) * temperature(logit_scale)
     ce = contrastive_loss(logits, positive)
     vids = torch.nonzero(positive >= 0).squeeze(1)
-    paired = scores[positive[vids], vids]  # [N, T]
+    if ranking == "relative" and scores.shape[1] > 1:
+        paired = relative_curves(scores, mask, positive)
+    else:
+        paired = scores[positive[vids], vids]  # [N, T]
     rank = sequential_ranking_loss(paired, mask[vids], alpha)
     return {"loss": ce + rank, "ce": ce.detach(), "rank": rank.detach()}
 

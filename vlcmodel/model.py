@@ -17,12 +17,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from vlcmodel.backbones import frame_features
+
 
 @dataclass
 class CriticConfig:
     """Everything needed to rebuild the architecture (JSON-serialisable; weights live elsewhere)."""
 
-    clip: str = "tiny"  # "tiny" or the hub id / local dir the backbones came from (provenance)
+    clip: str = "tiny"  # a named architecture (vlcmodel.backbones) or the hub id / local dir of the backbones
     embed_dim: int = 512  # CLIP projection width = temporal transformer width
     temporal_layers: int = 4
     temporal_heads: int = 8
@@ -31,11 +33,14 @@ class CriticConfig:
     text_tower: str | None = None  # HF text-encoder dir used instead of CLIP's text model (provenance)
     text_kind: str = "clip"  # "clip": CLIPTextModelWithProjection; "hf": AutoModel + mean pooling + linear
     max_text_len: int = 32
-    vision_config: dict[str, Any] = field(default_factory=dict)  # CLIPVisionConfig.to_dict()
+    vision_kind: str = "clip"  # "clip": CLIPVisionModelWithProjection; "conv": backbones.ConvFrameEncoder
+    vision_config: dict[str, Any] = field(default_factory=dict)  # CLIPVisionConfig.to_dict() or the conv sizes
     text_config: dict[str, Any] = field(default_factory=dict)  # CLIPTextConfig or the HF text config
     pretrained_vision: bool = False  # weights came from a checkpoint (-> the small learning rate)
     pretrained_text: bool = False
     init_logit_scale: float = math.log(1 / 0.07)
+    head_init_std: float = 0.02  # std of the score head's initial weights (0: zeros, which collapses, see above)
+    frame_conditioning: str = "all"  # "all": the score at t sees frames 1..t; "first_last": frames 1 and t (LOReL)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -102,7 +107,7 @@ class VideoLanguageCritic(nn.Module):
         super().__init__()
         self.config = config
         self.image_size = int(config.image_size)
-        self.vision = vision  # CLIPVisionModelWithProjection
+        self.vision = vision  # CLIPVisionModelWithProjection or ConvFrameEncoder (vlcmodel.backbones)
         self.text = text  # CLIPTextModelWithProjection or HFTextTower
         self.tokenizer = tokenizer
         d = config.embed_dim
@@ -113,7 +118,9 @@ class VideoLanguageCritic(nn.Module):
         self.blocks = nn.ModuleList(TemporalBlock(d, config.temporal_heads) for _ in range(config.temporal_layers))
         self.final_norm = nn.LayerNorm(d)
         self.head = nn.Linear(d, 1)
-        nn.init.zeros_(self.head.weight)  # scores start equal: the ranking term cannot collapse them early
+        # CLIP4Clip's initialisation (normal, std 0.02). A zero head passes no gradient to the encoders until it
+        # has grown, and weight decay keeps it small: the critic collapses (docs/critic-learning.md)
+        nn.init.normal_(self.head.weight, std=float(config.head_init_std))
         nn.init.zeros_(self.head.bias)
         self.logit_scale = nn.Parameter(torch.tensor(float(config.init_logit_scale)))
 
@@ -137,7 +144,7 @@ class VideoLanguageCritic(nn.Module):
     def encode_frames(self, pixels: Tensor) -> Tensor:
         """[B, T, 3, S, S] normalised pixels -> [B, T, D] frame features (frames are independent)."""
         b, t = pixels.shape[:2]
-        feats = self.vision(pixel_values=pixels.reshape(b * t, *pixels.shape[2:])).image_embeds
+        feats = frame_features(self.vision, pixels.reshape(b * t, *pixels.shape[2:]))
         return feats.reshape(b, t, -1)
 
     # -- temporal part ----------------------------------------------------------------------------
@@ -146,10 +153,19 @@ class VideoLanguageCritic(nn.Module):
 
         Causal: the score at t depends on the caption and frames <= t only. Masked (padded) frames are
         never attended to, so their own scores are meaningless and must be ignored by the caller.
+        With `frame_conditioning` "first_last" (the LOReL baseline) the score at t sees frames 1 and t only.
         """
         b, t, d = frames.shape
         if t > self.config.max_frames:
             raise ValueError(f"{t} frames > max_frames {self.config.max_frames}")
+        if self.config.frame_conditioning == "first_last":
+            pairs = torch.stack([frames[:, :1].expand(b, t, d), frames], dim=2).reshape(b * t, 2, d)
+            rows_text = text[:, None, :].expand(b, t, text.shape[-1]).reshape(b * t, -1)
+            return self._score_sequence(rows_text, pairs, None)[:, -1].view(b, t)
+        return self._score_sequence(text, frames, mask)
+
+    def _score_sequence(self, text: Tensor, frames: Tensor, mask: Tensor | None) -> Tensor:
+        b, t, d = frames.shape
         text = F.normalize(text.float(), dim=-1).to(frames.dtype)
         frames = F.normalize(frames, dim=-1)
         x = torch.cat([text[:, None, :], frames], dim=1)  # [B, 1 + T, D]

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 import time
 from contextlib import nullcontext
@@ -21,7 +22,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from safetensors.torch import load_file, save_file
@@ -31,11 +31,12 @@ from tqdm import tqdm
 from vlcdata.errors import UserError
 from vlcdata.fsutil import atomic_write_bytes
 from vlcmodel import losses
+from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic, load_critic, replace_dir, write_critic_files
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
-from vlcmodel.metrics import auroc
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.preprocess import pixels_from_uint8
+from vlcmodel.validation import caption_targets, collapse_warning, validate
 
 CKPT_DIR = "checkpoints"
 STATE_FILE = "trainer_state.json"
@@ -54,6 +55,8 @@ class TrainConfig:
     image_size: int | None = None
     objective: str = "vlc"  # "vlc" (contrastive + sequential ranking) or "lorel"
     alpha: float = 33.0
+    alpha_warmup: int = 0  # ranking weight ramps linearly from 0 to alpha over these first steps
+    ranking: str = "absolute"  # "absolute": the paper's term on S; "relative": on S minus the batch's mean (losses)
     steps: int = 1000
     batch_size: int = 16
     lr: float = 1e-4
@@ -62,7 +65,11 @@ class TrainConfig:
     warmup: int = 100
     grad_clip: float = 1.0
     workers: int = 2
+    threads: int | None = None  # torch CPU threads of each training process (None: torch's default)
     shuffle_buffer: int = 256
+    batch_sampler: str = "grouped"  # "grouped": G tasks x (S successes + F failures); "random" (vlcmodel.batching)
+    group_successes: int = 2
+    group_failures: int = 2
     augment: bool = True
     seed: int = 0
     save_every: int = 500
@@ -109,50 +116,51 @@ def setup_distributed() -> Dist:
 
 
 # -- objective ------------------------------------------------------------------------------------
-def caption_targets(captions: list[str | None], success: Tensor) -> tuple[list[str], Tensor]:
-    """Unique captions of captioned successes, and each video's caption index (-1: a negative-only video)."""
-    unique: dict[str, int] = {}
-    positive = []
-    for cap, ok in zip(captions, success.tolist(), strict=True):
-        if cap is not None and ok:
-            positive.append(unique.setdefault(cap, len(unique)))
-        else:
-            positive.append(-1)
-    return list(unique), torch.tensor(positive, dtype=torch.long)
-
-
 class Objective(nn.Module):
     """critic + loss in one forward (what DDP wraps, so gradient sync sees every parameter)."""
 
-    def __init__(self, critic: VideoLanguageCritic, objective: str, alpha: float) -> None:
+    def __init__(self, critic: VideoLanguageCritic, objective: str, alpha: float, ranking: str = "absolute") -> None:
         super().__init__()
         if objective not in ("vlc", "lorel"):
             raise UserError(f"unknown --objective {objective!r}; choose vlc or lorel")
-        self.critic, self.objective, self.alpha = critic, objective, alpha
+        if ranking not in losses.RANKINGS:
+            raise UserError(f"unknown --ranking {ranking!r}; choose {' or '.join(losses.RANKINGS)}")
+        self.critic, self.objective, self.alpha, self.ranking = critic, objective, alpha, ranking
 
     def forward(self, pixels: Tensor, mask: Tensor, captions: list[str | None], success: Tensor) -> dict[str, Tensor]:
         unique, positive = caption_targets(captions, success)
         positive = positive.to(pixels.device)
         text = self.critic.encode_text(unique or [""])  # a dummy caption keeps every parameter in the graph
-        frames = self.critic.encode_frames(pixels)
+        if self.objective == "lorel":
+            return self._lorel(pixels, mask, text, positive, bool(unique))
+        scores = self.critic.score_matrix(text, self.critic.encode_frames(pixels), mask)
         if not unique:
-            scores = self.critic.score_matrix(text, frames, mask)
-            return {"loss": scores.sum() * 0.0 + self.critic.logit_scale * 0.0,
-                    "ce": scores.sum().detach() * 0.0, "rank": scores.sum().detach() * 0.0}
-        if self.objective == "vlc":
-            scores = self.critic.score_matrix(text, frames, mask)
-            return losses.vlc_loss(scores, self.critic.logit_scale, mask, positive, self.alpha)
-        fwd_idx, rev_idx = losses.lorel_pairs(mask)
-        take = torch.arange(frames.shape[0], device=frames.device)[:, None]
-        fwd, rev = frames[take, fwd_idx], frames[take, rev_idx]
+            return _zero_loss(scores.sum() + self.critic.logit_scale)
+        return losses.vlc_loss(scores, self.critic.logit_scale, mask, positive, self.alpha, self.ranking)
+
+    def _lorel(self, pixels: Tensor, mask: Tensor, text: Tensor, positive: Tensor,
+               captioned: bool) -> dict[str, Tensor]:
+        """LOReL: only the first and last valid frames are encoded (2-frame conditioning, and 6x less vision work)."""
+        fwd_idx, _ = losses.lorel_pairs(mask)
+        take = torch.arange(pixels.shape[0], device=pixels.device)[:, None]
+        fwd = self.critic.encode_frames(pixels[take, fwd_idx])  # [V, 2, D]
+        rev = fwd.flip(1)
         cross = self.critic.score_matrix(text, fwd)[..., -1]  # [C, V]
+        if not captioned:
+            return _zero_loss(cross.sum() + self.critic.logit_scale)
         own = text[positive.clamp(min=0)]
         rev_logits = self.critic.score_features(own, rev)[:, -1]
-        pos_logits = cross[positive.clamp(min=0), torch.arange(frames.shape[0], device=frames.device)]
+        pos_logits = cross[positive.clamp(min=0), torch.arange(pixels.shape[0], device=pixels.device)]
         out = losses.lorel_loss(pos_logits, rev_logits, cross, positive)
         out["loss"] = out["loss"] + self.critic.logit_scale * 0.0
         out["rank"] = out["loss"].detach() * 0.0
         return out
+
+
+def _zero_loss(anchor: Tensor) -> dict[str, Tensor]:
+    """A batch without captioned successes: a zero loss that still reaches every parameter (DDP)."""
+    zero = anchor * 0.0
+    return {"loss": zero, "ce": zero.detach(), "rank": zero.detach()}
 
 
 # -- optimiser and schedule -----------------------------------------------------------------------
@@ -243,65 +251,25 @@ def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Opt
     return final
 
 
-# -- validation -----------------------------------------------------------------------------------
-@torch.no_grad()
-def validate(critic: VideoLanguageCritic, loader: Any, device: torch.device, limit: int | None,
-             autocast: Any) -> dict[str, float]:
-    """Video->text cross-entropy over the validation captions (model selection) and success-vs-failure AUROC.
-
-    Every video's final score is computed against every unique caption; a failure is scored with the
-    caption of its task (taken from the successes of that task) for the AUROC.
-    """
-    was_training = critic.training
-    critic.eval()
-    feats, masks, captions, success, tasks = [], [], [], [], []
-    for batch in loader:
-        with autocast():
-            feats.append(critic.encode_frames(pixels_from_uint8(batch["frames"].to(device))).float())
-        masks.append(batch["mask"].to(device))
-        captions += batch["caption"]
-        success += batch["success"].tolist()
-        tasks += batch["task"]
-        if limit and len(captions) >= limit:
-            break
-    critic.train(was_training)
-    if not captions:
-        return {}
-    frames, mask = torch.cat(feats), torch.cat(masks)
-    unique, positive = caption_targets(captions, torch.tensor(success))
-    if not unique:
-        return {"val_videos": float(len(captions))}
-    task_caption = {t: positive_caption for t, positive_caption in
-                    ((t, p) for t, p in zip(tasks, positive.tolist(), strict=True) if p >= 0)}
-    with autocast():
-        text = critic.encode_text(unique).float()
-        final = []
-        for v0 in range(0, frames.shape[0], 64):
-            s = critic.score_matrix(text, frames[v0:v0 + 64], mask[v0:v0 + 64]).float()
-            final.append(losses.final_scores(s, mask[v0:v0 + 64]))
-    final_scores = torch.cat(final, 1)  # [C, V]
-    logits = final_scores * losses.temperature(critic.logit_scale.float())
-    vids = torch.nonzero(positive >= 0).squeeze(1).to(device)
-    caps = positive.to(device)[vids]
-    ce = torch.nn.functional.cross_entropy(logits[:, vids].t(), caps).item()
-    acc = (logits[:, vids].argmax(0) == caps).float().mean().item()
-    labelled = [(final_scores[task_caption[t], v].item(), ok) for v, (t, ok) in enumerate(zip(tasks, success,
-                                                                                              strict=True))
-                if t in task_caption]
-    metrics = {"val_v2t_ce": ce, "val_v2t_acc": acc, "val_videos": float(len(captions)),
-               "val_captions": float(len(unique))}
-    scores_, labels = [s for s, _ in labelled], [bool(ok) for _, ok in labelled]
-    if any(labels) and not all(labels):
-        metrics["val_auroc"] = auroc(np.asarray(scores_), np.asarray(labels))
-    return metrics
-
-
 # -- the loop -------------------------------------------------------------------------------------
+def batch_settings(cfg: TrainConfig) -> BatchSettings:
+    try:
+        settings = BatchSettings(sampler=cfg.batch_sampler, successes=cfg.group_successes,
+                                 failures=cfg.group_failures)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    if settings.grouped and settings.successes + settings.failures > cfg.batch_size:
+        raise UserError(f"--batch-size {cfg.batch_size} cannot hold a group of {settings.successes} successes + "
+                        f"{settings.failures} failures")
+    return settings
+
+
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
+    batching = batch_settings(cfg)
     if cfg.lerobot:
         return LeRobotStream(cfg.lerobot, settings, cfg.batch_size, camera=cfg.lerobot_camera,
-                             start_batches=start_batches)
+                             start_batches=start_batches, batching=batching)
     if not cfg.shards:
         raise UserError("give --shards or --lerobot")
     urls = expand_shards(cfg.shards)
@@ -309,7 +277,8 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
         raise UserError(f"--shards {cfg.shards}: no shard matched")
     if len(urls) < world:
         raise UserError(f"{len(urls)} shards for {world} processes: every process needs at least one shard")
-    return ShardStream(urls, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer, start_batches=start_batches)
+    return ShardStream(urls, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer, start_batches=start_batches,
+                       batching=batching)
 
 
 def _val_loader(cfg: TrainConfig, image_size: int) -> Any:
@@ -334,6 +303,8 @@ def _workers_for(cfg: TrainConfig, world: int) -> int:
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) training; returns the last metrics. Call under torchrun for DDP."""
     d = setup_distributed()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     if d.main:
         out.mkdir(parents=True, exist_ok=True)
@@ -348,12 +319,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         critic = load_critic(ckpt / "critic").train()
     else:
         overrides = dict(cfg.model_overrides)
+        if cfg.objective == "lorel":
+            overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
         if cfg.image_size:
             overrides["image_size"] = cfg.image_size
         critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
     torch.manual_seed(cfg.seed + d.rank)
     critic.to(d.device)
-    objective = Objective(critic, cfg.objective, cfg.alpha).to(d.device)
+    objective = Objective(critic, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
     model: nn.Module = objective
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[d.local_rank] if d.device.type == "cuda"
@@ -392,6 +365,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
         factor = lr_factor(step, cfg.warmup, cfg.steps)
+        objective.alpha = cfg.alpha * (min(1.0, step / cfg.alpha_warmup) if cfg.alpha_warmup > 0 else 1.0)
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
@@ -424,6 +398,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 if vm:
                     _append_metrics(metrics_path, {"step": step, **vm})
                     last.update(vm)
+                    warning = collapse_warning(vm, step)
+                    if warning:
+                        tqdm.write(warning, file=sys.stderr)
                     if "val_v2t_ce" in vm and (state.get("best") is None or vm["val_v2t_ce"] < state["best"]):
                         state["best"] = vm["val_v2t_ce"]
                         _save_best(out, critic, step, vm)

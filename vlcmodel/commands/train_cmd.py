@@ -14,9 +14,11 @@ def train(
     val_shards: str = typer.Option(None, "--val-shards", help="Validation shards (video->text CE, AUROC)."),
     lerobot: str = typer.Option(None, "--lerobot", help="A LeRobot v3.0 dataset directory instead of --shards."),
     lerobot_camera: str = typer.Option(None, "--lerobot-camera", help="Camera key of the LeRobot dataset."),
-    clip: str = typer.Option("tiny", "--clip", help="'tiny' (random, offline) or a CLIP hub id / local dir."),
+    clip: str = typer.Option("tiny", "--clip", help="A named architecture trained from random weights (tiny, conv, "
+                             "vit-b32-random) or a CLIP hub id / local dir (pretrained)."),
     text_tower: str = typer.Option(None, "--text-tower", help="'minilm' or a HF text-encoder dir."),
-    image_size: int = typer.Option(None, "--image-size", help="Input resolution (tiny only; CLIP fixes its own)."),
+    image_size: int = typer.Option(None, "--image-size", help="Input resolution (named architectures; a "
+                                   "pretrained CLIP fixes its own)."),
     objective: str = typer.Option("vlc", "--objective", help="vlc (contrastive + ranking) or lorel."),
     alpha: float = typer.Option(33.0, "--alpha", help="Sequential ranking weight (0: the paper's ablation)."),
     steps: int = typer.Option(1000, "--steps", min=1),
@@ -27,7 +29,15 @@ def train(
     warmup: int = typer.Option(100, "--warmup", min=0),
     grad_clip: float = typer.Option(1.0, "--grad-clip"),
     workers: int = typer.Option(2, "--workers", min=0, help="DataLoader workers per process (spawned)."),
+    threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads per process (on a small CPU, "
+                                "1 thread per process plus 1 data worker avoids oversubscription)."),
     shuffle_buffer: int = typer.Option(256, "--shuffle-buffer", min=0),
+    batch_sampler: str = typer.Option("grouped", "--batch-sampler", help="grouped: each batch holds G tasks x "
+                                      "(S successes + F failures) of the same task (or scene group); falls back "
+                                      "to random batches where the data has no failures. random: consecutive "
+                                      "samples of the shuffled stream."),
+    group_successes: int = typer.Option(2, "--group-successes", min=1, help="S of --batch-sampler grouped."),
+    group_failures: int = typer.Option(2, "--group-failures", min=0, help="F of --batch-sampler grouped."),
     augment: bool = typer.Option(True, "--augment/--no-augment"),
     seed: int = typer.Option(0, "--seed"),
     save_every: int = typer.Option(500, "--save-every", min=1),
@@ -63,7 +73,9 @@ def train(
                       clip=clip, text_tower=text_tower, image_size=image_size, objective=objective, alpha=alpha,
                       steps=steps, batch_size=batch_size, lr=lr, clip_lr_mult=clip_lr_mult,
                       weight_decay=weight_decay, warmup=warmup, grad_clip=grad_clip, workers=workers,
-                      shuffle_buffer=shuffle_buffer, augment=augment, seed=seed, save_every=save_every,
+                      threads=threads, shuffle_buffer=shuffle_buffer, batch_sampler=batch_sampler,
+                      group_successes=group_successes, group_failures=group_failures, augment=augment, seed=seed,
+                      save_every=save_every,
                       val_every=val_every, val_limit=val_limit, log_every=log_every, keep=keep, resume=resume,
                       log_keys=log_keys, quiet=quiet)
     last = run(cfg)
