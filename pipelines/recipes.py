@@ -45,7 +45,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # data worker keeps both cores busy without oversubscribing them
     "mw40-cpu": {"root": "runs/mw40-cpu", "data": "", "successes": 8, "failures": 6, "test_successes": 4,
                  "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 2000, "batch_size": 16,
-                 "train_lr": 1e-3, "val_every": 250, "threads": 1, "workers": 1, "data_workers": 2,
+                 "train_lr": 1e-3, "alpha": 1.0, "ranking": "relative", "val_every": 250, "threads": 1, "workers": 1,
+                 "data_workers": 2,
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
@@ -219,7 +220,7 @@ def mw40_cpu(s: dict[str, Any]) -> Iterator[Step]:
     yield Step("data-mw10", VLCDATA + ["generate", "metaworld", "--split", "mw10", "--split-name", "test",
                                        "--successes", str(s["test_successes"]), "--failures", str(s["test_failures"]),
                                        "--out", str(data / "mw10")] + common)
-    yield _cpu_train(s, "train", data, root / "critic", [])
+    yield _cpu_train(s, "train", data, root / "critic", ["--alpha", str(s["alpha"]), "--ranking", str(s["ranking"])])
     yield from _cpu_evals(s, "", root, root / "critic" / "best", data)
     if int(s["lorel"]):
         yield _cpu_train(s, "train-lorel", data, root / "lorel" / "critic", ["--objective", "lorel"])

@@ -21,6 +21,10 @@ def train(
                                    "pretrained CLIP fixes its own)."),
     objective: str = typer.Option("vlc", "--objective", help="vlc (contrastive + ranking) or lorel."),
     alpha: float = typer.Option(33.0, "--alpha", help="Sequential ranking weight (0: the paper's ablation)."),
+    ranking: str = typer.Option("absolute", "--ranking", help="absolute: rank S(v_1:t, c) (the paper); relative: "
+                                "rank a success's lead over the batch's other videos, which a score rising with "
+                                "the frame position alone cannot satisfy (docs/critic-learning.md)."),
+    alpha_warmup: int = typer.Option(0, "--alpha-warmup", min=0, help="Ramp the ranking weight in over these steps."),
     steps: int = typer.Option(1000, "--steps", min=1),
     batch_size: int = typer.Option(16, "--batch-size", min=1, help="Per process."),
     lr: float = typer.Option(1e-4, "--lr", help="New layers; pretrained CLIP weights get lr x --clip-lr-mult."),
@@ -71,6 +75,7 @@ def train(
         raise UserError("give exactly one of --shards and --lerobot")
     cfg = TrainConfig(out=out, shards=shards, val_shards=val_shards, lerobot=lerobot, lerobot_camera=lerobot_camera,
                       clip=clip, text_tower=text_tower, image_size=image_size, objective=objective, alpha=alpha,
+                      ranking=ranking, alpha_warmup=alpha_warmup,
                       steps=steps, batch_size=batch_size, lr=lr, clip_lr_mult=clip_lr_mult,
                       weight_decay=weight_decay, warmup=warmup, grad_clip=grad_clip, workers=workers,
                       threads=threads, shuffle_buffer=shuffle_buffer, batch_sampler=batch_sampler,
