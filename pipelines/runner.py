@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlcdata.fsutil import atomic_write_json
+from vlcdata.core.fsutil import atomic_write_json
 
 
 @dataclass

@@ -11,7 +11,7 @@ os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from vlcdata.episode import Episode, make_key  # noqa: E402
+from vlcdata.core.episode import Episode, make_key  # noqa: E402
 
 
 def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num_frames: int = 8,
@@ -30,6 +30,30 @@ def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num
     )
 
 
+class ListedUnits:
+    """A test Source over a fixed list of units; subclasses say how to read one (`read_unit`)."""
+
+    name = "test"
+
+    def __init__(self, units: list) -> None:
+        self.units = units
+
+    def plan(self) -> list:
+        return self.units
+
+
 @pytest.fixture
 def make_episode():
     return synthetic_episode
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    """The fault campaign's counts (tests/test_faults.py), when it ran: the numbers the issue asks to quote."""
+    import sys
+
+    faults = sys.modules.get("test_faults")
+    lines = faults.summary_lines() if faults else []
+    if lines:
+        terminalreporter.write_sep("-", "fault campaign")
+        for line in lines:
+            terminalreporter.write_line(line)

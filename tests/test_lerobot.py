@@ -10,17 +10,19 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import synthetic_episode
+from conftest import ListedUnits, synthetic_episode
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
-from vlcdata.executor import DatasetJob, RunFailed, WorkUnit, write_dataset
-from vlcdata.fsutil import sha256_file
-from vlcdata.lerobot.reader import LeRobotEpisodes, iter_stored_lerobot
-from vlcdata.lerobot.video import VideoEncoder
-from vlcdata.manifest import read_manifest
-from vlcdata.readers import iter_stored
-from vlcdata.validate import validate_dataset
+from vlcdata.core.fsutil import sha256_file
+from vlcdata.dataset.card import write_card
+from vlcdata.dataset.manifest import read_manifest
+from vlcdata.dataset.validate import validate_dataset
+from vlcdata.formats.lerobot.reader import LeRobotEpisodes, iter_stored_lerobot
+from vlcdata.formats.lerobot.video import VideoEncoder
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
+from vlcdata.pipeline.units import WorkUnit
 
 NUM_FRAMES = 8
 SIZE = 64  # AV1 (the default codec) needs >= 64 pixels a side; smaller frames fall back to h264
@@ -29,20 +31,29 @@ PER_UNIT = 4
 
 
 def toy_episode(i: int):
-    """Episode i: every 5th in split val, odd ones failures (no caption), two captions."""
+    """Episode i: every 5th in split val, odd ones failures (no caption), two captions. Actions on even
+    episodes only and states 2 or 3 wide: the LeRobot writer pads to one width and records each one's."""
+    import dataclasses
+
     split = "val" if i % 5 == 4 else "train"
     caption = "Reach a goal" if i % 3 else "Push the puck"
-    return synthetic_episode(i, split=split, success=i % 2 == 0, num_frames=NUM_FRAMES, size=SIZE,
-                             task="reach-v3" if i % 3 else "push-v3", caption=caption)
+    ep = synthetic_episode(i, split=split, success=i % 2 == 0, num_frames=NUM_FRAMES, size=SIZE,
+                           task="reach-v3" if i % 3 else "push-v3", caption=caption)
+    t = np.arange(NUM_FRAMES, dtype=np.float32)
+    action = np.stack([i + 0.1 * t, -t, np.full_like(t, 0.5)], axis=1) if i % 2 == 0 else None
+    state = np.stack([t, np.full_like(t, i), *([np.ones_like(t)] if i % 3 else [])], axis=1)
+    return dataclasses.replace(ep, action=action, state=state)
 
 
-def unit_fn(unit: WorkUnit, writer) -> None:
-    """Top-level (spawn-picklable) unit: a few toy episodes; crashes if the payload's flag file exists."""
-    flag = unit.payload.get("crash_flag")
-    for n, i in enumerate(unit.payload["ids"]):
-        if flag and os.path.exists(flag) and n == 1:
-            raise RuntimeError("simulated crash mid-unit")
-        writer.add(toy_episode(i))
+class ToyEpisodes(ListedUnits):
+    """A few toy episodes per unit; a unit crashes if its payload's flag file exists (spawn-picklable)."""
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        flag = unit.payload.get("crash_flag")
+        for n, i in enumerate(unit.payload["ids"]):
+            if flag and os.path.exists(flag) and n == 1:
+                raise RuntimeError("simulated crash mid-unit")
+            writer.add(toy_episode(i))
 
 
 def make_units(crash_unit: int | None = None, crash_flag: str | None = None) -> list[WorkUnit]:
@@ -56,10 +67,11 @@ def make_units(crash_unit: int | None = None, crash_flag: str | None = None) -> 
 
 
 def write_toy(out: Path, workers: int = 0, units: list[WorkUnit] | None = None, card: bool = False) -> dict:
-    return write_dataset(DatasetJob(out_dir=out, units=units or make_units(), unit_fn=unit_fn,
+    units = units or make_units()
+    return write_dataset(DatasetJob(out_dir=out, source=ToyEpisodes(units), units=units,
                                     fingerprint={"toy": 1}, command="test", storage="lerobot",
                                     frame_info={"stored_frames": NUM_FRAMES, "height": SIZE, "width": SIZE},
-                                    workers=workers, quiet=True, card=card))
+                                    workers=workers, quiet=True, post_steps=(write_card,) if card else ()))
 
 
 def dataset_files(out: Path) -> dict[str, str]:
@@ -87,6 +99,8 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
     assert video["dtype"] == "video" and video["shape"] == [SIZE, SIZE, 3] and video["info"]["video.codec"] == "av1"
     for name in ("timestamp", "frame_index", "episode_index", "index", "task_index", "frame_step", "success"):
         assert name in info["features"]
+    assert info["features"]["action"] == {"dtype": "float32", "shape": [3], "names": None}
+    assert info["features"]["observation.state"] == {"dtype": "float32", "shape": [3], "names": None}
     # splits are contiguous ranges: train first, then val
     assert info["splits"] == {"train": "0:10", "val": "10:12"}
     for u in range(UNITS):
@@ -113,6 +127,12 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
         assert task_of[rows["task_index"][0]] == e["tasks"][0] == (ep.caption or ep.task)
         assert e["success"] == ep.success and e["negative"] == (ep.caption is None)
         assert rows["success"] == [ep.success] * NUM_FRAMES
+        # one row per stored frame; narrower (or no) rows zero-padded, the episode's own width recorded
+        width = 0 if ep.action is None else 3
+        assert e["vlc/action_dim"] == width and e["vlc/state_dim"] == ep.state.shape[1]
+        want_action = np.zeros((NUM_FRAMES, 3), np.float32) if ep.action is None else ep.action
+        assert np.array_equal(np.asarray(rows["action"], np.float32), want_action)
+        assert np.array_equal(np.asarray(rows["observation.state"], np.float32)[:, :ep.state.shape[1]], ep.state)
         row += NUM_FRAMES
     stats = json.loads((toy / "meta/stats.json").read_text())
     assert set(stats["observation.image"]) >= {"min", "max", "mean", "std", "count", "q01", "q50", "q99"}
@@ -123,6 +143,9 @@ def test_layout_and_lerobot_metadata(toy: Path) -> None:
     assert np.allclose(np.ravel(stats["observation.image"]["max"]), pixels.max(axis=0))
     assert stats["observation.image"]["count"] == [12 * NUM_FRAMES]
     assert stats["frame_step"]["max"] == [2 * (NUM_FRAMES - 1)]
+    assert stats["action"]["max"] == [float(np.float32(10 + 0.1 * (NUM_FRAMES - 1))), 0.0, 0.5]  # per dimension
+    assert len(stats["observation.state"]["q50"]) == 3 and stats["observation.state"]["count"] == [96]
+    assert data.schema.field("action").type == pa.list_(pa.float32(), 3)
 
 
 def test_round_trip_through_the_reader(toy: Path) -> None:
@@ -138,6 +161,10 @@ def test_round_trip_through_the_reader(toy: Path) -> None:
                       "source", "embodiment", "camera", "group", "extra"):
             assert meta[field] == getattr(ep, field), field
         assert meta["num_frames"] == NUM_FRAMES and (meta["height"], meta["width"]) == (SIZE, SIZE)
+        vectors = eps.vectors(i, [0, 5, 7])  # each episode's own rows, without the padding
+        assert set(vectors) == ({"action", "state"} if ep.action is not None else {"state"})
+        for field, rows in vectors.items():
+            assert np.array_equal(rows, getattr(ep, field)[[0, 5, 7]]), field
         frames = eps.frames(i)
         assert frames.dtype == np.uint8 and frames.shape == (NUM_FRAMES, SIZE, SIZE, 3)
         err = np.abs(frames.astype(int) - ep.frames.astype(int)).mean(axis=(1, 2, 3))
@@ -227,6 +254,11 @@ def test_ingest_our_lerobot_output_back(toy: Path, tmp_path: Path) -> None:
         for field in ("caption", "success", "task", "split", "frame_steps", "num_steps"):
             assert stored.meta[field] == getattr(ep, field), field
         assert np.abs(stored.frames().astype(int) - ep.frames.astype(int)).mean() < 4
+        # action / state back to their own widths; an episode without actions writes no `action` member field
+        assert ("action" in stored.meta) == (ep.action is not None)
+        if ep.action is not None:
+            assert np.array_equal(np.asarray(stored.meta["action"], np.float32), ep.action)
+        assert np.array_equal(np.asarray(stored.meta["state"], np.float32), ep.state)
 
 
 def build_v21(root: Path, episodes: list[dict], fps: int = 15, size: tuple[int, int] = (24, 40)) -> None:
@@ -328,8 +360,11 @@ def test_user_mistakes_are_one_line_errors(toy: Path, tmp_path: Path) -> None:
     res = _run("ingest", "lerobot", "--root", str(toy), "--camera", "observation.images.nope",
                "--out", str(tmp_path / "x"))
     assert res.exit_code == 2 and "no camera 'observation.images.nope'" in res.output
-    res = _run("ingest", "lerobot", "--root", str(tmp_path), "--out", str(tmp_path / "x"))
+    (tmp_path / "plain").mkdir()
+    res = _run("ingest", "lerobot", "--root", str(tmp_path / "plain"), "--out", str(tmp_path / "x"))
     assert res.exit_code == 2 and "not a LeRobot dataset" in res.output
+    res = _run("ingest", "lerobot", "--root", str(tmp_path), "--out", str(tmp_path / "x"))  # --out inside --root
+    assert res.exit_code == 2 and "lies inside the input --root" in res.output
     os.environ["HF_HUB_OFFLINE"] = "1"
     res = _run("ingest", "lerobot", "--repo-id", "lerobot/definitely-not-cached-here", "--out", str(tmp_path / "y"))
     assert res.exit_code == 2 and "cannot download lerobot/definitely-not-cached-here" in res.output
@@ -339,7 +374,7 @@ def test_user_mistakes_are_one_line_errors(toy: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize("codec,gop", [("libsvtav1", 2), ("libx264", 5)])
 def test_video_repeated_frames_and_random_access(tmp_path: Path, codec: str, gop: int) -> None:
     """Short episodes repeat stored frames; every frame must come back at its own timestamp, in any order."""
-    from vlcdata.lerobot.video import VideoFile
+    from vlcdata.formats.lerobot.video import VideoFile
 
     order = [0, 1, 1, 2, 2, 3, 3, 4, 5, 5, 5, 6]
     base = np.zeros((7, 64, 64, 3), np.uint8)

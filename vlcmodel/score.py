@@ -9,8 +9,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlcdata import sampling
-from vlcdata.errors import UserError
+from vlcdata.core import sampling
+from vlcdata.core.errors import UserError
+from vlcmodel.captions import ScoringCaptions
 from vlcmodel.data import distinct_positions, expand_shards
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.preprocess import frames_to_pixels
@@ -26,7 +27,7 @@ def score_frames(critic: VideoLanguageCritic, frames: np.ndarray, caption: str) 
 
 def iter_shard_episodes(spec: str) -> Iterator[Any]:
     """StoredEpisodes of every shard of a spec (local files; streamed one at a time)."""
-    from vlcdata.readers import iter_stored
+    from vlcdata.formats.webdataset.reader import iter_stored
 
     urls = expand_shards(spec)
     if not urls:
@@ -39,19 +40,22 @@ def iter_shard_episodes(spec: str) -> Iterator[Any]:
 
 def score_stored(critic: VideoLanguageCritic, episodes: Iterator[Any], limit: int,
                  caption: str | None = None) -> list[dict[str, Any]]:
-    """Score up to `limit` stored episodes with their caption (or `caption`; failures: their task's caption)."""
+    """Score up to `limit` stored episodes with `caption`, else the caption `ScoringCaptions` picks for each.
+
+    Reads on past the first `limit` episodes only until no later episode can change a picked one's caption
+    (or the shards end).
+    """
     picked = []
-    task_caption: dict[str, str] = {}
+    captions = ScoringCaptions()
     for ep in episodes:
-        if ep.meta.get("caption"):
-            task_caption.setdefault(ep.meta.get("task", ""), ep.meta["caption"])
+        captions.add(ep.meta)
         if len(picked) < limit:
             picked.append(ep)
-        elif all(e.meta.get("caption") or e.meta.get("task") in task_caption for e in picked):
+        elif caption or all(captions.settled(e.meta) for e in picked):
             break
     results = []
     for ep in picked:
-        text = caption or ep.meta.get("caption") or task_caption.get(ep.meta.get("task", ""))
+        text = caption or captions.lookup(ep.meta)
         if not text:
             raise UserError(f"{ep.key}: no caption known for task {ep.meta.get('task')!r}; pass --caption")
         distinct = distinct_positions(ep.meta, ep.num_frames)
@@ -94,7 +98,7 @@ def plot_scores(results: list[dict[str, Any]], path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vlcdata.fsutil import tmp_path_for
+    from vlcdata.core.fsutil import tmp_path_for
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for r in results:

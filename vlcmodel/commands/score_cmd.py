@@ -6,7 +6,7 @@ import json
 
 import typer
 
-from vlcdata.errors import UserError, cli_errors
+from vlcdata.core.errors import UserError, cli_errors
 
 
 @cli_errors

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
-from vlcdata.errors import UserError, cli_errors
-from vlcdata.fsutil import atomic_write_json, atomic_write_text
+from vlcdata.core.errors import UserError, cli_errors
+from vlcdata.core.fsutil import atomic_write_json, atomic_write_text
+from vlcdata.core.settings import from_settings, settings_command
+from vlcmodel.eval.sac_config import RunConfig, SACConfig
 
 eval_app = typer.Typer(
     help="Evaluate a critic: as an RL reward (SAC on Meta-World), model-based ranking, offline metrics.",
@@ -47,34 +50,22 @@ def _seeds(spec: str) -> list[int]:
 
 @eval_app.command("sac")
 @cli_errors
+@settings_command(RunConfig, SACConfig)
 def sac(
-    task: str = typer.Option(..., "--task", help="Meta-World task, e.g. drawer-open-v3."),
-    reward: str = typer.Option("vlc", "--reward", help="sparse (50 x success), dense (Meta-World's) or vlc."),
     out: Path = typer.Option(..., "--out", help="Task directory; runs go to OUT/REWARD/seedK (resumable)."),
-    critic: str = typer.Option(None, "--critic", help="Critic directory (for --reward vlc), e.g. runs/mw40/best."),
-    caption: str = typer.Option(None, "--caption", help="Instruction for the critic (default: the task's)."),
-    steps: int = typer.Option(200_000, "--steps", min=1, help="Environment steps per seed."),
     seeds: str = typer.Option("0", "--seeds", help="Comma-separated seeds, run one after another."),
-    eval_every: int = typer.Option(20_000, "--eval-every", min=1),
-    eval_episodes: int = typer.Option(50, "--eval-episodes", min=1),
-    checkpoint_every: int = typer.Option(20_000, "--checkpoint-every", min=1),
-    episode_steps: int = typer.Option(200, "--episode-steps", min=1),
-    w_vlc: float = typer.Option(1.0, "--w-vlc"),
-    w_sparse: float = typer.Option(50.0, "--w-sparse"),
-    batch_size: int = typer.Option(256, "--batch-size", min=1),
-    learning_starts: int = typer.Option(5000, "--learning-starts", min=0),
-    buffer_size: int = typer.Option(1_000_000, "--buffer-size", min=1),
-    resolution: int = typer.Option(None, "--resolution", help="Render size for the critic (default: its input size)."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda[:N]."),
-    compile: bool = typer.Option(False, "--compile", help="torch.compile the SAC losses (GPU: faster updates)."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads."),
     quiet: bool = typer.Option(False, "--quiet"),
+    **settings: Any,
 ) -> None:
     """Train SAC on one Meta-World task (39-d state) with a sparse, dense or critic reward; plot success curves.
 
-    Writes OUT/REWARD/seedK/curve.json per seed, and OUT/summary.json + OUT/curves.png over every reward and
-    seed found in OUT (mean and standard error; with dense runs present, the success of each reward at the
-    step where dense first reaches 98%). A rerun resumes from the last checkpoint; finished seeds are skipped.
+    Writes OUT/REWARD/seedK/curve.json (evaluations) and metrics.jsonl (losses, Q values, alpha, steps/s) per
+    seed, and OUT/summary.json + OUT/curves.png over every reward and seed found in OUT (mean and standard
+    error; with dense runs present, the success of each reward at the step where dense first reaches 98%).
+    A rerun resumes from the last checkpoint; finished seeds are skipped. Every setting's default is in
+    vlcmodel/eval/sac_config.py.
 
     Examples:
 
@@ -88,16 +79,17 @@ def sac(
     from tqdm import tqdm
 
     from vlcmodel.eval.envs import caption_for
-    from vlcmodel.eval.sac import SACConfig
-    from vlcmodel.eval.sac_loop import REWARDS, RunConfig, train_run
+    from vlcmodel.eval.sac_loop import REWARDS, train_run
     from vlcmodel.eval.sac_report import write_report
 
+    reward, task, critic = settings["reward"], settings["task"], settings["critic"]
     if reward not in REWARDS:
         raise UserError(f"--reward {reward!r}: choose one of {', '.join(REWARDS)}")
     caption_for(task)
     dev = _device(device)
     if threads:
         torch.set_num_threads(threads)
+    resolution = settings["resolution"]
     if reward == "vlc":
         crit = _load_critic(critic, "cpu")
         resolution = resolution or crit.image_size
@@ -105,14 +97,10 @@ def sac(
         del crit
     elif critic:
         raise UserError(f"--critic is only used with --reward vlc (got --reward {reward})")
-    sac_cfg = SACConfig(batch_size=batch_size, learning_starts=learning_starts, buffer_size=buffer_size,
-                        compile=compile)
+    sac_cfg = from_settings(SACConfig, settings)
     for seed in _seeds(seeds):
-        cfg = RunConfig(task=task, reward=reward, seed=seed, steps=steps, episode_steps=episode_steps,
-                        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every,
-                        w_vlc=w_vlc, w_sparse=w_sparse, critic=critic, caption=caption,
-                        resolution=resolution or 224, sac=sac_cfg)
-        bar = tqdm(total=steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
+        cfg = from_settings(RunConfig, settings, seed=seed, critic=critic, resolution=resolution or 224, sac=sac_cfg)
+        bar = tqdm(total=cfg.steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
 
         def progress(done: int, total: int, info: dict, bar=bar) -> None:
             bar.n = done
@@ -150,7 +138,9 @@ def rank(
     """The paper's model-based experiment: accuracy of scoring the successful run highest out of 1 + 5.
 
     Per task and initialisation: the scripted expert's successful run vs. 5 runs of the expert driven to
-    random wrong targets (object / goal positions). Prints the per-task table with the mean.
+    random wrong targets (object / goal positions). Prints one markdown table, tasks as columns and the mean
+    last: the critic, the motion rule (the run whose last frame differs most from its first, on the same
+    frames), chance, and for the paper's MW10 columns its reported VLC, RoboCLIP and LOReL rows.
 
     Examples:
 
@@ -158,24 +148,29 @@ def rank(
 
       vlcmodel eval rank --critic runs/demo/critic/best --tasks reach-v3,faucet-open-v3 --inits 5 --out rank.json
     """
-    import numpy as np
     from tqdm import tqdm
 
+    from vlcmodel.eval.baselines import paper_rows
     from vlcmodel.eval.envs import resolve_tasks
-    from vlcmodel.eval.rank import columns_for, evaluate_column, format_table
+    from vlcmodel.eval.rank import columns_for, evaluate_column, format_table, mean_accuracy
 
     model = _load_critic(critic, _device(device))
     cols = columns_for(resolve_tasks(tasks))
     bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
-    rows = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
-                            failures=failures, seed=seed, progress=bar) for c in cols]
+    pairs = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
+                             failures=failures, seed=seed, progress=bar) for c in cols]
     bar.close()
-    table = format_table(rows, name)
+    rows, motion = [p[0] for p in pairs], [p[1] for p in pairs]
+    chance = 1 / (1 + failures)
+    paper = paper_rows([(c.task, c.mode, c.label) for c in cols]) if failures == 5 else None
+    table = format_table(rows, motion, chance, paper, name)
     print(table)
-    accs = [r["accuracy"] for r in rows if r["accuracy"] is not None]
     if out is not None:
-        atomic_write_json(out, {"critic": critic, "inits": inits, "failures": failures, "rows": rows,
-                                "mean": float(np.mean(accs)) if accs else None})
+        result = {"critic": critic, "inits": inits, "failures": failures, "rows": rows, "mean": mean_accuracy(rows),
+                  "baselines": {"motion": {"rows": motion, "mean": mean_accuracy(motion)}, "chance": chance}}
+        if paper is not None:
+            result["paper"] = paper
+        atomic_write_json(out, result)
         atomic_write_text(out.with_suffix(".md"), table + "\n")
 
 
@@ -186,10 +181,16 @@ def offline(
     shards: str = typer.Option(..., "--shards", help="Held-out shards, e.g. 'data/mw10/test-*.tar'."),
     out: Path = typer.Option(None, "--out", help="Write the metrics as JSON here."),
     limit: int = typer.Option(None, "--limit", min=1, help="At most this many episodes."),
+    name: str = typer.Option("VLC", "--name", help="Column label of the critic in the table."),
     device: str = typer.Option("auto", "--device"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Offline metrics: success-vs-failure AUROC, caption retrieval R@1, monotonicity, group accuracy.
+
+    Prints one markdown table with the critic, the motion rule (the video whose last frame differs most
+    from its first, on the same 12 frames) and chance side by side. Failures are scored with the caption
+    of a success of their group, else of their task, in the same shards (Meta-World episodes: else the
+    catalog's); those left without a caption are left out and counted.
 
     Examples:
 
@@ -203,19 +204,12 @@ def offline(
     from vlcmodel.score import iter_shard_episodes
 
     model = _load_critic(critic, _device(device))
-    captions = {}
-    try:
-        from vlcdata.sources.metaworld import task_catalog
-
-        captions = {t: v["caption"] for t, v in task_catalog()["tasks"].items()}
-    except ImportError:  # pragma: no cover - the catalog ships with the package
-        pass
     bar = tqdm(desc="encode", disable=quiet, unit="episode")
     videos = encode_episodes(model, iter_shard_episodes(shards), limit=limit, progress=bar)
     bar.close()
-    result = offline_metrics(model, videos, captions)
+    result = offline_metrics(model, videos)
     result["critic"], result["shards"] = critic, shards
-    print(format_table(result))
+    print(format_table(result, name))
     if out is not None:
         atomic_write_json(out, result)
 

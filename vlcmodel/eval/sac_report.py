@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from vlcdata.fsutil import atomic_write_json
+from vlcdata.core.fsutil import atomic_write_json
 
 CONVERGED = 0.98
 
