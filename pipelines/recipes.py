@@ -41,10 +41,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "openx": {"root": "runs/openx", "data": "data/openx", "openx_dir": "/data/open_x", "datasets": "language",
               "clip": "openai/clip-vit-base-patch32", "train_steps": 200000, "batch_size": 64, "seeds": "0,1,2,3,4",
               "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8},
-    # measured on 2 shared cores (docs/critic-learning.md): the conv critic with grouped batches; --threads 1 plus one
-    # data worker keeps both cores busy without oversubscribing them
+    # measured on 2 shared cores (docs/critic-learning.md): the conv critic, grouped batches, relative ranking at
+    # alpha 1; 1500 steps took 19.7 min of training; --threads 1 plus one data worker keeps both cores busy
+    # without oversubscribing them
     "mw40-cpu": {"root": "runs/mw40-cpu", "data": "", "successes": 8, "failures": 6, "test_successes": 4,
-                 "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 2000, "batch_size": 16,
+                 "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 1500, "batch_size": 16,
                  "train_lr": 1e-3, "alpha": 1.0, "ranking": "relative", "val_every": 250, "threads": 1, "workers": 1,
                  "data_workers": 2,
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},

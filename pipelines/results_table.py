@@ -43,17 +43,27 @@ def _get(doc: dict[str, Any] | None, *keys: str) -> Any:
     return doc
 
 
-def _training(run: Path, marker: Path) -> str:
+def _train_seconds(run: Path) -> float | None:
+    """The trainer's own count of training wall time (summed over resumes), from its last logged row."""
+    try:
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    except (OSError, ValueError):
+        return None
+    seconds = [r["train_seconds"] for r in rows if "train_seconds" in r]
+    return seconds[-1] if seconds else None
+
+
+def _training(run: Path) -> str:
     best = _load(run / "best" / "config.json") or {}
     critic = best.get("critic", {})
-    seconds = _get(_load(marker), "seconds")
     parts = [f"`--clip {critic.get('clip', '?')}`"]
     if critic.get("text_tower"):
         parts.append(f"text tower `{critic['text_tower']}`")
     if best.get("step") is not None:
         parts.append(f"best at step {best['step']}")
+    seconds = _train_seconds(run)
     if seconds is not None:
-        parts.append(f"train step {seconds / 60:.1f} min")
+        parts.append(f"{seconds / 60:.1f} min of training")
     return ", ".join(parts)
 
 
@@ -66,9 +76,8 @@ def build_table(root: Path) -> str:
     lines = ["# mw40-cpu: a critic trained from scratch on MW40 on a CPU", ""]
     lines.append("| critic | training |")
     lines.append("| --- | --- |")
-    lines.append(f"| VLC | {_training(root / 'critic', root / '.pipeline' / 'train.json')} |")
-    lorel_training = _training(root / "lorel" / "critic", root / ".pipeline" / "train-lorel.json")
-    lines.append(f"| LOReL objective | {lorel_training} |")
+    lines.append(f"| VLC | {_training(root / 'critic')} |")
+    lines.append(f"| LOReL objective | {_training(root / 'lorel' / 'critic')} |")
     lines += ["", "## 1-of-6: pick the successful run out of 6 from the same initial state", "",
               "Per task: one expert success against 5 runs of the expert driven to wrong targets (`vlcmodel eval "
               "rank`). MW40: the training tasks at initial states not in the training data; MW10: held-out tasks.",

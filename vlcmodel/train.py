@@ -358,6 +358,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                dynamic_ncols=True)
     last: dict[str, Any] = {}
     t0, seen = time.perf_counter(), 0
+    trained_before = float(state.get("train_seconds", 0.0))  # wall time of the steps before a resume
     step = start
     it = iter(loader)
     while step < stop:
@@ -387,6 +388,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             rate = seen / max(time.perf_counter() - t0, 1e-9)
             last = {"step": step, "loss": vals[0].item(), "ce": vals[1].item(), "rank": vals[2].item(),
                     "lr": cfg.lr * factor, "grad_norm": float(grad_norm), "samples_per_s": rate,
+                    "train_seconds": trained_before + time.perf_counter() - t0,
                     "temperature": losses.temperature(critic.logit_scale.detach()).item()}
             if d.main:
                 _append_metrics(metrics_path, last)
@@ -407,8 +409,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             d.barrier()
         if step % cfg.save_every == 0 or step == cfg.steps or step == stop:
             if d.main:
-                state.update(step=step, config=asdict(cfg), data={"batches_per_rank": step, "world": d.world,
-                                                                  "workers": workers})
+                state.update(step=step, config=asdict(cfg), train_seconds=trained_before + time.perf_counter() - t0,
+                             data={"batches_per_rank": step, "world": d.world, "workers": workers})
                 save_checkpoint(out, critic, opt, state, cfg.keep)
             d.barrier()
     bar.close()
