@@ -9,8 +9,9 @@ draws one set of random parameters per video and applies it to all its frames.
 
 Determinism and resume: the stream is a pure function of (seed, epoch, rank, worker); the random
 frames and augmentation of a sample come from a seed derived from (seed, epoch, key). Batches are
-formed inside the workers and the DataLoader hands them out round-robin, so "the first N batches of a
-rank" is reproducible and a resumed run skips exactly those (without decoding them).
+composed inside the workers from still-encoded items (`vlcmodel.batching`: consecutive items, or groups
+of a task's successes and failures) and the DataLoader hands them out round-robin, so "the first N
+batches of a rank" is reproducible and a resumed run composes and skips exactly those (decoding nothing).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from vlcdata.core import sampling
 from vlcdata.core.errors import UserError
 from vlcdata.formats.webdataset.reader import decode_jpeg, frame_extensions, iter_tar_samples
+from vlcmodel.batching import BatchSettings, Item, make_batches
 from vlcmodel.preprocess import resize_crop_uint8
 
 T = TypeVar("T")
@@ -199,17 +201,29 @@ def _batches_before(start_batches: int, worker: int, num_workers: int) -> int:
 class _BatchStream(IterableDataset):
     """Common part: epochs (infinite when repeat), skip for resume, decode, batch inside the worker."""
 
-    def __init__(self, settings: StreamSettings, batch_size: int, repeat: bool, start_batches: int = 0) -> None:
+    def __init__(self, settings: StreamSettings, batch_size: int, repeat: bool, start_batches: int = 0,
+                 batching: BatchSettings | None = None) -> None:
         super().__init__()
         self.settings = settings
         self.batch_size = batch_size
         self.repeat = repeat
         self.start_batches = start_batches
+        self.batching = batching  # None: consecutive items (validation); see vlcmodel.batching
         self.worker_split = (0, 1)  # (logical worker, workers) of this copy; set by __iter__
 
     def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
         """(metadata, stored frame count, fetch(positions) -> frames) of this rank's and worker's share."""
         raise NotImplementedError
+
+    def _epochs(self) -> Iterator[Item]:
+        """Every item of this worker, epoch after epoch (one epoch without repeat), tagged with its epoch."""
+        for epoch in itertools.count() if self.repeat else [0]:
+            produced = False
+            for meta, num_stored, fetch in self.items(epoch):
+                produced = True
+                yield meta, num_stored, fetch, epoch
+            if not produced:
+                return  # this worker holds no data (fewer shards than workers)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         maker = SampleMaker(self.settings)
@@ -218,31 +232,23 @@ class _BatchStream(IterableDataset):
         # that produced batch `start_batches` stopped: rotate the logical worker ids accordingly.
         worker = (worker + self.start_batches) % num_workers
         self.worker_split = (worker, num_workers)
-        skip = _batches_before(self.start_batches, worker, num_workers) * self.batch_size
-        batch: list[dict[str, Any]] = []
-        for epoch in itertools.count() if self.repeat else [0]:
-            produced = False
-            for meta, num_stored, fetch in self.items(epoch):
-                produced = True
-                if skip > 0:
-                    skip -= 1
-                    continue
-                batch.append(maker.make(meta, num_stored, fetch, epoch))
-                if len(batch) == self.batch_size:
-                    yield collate(batch)
-                    batch = []
-            if not produced:
-                return  # this worker holds no data (fewer shards than workers)
-        if batch:
-            yield collate(batch)
+        skip = _batches_before(self.start_batches, worker, num_workers)
+        rank, _ = node_rank()
+        batches = make_batches(self._epochs(), self.batch_size, self.batching, [self.settings.seed, rank, worker])
+        for items in batches:
+            if skip > 0:  # resume: the batch was composed as before, but nothing in it is decoded
+                skip -= 1
+                continue
+            yield collate([maker.make(meta, num_stored, fetch, epoch) for meta, num_stored, fetch, epoch in items])
 
 
 class ShardStream(_BatchStream):
     """Batches from WebDataset shards (see the module docstring)."""
 
     def __init__(self, urls: list[str], settings: StreamSettings, batch_size: int, *, repeat: bool = True,
-                 split_nodes: bool = True, shuffle_buffer: int = 256, start_batches: int = 0) -> None:
-        super().__init__(settings, batch_size, repeat, start_batches)
+                 split_nodes: bool = True, shuffle_buffer: int = 256, start_batches: int = 0,
+                 batching: BatchSettings | None = None) -> None:
+        super().__init__(settings, batch_size, repeat, start_batches, batching)
         if not urls:
             raise UserError("no shards matched")
         self.urls = list(urls)
@@ -288,8 +294,8 @@ class LeRobotStream(_BatchStream):
 
     def __init__(self, root: str, settings: StreamSettings, batch_size: int, *, camera: str | None = None,
                  repeat: bool = True, split_nodes: bool = True, splits: tuple[str, ...] | None = None,
-                 start_batches: int = 0) -> None:
-        super().__init__(settings, batch_size, repeat, start_batches)
+                 start_batches: int = 0, batching: BatchSettings | None = None) -> None:
+        super().__init__(settings, batch_size, repeat, start_batches, batching)
         self.root, self.camera, self.split_nodes, self.splits = root, camera, split_nodes, splits
         self._episodes: Any = None
 
