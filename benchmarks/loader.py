@@ -146,7 +146,7 @@ def rate(loader, samples: int, batch: int) -> float:
 
 def step_time(clip: str, batch: int, repeats: int = 2) -> float:
     from vlcmodel.checkpoint import build_critic
-    from vlcmodel.train import Objective
+    from vlcmodel.objective import Objective
 
     critic = build_critic(clip).train()
     obj = Objective(critic, "vlc", 33.0)

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from vlcdata.fsutil import atomic_write_text
+from vlcdata.core.fsutil import atomic_write_text
 
 # the paper's MW10 1-of-6 means (Table "Model-based experiment"), shown when rank.json carries no "paper" rows
 PAPER_MW10 = {"VLC": 0.80, "RoboCLIP": 0.46, "LOReL": 0.36}

@@ -7,9 +7,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel.batching import BatchSettings, GroupedBatcher, consecutive_batches, group_of
 from vlcmodel.data import ShardStream, StreamSettings
-from vlcmodel.toy import write_toy_dataset
 
 
 def _items(tasks: int, successes: int, failures: int, seed: int = 0, group: bool = False) -> list:

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from vlcmodel.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.optim import param_groups
 from vlcmodel.preprocess import CLIP_MEAN, frames_to_pixels
-from vlcmodel.train import TrainConfig, param_groups
+from vlcmodel.train_config import TrainConfig
 
 CAPTIONS = ["Open the drawer", "Push the block to the left target"]
 

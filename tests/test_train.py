@@ -14,9 +14,10 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
+from vlcdata.sources.toy import toy_episode, write_toy_dataset
 from vlcmodel.cli import app
-from vlcmodel.toy import toy_episode, write_toy_dataset
-from vlcmodel.train import TrainConfig, checkpoint_dirs, train
+from vlcmodel.rundir import checkpoint_dirs
+from vlcmodel.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -16,10 +16,11 @@ from contextlib import nullcontext
 import pytest
 import torch
 
+from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel.checkpoint import load_critic
 from vlcmodel.data import ShardStream, StreamSettings, expand_shards, make_loader
-from vlcmodel.toy import write_toy_dataset
-from vlcmodel.train import TrainConfig, train, validate
+from vlcmodel.train import TrainConfig, train
+from vlcmodel.validation import validate
 
 SEEN, HELD_OUT = ["push-left", "push-right", "push-up"], ["push-down"]
 

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from vlcmodel.toy import write_toy_dataset
+from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel.train import TrainConfig, train
 from vlcmodel.validation import COLLAPSE_THRESHOLD, collapse_warning, score_spreads
 

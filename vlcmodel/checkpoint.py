@@ -17,7 +17,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_model, save_model
 
-from vlcdata.errors import UserError
+from vlcdata.core.errors import UserError
 from vlcmodel.backbones import architecture, build_vision, vision_config
 from vlcmodel.model import CriticConfig, HFTextTower, VideoLanguageCritic
 

@@ -4,7 +4,7 @@ Nothing is loaded into memory as a whole: shards (globs, brace lists, local path
 opened with webdataset's public `gopen`) stream through the project's one tar reader
 (`vlcdata.formats.webdataset.reader`), split by node (rank) and by DataLoader worker here, through a
 seeded shuffle buffer. Each sample keeps its JPEGs encoded until its 12 frame positions are chosen (shared
-`vlcdata.sampling` policies over the DISTINCT stored frames), and only those are decoded. Augmentation
+`vlcdata.core.sampling` policies over the DISTINCT stored frames), and only those are decoded. Augmentation
 draws one set of random parameters per video and applies it to all its frames.
 
 Determinism and resume: the stream is a pure function of (seed, epoch, rank, worker); the random

@@ -3,7 +3,7 @@
 Why incremental: the reference implementation re-encodes all 12 sampled frames with the CLIP image
 encoder at every environment step. The image features of a frame never change, so we encode each new
 frame once, keep the features of the whole episode, pick the 12-frame linspace of the history
-(`vlcdata.sampling.history_indices`) and run only the temporal transformer.
+(`vlcdata.core.sampling.history_indices`) and run only the temporal transformer.
 
 Why batched: with N envs stepped together, the N new frames go through the image encoder as one batch
 and the N histories through the temporal transformer as one batch, so a GPU sees one call per step

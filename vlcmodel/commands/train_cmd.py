@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from vlcdata.errors import cli_errors
+from vlcdata.core.errors import cli_errors
 
 
 @cli_errors
@@ -70,7 +70,7 @@ def train(
     from vlcmodel.train import train as run
 
     if bool(shards) == bool(lerobot):
-        from vlcdata.errors import UserError
+        from vlcdata.core.errors import UserError
 
         raise UserError("give exactly one of --shards and --lerobot")
     cfg = TrainConfig(out=out, shards=shards, val_shards=val_shards, lerobot=lerobot, lerobot_camera=lerobot_camera,
