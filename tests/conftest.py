@@ -57,3 +57,14 @@ def pytest_terminal_summary(terminalreporter) -> None:
         terminalreporter.write_sep("-", "fault campaign")
         for line in lines:
             terminalreporter.write_line(line)
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny matmuls: one torch thread avoids OpenMP spin contention on a busy 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

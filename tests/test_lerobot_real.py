@@ -54,15 +54,20 @@ def _env() -> dict[str, str]:
         "HF_DATASETS_CACHE", "/tmp/vlc-hf-datasets-cache")}
 
 
-def test_real_lerobot_reader_loads_our_output(tmp_path: Path) -> None:
-    root = tmp_path / "toy"
-    write_toy(root, workers=0)
+def _read_with_real_reader(root: Path, tmp_path: Path) -> dict:
+    """Run the real LeRobot reader (its own venv) on `root`; its summary JSON (frames in tmp_path/real.npy)."""
     script = tmp_path / "read.py"
     script.write_text(READ)
     res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real")],
                          capture_output=True, text=True, env=_env(), timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
-    got = json.loads((tmp_path / "real.json").read_text())
+    return json.loads((tmp_path / "real.json").read_text())
+
+
+def test_real_lerobot_reader_loads_our_output(tmp_path: Path) -> None:
+    root = tmp_path / "toy"
+    write_toy(root, workers=0)
+    got = _read_with_real_reader(root, tmp_path)
     frames = np.load(tmp_path / "real.npy")
     want = expected_episodes()
     assert got["num_episodes"] == len(want) and got["num_frames"] == len(want) * NUM_FRAMES and got["fps"] == 10
@@ -122,12 +127,7 @@ def test_metaworld_lerobot_output_has_actions_the_real_reader_returns(tmp_path: 
     info = json.loads((root / "meta/info.json").read_text())
     assert info["features"]["action"]["shape"] == [4] and info["features"]["observation.state"]["shape"] == [39]
     assert not [c for c in doctor(root).values() if c["severity"] == "FAIL"]
-    script = tmp_path / "read.py"
-    script.write_text(READ)
-    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real")],
-                         capture_output=True, text=True, env=_env(), timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    got = json.loads((tmp_path / "real.json").read_text())
+    got = _read_with_real_reader(root, tmp_path)
     ours = LeRobotEpisodes(root)
     for e in got["episodes"]:
         want = ours.vectors(e["episode_index"], range(8))

@@ -15,15 +15,6 @@ from vlcmodel.eval.sac_loop import RunConfig, train_run
 from vlcmodel.eval.sac_metrics import read_metrics
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny matmuls: one thread avoids OpenMP spin contention on a busy 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_q_ensemble_equals_two_separate_mlps():
     torch.manual_seed(0)
     q = QEnsemble(39, 4, 400, 3)

@@ -15,14 +15,6 @@ from vlcmodel.eval.sac_loop import RunConfig, train_run, updates_due
 from vlcmodel.eval.sac_metrics import read_metrics
 
 
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _transitions(k: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     return (rng.normal(size=(k, 5)), rng.uniform(-1, 1, (k, 2)).astype(np.float32), rng.normal(size=k),
