@@ -42,11 +42,12 @@ DEFAULTS: dict[str, dict[str, Any]] = {
               "clip": "openai/clip-vit-base-patch32", "train_steps": 200000, "batch_size": 64, "seeds": "0,1,2,3,4",
               "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8},
     # measured on 2 shared cores (docs/critic-learning.md): the conv critic, grouped batches, relative ranking at
-    # alpha 1; 1500 steps took 19.7 min of training; --threads 1 plus one data worker keeps both cores busy
+    # alpha 1, MiniLM tuned at 1e-4 (text_lr_mult 0.1: better on held-out tasks than 1e-6); 1500 steps took about
+    # 20 min of training; --threads 1 plus one data worker keeps both cores busy
     # without oversubscribing them
     "mw40-cpu": {"root": "runs/mw40-cpu", "data": "", "successes": 8, "failures": 6, "test_successes": 4,
                  "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 1500, "batch_size": 16,
-                 "train_lr": 1e-3, "alpha": 1.0, "ranking": "relative", "val_every": 250, "threads": 1, "workers": 1,
+                 "train_lr": 1e-3, "text_lr_mult": 0.1, "alpha": 1.0, "ranking": "relative", "val_every": 250, "threads": 1, "workers": 1,
                  "data_workers": 2,
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
@@ -187,6 +188,7 @@ def _cpu_train(s: dict[str, Any], name: str, data: Path, out: Path, extra: list[
                                   "--clip", str(s["clip"]), "--text-tower", "minilm",
                                   "--image-size", str(s["resolution"]), "--steps", str(s["train_steps"]),
                                   "--batch-size", str(s["batch_size"]), "--lr", str(s["train_lr"]),
+                                  "--clip-lr-mult", str(s["text_lr_mult"]),  # MiniLM tuned at lr x this
                                   "--threads", str(s["threads"]), "--workers", str(s["workers"]),
                                   "--val-every", str(s["val_every"]), "--save-every", str(s["val_every"]),
                                   "--resume", "--quiet"] + extra)
