@@ -8,16 +8,15 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 from safetensors.torch import load_model, save_model
 
-from vlcdata.core.errors import UserError
+from vlcdata.core import safejson
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.fsutil import staged_dir
 from vlcmodel.backbones import architecture, build_vision, vision_config
 from vlcmodel.model import CriticConfig, HFTextTower, VideoLanguageCritic
 
@@ -181,16 +180,10 @@ def _build_pretrained(clip: str, tower_dir: Path | None, text_tower: str | None,
 
 
 def save_critic(critic: VideoLanguageCritic, directory: str | Path, extra: dict[str, Any] | None = None) -> None:
-    """Write model.safetensors + config.json + tokenizer into `directory`, atomically (replaces it whole)."""
-    directory = Path(directory)
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=directory.parent))
-    try:
+    """Write model.safetensors + config.json + tokenizer into `directory`, durably, replacing it whole in one
+    atomic step (`vlcdata.core.fsutil.staged_dir`)."""
+    with staged_dir(Path(directory)) as tmp:
         write_critic_files(critic, tmp, extra)
-        replace_dir(tmp, directory)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def write_critic_files(critic: VideoLanguageCritic, directory: Path, extra: dict[str, Any] | None = None) -> None:
@@ -203,37 +196,100 @@ def write_critic_files(critic: VideoLanguageCritic, directory: Path, extra: dict
     (directory / CONFIG_FILE).write_text(json.dumps(doc, indent=2, sort_keys=True))
 
 
-def replace_dir(new: Path, target: Path) -> None:
-    """Put directory `new` at `target`; an old `target` is removed only after the new one is in place."""
-    old = None
-    if target.exists():
-        old = target.with_name(f".old-{os.getpid()}-{target.name}")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(target, old)
-    os.replace(new, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+# A stored config may not ask for more than this before anything is built (a real critic is far below it): counts
+# of layers/heads/blocks, the length of a list of sizes, and any one integer. The weights file bounds the rest.
+MAX_REPEATS = 1024
+MAX_INT = 1 << 31
+
+
+def _check_sizes(node: Any, where: str) -> None:
+    """UserError for a config entry past the bounds above (iterative; safejson already bounded the depth)."""
+    stack = [(node, where)]
+    while stack:
+        value, at = stack.pop()
+        if isinstance(value, dict):
+            stack.extend((v, f"{at}.{k}") for k, v in value.items())
+        elif isinstance(value, list):
+            if len(value) > MAX_REPEATS:
+                raise UserError(f"{at}: a list of {len(value)} sizes (at most {MAX_REPEATS})")
+            stack.extend((v, f"{at}[{i}]") for i, v in enumerate(value))
+        elif isinstance(value, int) and not isinstance(value, bool):
+            repeats = at.rsplit(".", 1)[-1].endswith(("layers", "heads", "blocks"))
+            bound = MAX_REPEATS if repeats else MAX_INT
+            if abs(value) > bound:
+                raise UserError(f"{at} = {value} is over the bound {bound}")
 
 
 def read_config(directory: str | Path) -> dict[str, Any]:
+    """config.json, read within `vlcdata.core.limits` (size, depth, number length); one-line errors."""
     path = Path(directory) / CONFIG_FILE
     if not path.is_file():
         raise UserError(f"{directory}: not a critic checkpoint (no {CONFIG_FILE})")
-    doc = json.loads(path.read_text())
-    if doc.get("format") != FORMAT:
+    try:
+        doc = safejson.load_file(path)
+    except DataError as exc:
+        raise UserError(str(exc)) from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("critic"), dict):
         raise UserError(f"{directory}: {CONFIG_FILE} is not a vlc critic config")
+    _check_sizes(doc["critic"], f"{path}: critic")
     return doc
 
 
+def _weight_shapes(path: Path) -> dict[str, list[int]]:
+    """Tensor shapes from a safetensors header (nothing else is read); UserError when the file is damaged."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            return {k: list(fh.get_slice(k).get_shape()) for k in fh.keys()}  # noqa: SIM118 (not a dict)
+    except Exception as exc:  # safetensors raises its own error types for a torn or foreign file
+        raise UserError(f"{path}: damaged or not a safetensors file ({str(exc).splitlines()[0]})") from None
+
+
+def _build_from_config(config: CriticConfig, tokenizer: Any) -> VideoLanguageCritic:
+    vision, text = _modules_from_config(config)
+    return VideoLanguageCritic(config, vision, text, tokenizer)
+
+
+def _check_against_weights(config: CriticConfig, tokenizer: Any, weights: Path, directory: Path) -> None:
+    """Build the architecture on the meta device (shapes only, no memory) and compare it with the weights file's
+    header, so a config that asks for more than the file holds is refused before anything is allocated."""
+    shapes = _weight_shapes(weights)
+    try:
+        with torch.device("meta"):
+            meta = _build_from_config(config, tokenizer)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise UserError(f"{directory}/{CONFIG_FILE}: cannot build this critic ({str(exc).splitlines()[0]})") from None
+    wanted = {k: list(v.shape) for k, v in meta.state_dict().items()}
+    for name, shape in wanted.items():
+        if name in shapes and shapes[name] != shape:
+            raise UserError(f"{directory}: {CONFIG_FILE} asks for {name} of shape {shape}, {WEIGHTS_FILE} holds "
+                            f"{shapes[name]}")
+    missing = sorted(set(wanted) - set(shapes))
+    extra = sorted(set(shapes) - set(wanted))
+    if missing or extra:
+        what = f"missing {missing[0]}" if missing else f"unexpected {extra[0]}"
+        raise UserError(f"{directory}: {WEIGHTS_FILE} does not match {CONFIG_FILE} ({what}, "
+                        f"{len(missing)} missing, {len(extra)} unexpected)")
+
+
 def load_critic(directory: str | Path, device: str | torch.device = "cpu") -> VideoLanguageCritic:
-    """Rebuild the architecture from config.json and load the safetensors weights (no pickle, no hub)."""
+    """Rebuild the architecture from config.json and load the safetensors weights (no pickle, no hub).
+
+    Everything is checked before memory is spent on it: the config's bounds, then its shapes against the
+    weights file's header; a torn or foreign file is one UserError line."""
     _quiet_hf()
     directory = Path(directory)
     doc = read_config(directory)
     config = CriticConfig.from_dict(doc["critic"])
-    vision, text = _modules_from_config(config)
-    critic = VideoLanguageCritic(config, vision, text, _auto_tokenizer(directory))
-    if not (directory / WEIGHTS_FILE).is_file():
+    weights = directory / WEIGHTS_FILE
+    if not weights.is_file():
         raise UserError(f"{directory}: no {WEIGHTS_FILE}")
-    load_model(critic, str(directory / WEIGHTS_FILE), strict=True, device="cpu")
+    tokenizer = _auto_tokenizer(directory)
+    _check_against_weights(config, tokenizer, weights, directory)
+    critic = _build_from_config(config, tokenizer)
+    try:
+        load_model(critic, str(weights), strict=True, device="cpu")
+    except Exception as exc:  # a file torn after its header was read, or changed meanwhile
+        raise UserError(f"{weights}: cannot load ({str(exc).splitlines()[0]})") from None
     return critic.to(device).eval()

@@ -1,36 +1,87 @@
-"""The run directory `--out` of a training run: checkpoints, best/, metrics.jsonl.
+"""The run directory `--out` of a training run: checkpoints, best/, metrics.jsonl; crash-safe.
 
 Layout:
   checkpoints/step-NNNNNNN/  critic/ (a loadable critic), optimizer.safetensors, trainer_state.json
   best/                      the critic with the lowest validation video->text cross-entropy
   metrics.jsonl              one line per logged step and per validation
   keys-rankR.txt             (--log-keys) the training samples each rank read, in order
+  .lock                      held (flock) by the one trainer writing this run (rank 0 under DDP)
 Nothing is pickled: tensors go to safetensors, everything else to JSON.
+
+Crash safety: a checkpoint and best/ are filled in a temporary directory, fsynced (files and directories) and
+swapped in whole (`vlcdata.core.fsutil.staged_dir`); an older checkpoint is removed only after the newer one is
+durable, by first renaming it to a temporary name, so a kill never leaves a half-deleted checkpoint that looks
+complete. `open_run` removes what crashed runs left (our temporary names only), and `trim_metrics` drops a
+line torn by a kill mid-write.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import shutil
-import tempfile
+import sys
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
-from vlcdata.core.fsutil import atomic_write_bytes
-from vlcmodel.checkpoint import replace_dir, write_critic_files
+from vlcdata.core import safejson
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.fsutil import OLD_MARK, atomic_write_bytes, cleanup_tmp, fsync_dir, make_dirs, staged_dir
+from vlcmodel.checkpoint import load_critic, write_critic_files
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.optim import optimizer_tensors
 
 CKPT_DIR = "checkpoints"
 STATE_FILE = "trainer_state.json"
 OPT_FILE = "optimizer.safetensors"
+METRICS_FILE = "metrics.jsonl"
+LOCK_FILE = ".lock"
+
+
+class RunLock:
+    """An exclusive flock on OUT/.lock for the whole run; the kernel drops it when the process dies, however it
+    dies, so a killed run's lock is simply taken over. The file holds the holder's pid (for the message)."""
+
+    def __init__(self, out: Path) -> None:
+        path = Path(out) / LOCK_FILE
+        self.fd: int | None = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self.fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            self.release()
+            raise UserError(f"--out {out} is being written by another trainer (pid {holder}); wait for it to "
+                            "finish or choose another --out") from None
+        os.ftruncate(self.fd, 0)
+        os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def open_run(out: Path) -> RunLock:
+    """Create OUT, lock it, and remove the temporaries crashed runs left in it (only names we make)."""
+    try:
+        make_dirs(out)
+        lock = RunLock(out)
+    except PermissionError:
+        raise UserError(f"--out {out} is not writable") from None
+    except OSError as exc:
+        raise UserError(f"--out {out}: {exc.strerror}") from None
+    removed = cleanup_tmp(out)
+    if removed:
+        print(f"removed {removed} temporary file(s) or folder(s) left in {out} by an interrupted run", file=sys.stderr)
+    return lock
 
 
 def checkpoint_dirs(out: Path) -> list[Path]:
-    """Complete checkpoints (trainer_state.json is written last), oldest first."""
+    """Complete checkpoints (only whole ones are ever swapped in), oldest first."""
     root = out / CKPT_DIR
     if not root.is_dir():
         return []
@@ -40,9 +91,7 @@ def checkpoint_dirs(out: Path) -> list[Path]:
 def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Optimizer, state: dict[str, Any],
                     keep: int) -> Path:
     final = out / CKPT_DIR / f"step-{state['step']:07d}"
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=final.parent))
-    try:
+    with staged_dir(final) as tmp:
         (tmp / "critic").mkdir()
         write_critic_files(critic, tmp / "critic", {"step": state["step"], "objective": state["config"]["objective"]})
         tensors, opt_meta = optimizer_tensors(opt)
@@ -52,33 +101,66 @@ def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Opt
                 tensors[f"rng.cuda.{i}"] = s
         save_file(tensors, str(tmp / OPT_FILE))
         (tmp / STATE_FILE).write_text(json.dumps({**state, "optimizer": opt_meta}, indent=1, default=float))
-        replace_dir(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    for old in checkpoint_dirs(out)[:-max(1, keep)]:
-        shutil.rmtree(old, ignore_errors=True)
+    for old in checkpoint_dirs(out)[:-max(1, keep)]:  # only now that the new one is durable
+        doomed = old.with_name(f"{OLD_MARK}{os.getpid()}-{old.name}")
+        os.replace(old, doomed)  # atomic: the checkpoint is gone whole before its files are
+        fsync_dir(old.parent)
+        shutil.rmtree(doomed, ignore_errors=True)
     return final
 
 
-def save_best(out: Path, critic: VideoLanguageCritic, step: int, metrics: dict[str, float]) -> None:
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=out))
+def load_checkpoint(ckpt: Path, older: Path | None) -> tuple[dict[str, Any], VideoLanguageCritic, dict[str, Any]]:
+    """(trainer state, critic, optimizer + RNG tensors) of a checkpoint; one UserError line naming the damaged
+    file (and how to fall back to `older`) when any part cannot be read."""
+    hint = (f"; delete {ckpt} to resume from {older.name}" if older is not None else
+            "; start a new run in a new --out")
     try:
+        state = safejson.load_file(ckpt / STATE_FILE)
+        if not isinstance(state, dict) or not isinstance(state.get("step"), int):
+            raise DataError(f"{ckpt / STATE_FILE}: not a trainer state")
+    except DataError as exc:
+        raise UserError(f"damaged checkpoint: {exc}{hint}") from None
+    try:
+        critic = load_critic(ckpt / "critic")
+    except UserError as exc:
+        raise UserError(f"damaged checkpoint: {exc}{hint}") from None
+    try:
+        tensors = load_file(str(ckpt / OPT_FILE)) if state["step"] else {}
+    except Exception as exc:  # safetensors' own error types for a torn file
+        raise UserError(f"damaged checkpoint: {ckpt / OPT_FILE} ({str(exc).splitlines()[0]}){hint}") from None
+    return state, critic.train(), tensors
+
+
+def save_best(out: Path, critic: VideoLanguageCritic, step: int, metrics: dict[str, float]) -> None:
+    """Replace best/ in one atomic step (never a moment without a whole best/)."""
+    with staged_dir(out / "best") as tmp:
         write_critic_files(critic, tmp, {"step": step, "metrics": metrics})
-        replace_dir(tmp, out / "best")
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
 
 
 def append_metrics(path: Path, row: dict[str, Any]) -> None:
     with open(path, "a") as fh:
-        fh.write(json.dumps(row, sort_keys=True) + "\n")
+        fh.write(json.dumps(row, sort_keys=True) + "\n")  # one write: a kill tears at most this line
 
 
 def trim_metrics(path: Path, step: int) -> None:
-    """On resume, drop rows logged after the checkpoint (they will be logged again)."""
+    """On resume, drop rows logged after the checkpoint (they will be logged again), and a last line torn by a
+    kill mid-write (said on stderr). Any other unreadable line is an error: only a crash tears the last line."""
     if not path.is_file():
         return
-    rows = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
+    lines = path.read_text(errors="replace").split("\n")
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        if not isinstance(row, dict):
+            if all(not rest.strip() for rest in lines[i + 1:]):
+                print(f"{path}: dropped a torn last line (an interrupted write): {line[:60]!r}", file=sys.stderr)
+                break
+            raise UserError(f"{path}: line {i + 1} is not a JSON object; fix or remove that line to resume")
+        if row.get("step", 0) <= step:
+            rows.append(line)
     atomic_write_bytes(path, "".join(r + "\n" for r in rows).encode())

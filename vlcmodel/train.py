@@ -6,7 +6,6 @@ schedule (optim), the run directory and checkpoints (rundir).
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -17,29 +16,29 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file
 from torch import nn
 from tqdm import tqdm
 
 from vlcdata.core.errors import UserError
 from vlcmodel import losses
 from vlcmodel.batching import BatchSettings
-from vlcmodel.checkpoint import build_critic, load_critic
+from vlcmodel.checkpoint import build_critic
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.distributed import replica_difference, setup_distributed
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
 from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.rundir import (
-    OPT_FILE,
-    STATE_FILE,
+    METRICS_FILE,
     append_metrics,
     checkpoint_dirs,
+    load_checkpoint,
+    open_run,
     save_best,
     save_checkpoint,
     trim_metrics,
 )
-from vlcmodel.train_config import TrainConfig
+from vlcmodel.train_config import TrainConfig, changed_settings
 from vlcmodel.validation import collapse_warning, validate
 
 __all__ = ["TrainConfig", "train"]
@@ -99,24 +98,38 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-    d.barrier()
+    lock = open_run(out) if d.main else None  # one trainer per run directory: rank 0 holds the lock
+    try:
+        return _train(cfg, d, out)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dict[str, Any]]:
+    """(state, critic, optimizer tensors) of the last checkpoint, or a fresh state and critic."""
     existing = checkpoint_dirs(out)
     if existing and not cfg.resume:
         raise UserError(f"--out {out} already holds checkpoints; pass --resume to continue or choose a new --out")
-    state: dict[str, Any] = {"step": 0, "best": None}
     if cfg.resume and existing:
-        ckpt = existing[-1]
-        state = json.loads((ckpt / STATE_FILE).read_text())
-        critic = load_critic(ckpt / "critic").train()
-    else:
-        overrides = dict(cfg.model_overrides)
-        if cfg.objective == "lorel":
-            overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
-        if cfg.image_size:
-            overrides["image_size"] = cfg.image_size
-        critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
+        state, critic, tensors = load_checkpoint(existing[-1], existing[-2] if len(existing) > 1 else None)
+        changed = changed_settings(state.get("config") or {}, cfg)
+        if changed:
+            raise UserError(f"--resume: {out} was trained with other settings ({'; '.join(changed)}); give the "
+                            "run's own values or choose a new --out")
+        return state, critic, tensors
+    overrides = dict(cfg.model_overrides)
+    if cfg.objective == "lorel":
+        overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
+    if cfg.image_size:
+        overrides["image_size"] = cfg.image_size
+    critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
+    return {"step": 0, "best": None}, critic, {}
+
+
+def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
+    d.barrier()
+    state, critic, tensors = _resume_point(cfg, out)
     torch.manual_seed(cfg.seed + d.rank)
     critic.to(d.device)
     objective = Objective(critic, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
@@ -127,10 +140,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     opt = torch.optim.AdamW(param_groups(critic, cfg), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6)
     start = int(state["step"])
     if start:
-        ckpt = existing[-1]
-        tensors = load_file(str(ckpt / OPT_FILE))
         load_optimizer(opt, tensors, state["optimizer"])
         torch.set_rng_state(tensors["rng.torch"])
+        cuda_states = [tensors[f"rng.cuda.{i}"] for i in range(torch.cuda.device_count()) if f"rng.cuda.{i}" in tensors]
+        if cuda_states and len(cuda_states) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(cuda_states)
         if state.get("data", {}).get("world") not in (None, d.world):
             print(f"warning: resumed with {d.world} processes instead of {state['data']['world']}: "
                   "the data stream restarts its position approximately")
@@ -142,7 +156,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     def autocast() -> Any:
         return torch.autocast("cuda", dtype=torch.bfloat16) if use_bf16 else nullcontext()
 
-    metrics_path = out / "metrics.jsonl"
+    metrics_path = out / METRICS_FILE
     if d.main:
         trim_metrics(metrics_path, start)
     keys_file = open(out / f"keys-rank{d.rank}.txt", "a") if cfg.log_keys else None  # noqa: SIM115

@@ -56,7 +56,7 @@ def sac(
     seeds: str = typer.Option("0", "--seeds", help="Comma-separated seeds, run one after another."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda[:N]."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads."),
-    quiet: bool = typer.Option(False, "--quiet"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     **settings: Any,
 ) -> None:
     """Train SAC on one Meta-World task (39-d state) with a sparse, dense or critic reward; plot success curves.
@@ -145,7 +145,7 @@ def rank(
     name: str = typer.Option("VLC", "--name", help="Row label of the table."),
     out: Path = typer.Option(None, "--out", help="Write the rows and mean as JSON here (+ .md table)."),
     device: str = typer.Option("auto", "--device"),
-    quiet: bool = typer.Option(False, "--quiet"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """The paper's model-based experiment: accuracy of scoring the successful run highest out of 1 + 5.
 
@@ -195,7 +195,7 @@ def offline(
     limit: int = typer.Option(None, "--limit", min=1, help="At most this many episodes."),
     name: str = typer.Option("VLC", "--name", help="Column label of the critic in the table."),
     device: str = typer.Option("auto", "--device"),
-    quiet: bool = typer.Option(False, "--quiet"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Offline metrics: success-vs-failure AUROC, caption retrieval R@1, monotonicity, group accuracy.
 
