@@ -285,7 +285,11 @@ def load_critic(directory: str | Path, device: str | torch.device = "cpu") -> Vi
     weights = directory / WEIGHTS_FILE
     if not weights.is_file():
         raise UserError(f"{directory}: no {WEIGHTS_FILE}")
-    tokenizer = _auto_tokenizer(directory)
+    try:
+        tokenizer = _auto_tokenizer(directory)
+    except Exception as exc:  # transformers raises many types for a torn tokenizer.json
+        files = ", ".join(sorted(p.name for p in directory.glob("tokenizer*"))) or "no tokenizer files"
+        raise UserError(f"{directory}: cannot read the tokenizer ({files}: {str(exc).splitlines()[0][:200]})") from None
     _check_against_weights(config, tokenizer, weights, directory)
     critic = _build_from_config(config, tokenizer)
     try:

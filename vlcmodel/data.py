@@ -19,7 +19,6 @@ from __future__ import annotations
 import glob
 import hashlib
 import itertools
-import json
 import os
 import random
 from collections.abc import Iterable, Iterator
@@ -30,8 +29,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from vlcdata.core import sampling
-from vlcdata.core.errors import UserError
+from vlcdata.core import safejson, sampling
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.core.schema import metadata_problems
 from vlcdata.formats.webdataset.reader import decode_jpeg, frame_extensions, iter_tar_samples
 from vlcmodel.batching import BatchSettings, Item, make_batches
 from vlcmodel.preprocess import resize_crop_uint8
@@ -210,6 +210,7 @@ class _BatchStream(IterableDataset):
         self.start_batches = start_batches
         self.batching = batching  # None: consecutive items (validation); see vlcmodel.batching
         self.worker_split = (0, 1)  # (logical worker, workers) of this copy; set by __iter__
+        self.rejected: list[str] = []  # bad items met since the last batch handed out (see `reject`)
 
     def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
         """(metadata, stored frame count, fetch(positions) -> frames) of this rank's and worker's share."""
@@ -234,12 +235,27 @@ class _BatchStream(IterableDataset):
         self.worker_split = (worker, num_workers)
         skip = _batches_before(self.start_batches, worker, num_workers)
         rank, _ = node_rank()
+        self.rejected = []
         batches = make_batches(self._epochs(), self.batch_size, self.batching, [self.settings.seed, rank, worker])
         for items in batches:
             if skip > 0:  # resume: the batch was composed as before, but nothing in it is decoded
                 skip -= 1
+                self.rejected = []  # counted by the run that trained on this batch
                 continue
-            yield collate([maker.make(meta, num_stored, fetch, epoch) for meta, num_stored, fetch, epoch in items])
+            samples = []
+            for meta, num_stored, fetch, epoch in items:
+                try:
+                    samples.append(maker.make(meta, num_stored, fetch, epoch))
+                except DataError as exc:  # a bad item stays consumed (same batches on resume), only skipped
+                    self.reject(str(exc))
+            bad, self.rejected = self.rejected, []
+            if not samples:
+                raise DataError(f"every sample of a batch was bad; the first: {bad[0]}")
+            yield {**collate(samples), "bad": bad, "read": len(samples) + len(bad)}
+
+    def reject(self, reason: str) -> None:
+        """Skip a bad item (the trainer counts it against --max-bad): it rides along with the next batch."""
+        self.rejected.append(reason)
 
 
 class ShardStream(_BatchStream):
@@ -268,20 +284,36 @@ class ShardStream(_BatchStream):
         return urls[worker::num_workers]
 
     def items(self, epoch: int) -> Iterator[tuple[dict[str, Any], int, Any]]:
-        samples: Iterator[dict[str, bytes]] = (members for url in self.shard_urls(epoch) for _, members in
-                                               _tar_samples(url))
+        samples: Iterator[tuple[str, str, dict[str, bytes]]] = (
+            (url, key, members) for url in self.shard_urls(epoch) for key, members in _tar_samples(url))
         if self.shuffle_buffer > 1:
             rank, _ = node_rank()
             seed = sample_seed(self.settings.seed, epoch, f"shuffle/{rank}/{self.worker_split[0]}")
             samples = shuffle_buffer(samples, self.shuffle_buffer, min(64, self.shuffle_buffer), seed)
-        for sample in samples:
+        for url, key, sample in samples:
             if "json" not in sample:
                 continue
-            meta = json.loads(sample["json"])
+            where = f"{url} {key}"
+            try:  # KEY.json is untrusted input: bounded parse, then the Episode schema
+                meta = safejson.loads(sample["json"], f"{where}.json")
+                problems = metadata_problems(meta)
+                if problems:
+                    raise DataError(f"{where}.json: {problems[0]}")
+            except DataError as exc:
+                self.reject(str(exc))
+                continue
             exts = frame_extensions(sample)
 
-            def fetch(positions: np.ndarray, sample: dict[str, bytes] = sample, exts: list[str] = exts) -> np.ndarray:
-                return np.stack([decode_jpeg(sample[exts[int(p)]]) for p in positions])
+            def fetch(positions: np.ndarray, sample: dict[str, bytes] = sample, exts: list[str] = exts,
+                      where: str = where) -> np.ndarray:
+                try:
+                    frames = [decode_jpeg(sample[exts[int(p)]]) for p in positions]
+                except DataError as exc:
+                    raise DataError(f"{where}: {exc}") from None
+                shapes = sorted({str(f.shape) for f in frames})
+                if len(shapes) > 1:
+                    raise DataError(f"{where}: frames of mixed sizes ({', '.join(shapes)})")
+                return np.stack(frames)
 
             yield meta, len(exts), fetch
 

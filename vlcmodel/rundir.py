@@ -17,11 +17,14 @@ line torn by a kill mid-write.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import json
 import os
 import shutil
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +43,20 @@ STATE_FILE = "trainer_state.json"
 OPT_FILE = "optimizer.safetensors"
 METRICS_FILE = "metrics.jsonl"
 LOCK_FILE = ".lock"
+
+
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+@contextmanager
+def writing(what: Path) -> Iterator[None]:
+    """A failed write (a full disk, above all) is one DataError line saying how to go on, never a traceback;
+    what was written before it stays whole (every write is staged), so `--resume` continues."""
+    try:
+        yield
+    except OSError as exc:
+        hint = "free space and rerun with --resume" if exc.errno in DISK_FULL else "fix it and rerun with --resume"
+        raise DataError(f"cannot write {exc.filename or what} ({exc.strerror or exc}); {hint}") from None
 
 
 class RunLock:
@@ -91,7 +108,7 @@ def checkpoint_dirs(out: Path) -> list[Path]:
 def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Optimizer, state: dict[str, Any],
                     keep: int) -> Path:
     final = out / CKPT_DIR / f"step-{state['step']:07d}"
-    with staged_dir(final) as tmp:
+    with writing(final), staged_dir(final) as tmp:
         (tmp / "critic").mkdir()
         write_critic_files(critic, tmp / "critic", {"step": state["step"], "objective": state["config"]["objective"]})
         tensors, opt_meta = optimizer_tensors(opt)
@@ -103,8 +120,9 @@ def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Opt
         (tmp / STATE_FILE).write_text(json.dumps({**state, "optimizer": opt_meta}, indent=1, default=float))
     for old in checkpoint_dirs(out)[:-max(1, keep)]:  # only now that the new one is durable
         doomed = old.with_name(f"{OLD_MARK}{os.getpid()}-{old.name}")
-        os.replace(old, doomed)  # atomic: the checkpoint is gone whole before its files are
-        fsync_dir(old.parent)
+        with writing(old):
+            os.replace(old, doomed)  # atomic: the checkpoint is gone whole before its files are
+            fsync_dir(old.parent)
         shutil.rmtree(doomed, ignore_errors=True)
     return final
 
@@ -133,12 +151,12 @@ def load_checkpoint(ckpt: Path, older: Path | None) -> tuple[dict[str, Any], Vid
 
 def save_best(out: Path, critic: VideoLanguageCritic, step: int, metrics: dict[str, float]) -> None:
     """Replace best/ in one atomic step (never a moment without a whole best/)."""
-    with staged_dir(out / "best") as tmp:
+    with writing(out / "best"), staged_dir(out / "best") as tmp:
         write_critic_files(critic, tmp, {"step": step, "metrics": metrics})
 
 
 def append_metrics(path: Path, row: dict[str, Any]) -> None:
-    with open(path, "a") as fh:
+    with writing(path), open(path, "a") as fh:
         fh.write(json.dumps(row, sort_keys=True) + "\n")  # one write: a kill tears at most this line
 
 
@@ -163,4 +181,5 @@ def trim_metrics(path: Path, step: int) -> None:
             raise UserError(f"{path}: line {i + 1} is not a JSON object; fix or remove that line to resume")
         if row.get("step", 0) <= step:
             rows.append(line)
-    atomic_write_bytes(path, "".join(r + "\n" for r in rows).encode())
+    with writing(path):
+        atomic_write_bytes(path, "".join(r + "\n" for r in rows).encode())

@@ -68,25 +68,40 @@ def score_stored(critic: VideoLanguageCritic, episodes: Iterator[Any], limit: in
     return results
 
 
-def read_video(path: str | Path) -> np.ndarray:
-    """All frames of a video file as uint8 [n, H, W, 3] (PyAV)."""
+def _decoded(path: str | Path) -> Iterator[Any]:
+    """The video's frames one at a time (PyAV frames, not yet converted); one error line if unreadable."""
     import av
 
     try:
         with av.open(str(path)) as container:
-            frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
-    except (av.error.FFmpegError, OSError) as exc:
+            yield from container.decode(video=0)
+    except (av.error.FFmpegError, OSError, IndexError) as exc:  # IndexError: no video stream
         raise UserError(f"--video {path}: cannot read ({exc})") from None
-    if not frames:
+
+
+def read_video_frames(path: str | Path, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, uint8 [n, H, W, 3]) of the frames the critic samples from a video: `eval_indices` over its
+    length. Streams it twice (count, then keep only the sampled frames), so memory holds n frames, not all."""
+    total = sum(1 for _ in _decoded(path))
+    if not total:
         raise UserError(f"--video {path}: no frames")
-    return np.stack(frames)
+    idx, mask = sampling.eval_indices(total, num_frames)
+    idx = idx[mask]
+    wanted = set(int(i) for i in idx)
+    kept: dict[int, np.ndarray] = {}
+    for i, frame in enumerate(_decoded(path)):
+        if i in wanted:
+            kept[i] = frame.to_ndarray(format="rgb24")
+        if len(kept) == len(wanted):
+            break
+    if len(kept) < len(wanted):
+        raise UserError(f"--video {path}: the second read gave fewer frames than the first")
+    return idx, np.stack([kept[int(i)] for i in idx])
 
 
 def score_video(critic: VideoLanguageCritic, path: str | Path, caption: str) -> dict[str, Any]:
-    frames = read_video(path)
-    idx, mask = sampling.eval_indices(len(frames), critic.config.max_frames)
-    idx = idx[mask]
-    scores = score_frames(critic, frames[idx], caption)
+    idx, frames = read_video_frames(path, critic.config.max_frames)
+    scores = score_frames(critic, frames, caption)
     return {"key": Path(path).name, "caption": caption, "success": None, "steps": idx.tolist(),
             "scores": scores.tolist()}
 

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from vlcdata.core.errors import UserError
 from vlcmodel import losses
+from vlcmodel.bad_samples import BadSamples, next_batch
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
@@ -56,6 +57,17 @@ def batch_settings(cfg: TrainConfig) -> BatchSettings:
     return settings
 
 
+def _shard_urls(option: str, spec: str) -> list[str]:
+    """The shards of a spec; a local path (a literal name, not a glob) that is not a file is one error line."""
+    urls = expand_shards(spec)
+    if not urls:
+        raise UserError(f"{option} {spec}: no shard matched")
+    for url in urls:
+        if "://" not in url and not url.startswith("pipe:") and not Path(url).expanduser().is_file():
+            raise UserError(f"{option}: {url} is not a file")
+    return urls
+
+
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
     batching = batch_settings(cfg)
@@ -64,9 +76,7 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
                              start_batches=start_batches, batching=batching)
     if not cfg.shards:
         raise UserError("give --shards or --lerobot")
-    urls = expand_shards(cfg.shards)
-    if not urls:
-        raise UserError(f"--shards {cfg.shards}: no shard matched")
+    urls = _shard_urls("--shards", cfg.shards)
     if len(urls) < world:
         raise UserError(f"{len(urls)} shards for {world} processes: every process needs at least one shard")
     return ShardStream(urls, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer, start_batches=start_batches,
@@ -76,9 +86,7 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
 def _val_loader(cfg: TrainConfig, image_size: int) -> Any:
     if not cfg.val_shards:
         return None
-    urls = expand_shards(cfg.val_shards)
-    if not urls:
-        raise UserError(f"--val-shards {cfg.val_shards}: no shard matched")
+    urls = _shard_urls("--val-shards", cfg.val_shards)
     stream = ShardStream(urls, StreamSettings(image_size=image_size, train=False, seed=cfg.seed), cfg.batch_size,
                          repeat=False, split_nodes=False)
     return lambda: make_loader(stream, min(cfg.workers, len(urls)))
@@ -127,6 +135,14 @@ def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dic
     return {"step": 0, "best": None}, critic, {}
 
 
+def _restore_rng(tensors: dict[str, Any]) -> None:
+    """The CPU and (where the same GPUs are present) CUDA generators as they were at the checkpoint."""
+    torch.set_rng_state(tensors["rng.torch"])
+    cuda = [tensors.get(f"rng.cuda.{i}") for i in range(torch.cuda.device_count())]
+    if cuda and all(s is not None for s in cuda):
+        torch.cuda.set_rng_state_all(cuda)
+
+
 def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
     d.barrier()
     state, critic, tensors = _resume_point(cfg, out)
@@ -141,14 +157,14 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
     start = int(state["step"])
     if start:
         load_optimizer(opt, tensors, state["optimizer"])
-        torch.set_rng_state(tensors["rng.torch"])
-        cuda_states = [tensors[f"rng.cuda.{i}"] for i in range(torch.cuda.device_count()) if f"rng.cuda.{i}" in tensors]
-        if cuda_states and len(cuda_states) == torch.cuda.device_count():
-            torch.cuda.set_rng_state_all(cuda_states)
         if state.get("data", {}).get("world") not in (None, d.world):
             print(f"warning: resumed with {d.world} processes instead of {state['data']['world']}: "
                   "the data stream restarts its position approximately")
     workers = _workers_for(cfg, d.world)
+    if start and state.get("data", {}).get("workers") not in (None, workers) and d.main:
+        print(f"warning: resumed with {workers} data workers instead of {state['data']['workers']}: batches are "
+              "composed per worker, so the data stream continues only approximately where it stopped",
+              file=sys.stderr)
     loader = make_loader(_make_train_stream(cfg, critic.image_size, start, d.world), workers)
     val_loader = _val_loader(cfg, critic.image_size)
     use_bf16 = d.device.type == "cuda"
@@ -167,9 +183,13 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
     t0, seen = time.perf_counter(), 0
     trained_before = float(state.get("train_seconds", 0.0))  # wall time of the steps before a resume
     step = start
-    it = iter(loader)
+    it = iter(loader)  # draws a seed from torch's RNG: restore the saved state only after it
+    if start:
+        _restore_rng(tensors)
+    bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
     while step < stop:
-        batch = next(it)
+        batch = next_batch(it)
+        bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
         factor = lr_factor(step, cfg.warmup, cfg.steps)
@@ -193,7 +213,7 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
                 dist.all_reduce(vals)
                 vals /= d.world
             rate = seen / max(time.perf_counter() - t0, 1e-9)
-            last = {"step": step, "loss": vals[0].item(), "ce": vals[1].item(), "rank": vals[2].item(),
+            last = {**bad.metrics(), "step": step, "loss": vals[0].item(), "ce": vals[1].item(), "rank": vals[2].item(),
                     "lr": cfg.lr * factor, "grad_norm": float(grad_norm), "samples_per_s": rate,
                     "train_seconds": trained_before + time.perf_counter() - t0,
                     "temperature": losses.temperature(critic.logit_scale.detach()).item()}
@@ -216,7 +236,8 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
             d.barrier()
         if step % cfg.save_every == 0 or step == cfg.steps or step == stop:
             if d.main:
-                state.update(step=step, config=asdict(cfg), train_seconds=trained_before + time.perf_counter() - t0,
+                state.update(step=step, config=asdict(cfg), bad_samples=bad.state(),
+                             train_seconds=trained_before + time.perf_counter() - t0,
                              data={"batches_per_rank": step, "world": d.world, "workers": workers})
                 save_checkpoint(out, critic, opt, state, cfg.keep)
             d.barrier()
