@@ -48,12 +48,13 @@ def make_episode():
 
 
 def pytest_terminal_summary(terminalreporter) -> None:
-    """The fault campaign's counts (tests/test_faults.py), when it ran: the numbers the issue asks to quote."""
+    """The fault campaigns' counts (tests/test_faults.py, tests/test_train_faults.py), when they ran: the numbers the issue asks to quote."""
     import sys
 
-    faults = sys.modules.get("test_faults")
-    lines = faults.summary_lines() if faults else []
-    if lines:
-        terminalreporter.write_sep("-", "fault campaign")
-        for line in lines:
-            terminalreporter.write_line(line)
+    for module, title in (("test_faults", "fault campaign"), ("test_train_faults", "fault campaign (train)")):
+        faults = sys.modules.get(module)
+        lines = faults.summary_lines() if faults else []
+        if lines:
+            terminalreporter.write_sep("-", title)
+            for line in lines:
+                terminalreporter.write_line(line)

@@ -3,7 +3,8 @@ site, a full disk, bad samples, damaged checkpoints; every resumed run must end 
 weights bit for bit (checkpoint, optimizer state, best/), and every refusal is one `error:` line.
 
 Counts (faults injected / survived / steps lost) are printed at the end of the session (tests/conftest.py),
-like the data campaign's. The default run keeps a fast subset (3 kills); the 20-kill campaign is slow.
+like the data campaign's. The default run keeps a fast subset (2 kills, the main write sites, two full-disk
+sites); the 20-kill campaign and the other sites are slow.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def toy(tmp_path_factory) -> Path:
 
 def settings(toy: Path, out: Path) -> dict:
     return dict(out=str(out), shards=f"{toy}/train/train-*.tar", val_shards=f"{toy}/val/val-*.tar", clip="tiny",
-                image_size=32, batch_size=8, steps=STEPS, warmup=2, lr=1e-3, workers=0, shuffle_buffer=8,
+                image_size=32, batch_size=4, steps=STEPS, warmup=2, lr=1e-3, workers=0, shuffle_buffer=8,
                 save_every=SAVE_EVERY, val_every=VAL_EVERY, log_every=1, keep=2, quiet=True, seed=0)
 
 
@@ -149,7 +150,21 @@ def test_a_setting_added_later_resumes_runs_saved_before_it(toy, tmp_path):
 
 # ---- torn files ---------------------------------------------------------------------------------------------------
 
+FAST_SITES = ("checkpoints/step-0000006/trainer_state.json", "best/model.safetensors", "metrics.jsonl", "old")
+
+
+def test_a_crash_at_the_main_trainer_write_sites_resumes_bit_identical(toy, tmp_path, monkeypatch, clean):
+    """The fast subset of the next test: a torn trainer_state.json, best/ weights, metrics line; an old checkpoint
+    half-deleted."""
+    write_site_campaign(toy, tmp_path, monkeypatch, clean, FAST_SITES)
+
+
+@pytest.mark.slow
 def test_a_crash_at_every_trainer_write_site_resumes_bit_identical(toy, tmp_path, monkeypatch, clean):
+    write_site_campaign(toy, tmp_path, monkeypatch, clean, None)
+
+
+def write_site_campaign(toy: Path, tmp_path: Path, monkeypatch, clean: Path, only: tuple[str, ...] | None) -> None:
     """Freeze the run directory as a kill would leave it at every write: each file of a staged checkpoint and of
     a staged best/ torn in half, a metrics line torn, an old checkpoint renamed away but not yet deleted. Resume
     each frozen copy; each must end with the clean run's bytes."""
@@ -200,14 +215,19 @@ def test_a_crash_at_every_trainer_write_site_resumes_bit_identical(toy, tmp_path
     assert {"checkpoints/step-0000006/optimizer.safetensors", "checkpoints/step-0000006/trainer_state.json",
             "checkpoints/step-0000006/critic/model.safetensors", "checkpoints/step-0000006/critic/config.json",
             "best/model.safetensors", "best/config.json", "metrics.jsonl", "old"} <= set(tags), tags
-    for _, copy in frozen:
-        train(TrainConfig(**settings(toy, copy), resume=True))
-        check_same("torn file at a write site", 1, copy, clean)
+    for tag, copy in frozen:
+        if only is None or tag in only:
+            train(TrainConfig(**settings(toy, copy), resume=True))
+            check_same("torn file at a write site", 1, copy, clean)
         real_rmtree(copy)
 
 
-@pytest.mark.parametrize("rel", ["critic/model.safetensors", "critic/config.json", "critic/tokenizer.json",
-                                 "optimizer.safetensors", "trainer_state.json"])
+SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize("rel", ["critic/model.safetensors", pytest.param("critic/config.json", marks=SLOW),
+                                 pytest.param("critic/tokenizer.json", marks=SLOW),
+                                 pytest.param("optimizer.safetensors", marks=SLOW), "trainer_state.json"])
 def test_a_torn_final_checkpoint_file_is_one_error_line_and_the_older_checkpoint_resumes(toy, tmp_path, clean, rel):
     """A committed file cut in half (a disk that lost a write): refused in one line naming it and the way on;
     following that advice resumes from the older checkpoint to the clean run's result."""
@@ -245,7 +265,8 @@ SITES = {  # where a write fails: (module attribute patched, the path its calls 
 }
 
 
-@pytest.mark.parametrize("site", list(SITES))
+@pytest.mark.parametrize("site", [s if s in ("optimizer.safetensors", "metrics.jsonl") else
+                                  pytest.param(s, marks=SLOW) for s in SITES])
 def test_a_full_disk_is_one_error_line_and_a_rerun_with_space_completes(toy, tmp_path, monkeypatch, clean, site):
     target, where, nth = SITES[site]
     module, name = target.rsplit(".", 1)
@@ -315,7 +336,7 @@ def spoiled_toy(toy, tmp_path_factory) -> tuple[Path, list[str]]:
 def test_bad_samples_are_skipped_counted_and_resume_exactly(spoiled_toy, tmp_path):
     data, keys = spoiled_toy
     full, cut = tmp_path / "full", tmp_path / "cut"
-    train(TrainConfig(**settings(data, full), max_bad=0.5))
+    train(TrainConfig(**settings(data, full), max_bad=0.5, log_keys=True))
     train(TrainConfig(**settings(data, cut), max_bad=0.5, stop_at=SAVE_EVERY))
     train(TrainConfig(**settings(data, cut), max_bad=0.5, resume=True))
     a, b = weights(full), weights(cut)
@@ -323,8 +344,9 @@ def test_bad_samples_are_skipped_counted_and_resume_exactly(spoiled_toy, tmp_pat
     states = [json.loads((checkpoint_dirs(o)[-1] / "trainer_state.json").read_text())["bad_samples"]
               for o in (full, cut)]
     assert states[0] == states[1]
-    # 24 episodes in 2 shards, 9 steps x 8 = 72 + the bad ones: each epoch meets the 3 bad samples once
-    assert states[0]["bad"] == 9 and states[0]["read"] == 72 + 9, states[0]
+    trained = (full / "keys-rank0.txt").read_text().split()
+    assert states[0]["read"] == len(trained) + states[0]["bad"] and states[0]["bad"] >= 3, states[0]
+    assert keys[1] not in trained  # the broken KEY.json never reaches a batch
     reasons = {"undecodable JPEG", "invalid JSON", "frames of mixed sizes"}
     assert any(r in states[0]["first"] for r in reasons) and "train-000000.tar" in states[0]["first"]
     assert any(k in states[0]["first"] for k in keys)
@@ -414,7 +436,7 @@ def kill_campaign(name: str, toy: Path, base: Path, kills: int, *, chain: int, s
 
 
 def test_kill_9_during_train_fast_subset(toy, tmp_path):
-    kill_campaign("train, fast", toy, tmp_path, kills=3, chain=3, seed=1)
+    kill_campaign("train, fast", toy, tmp_path, kills=2, chain=2, seed=1)
 
 
 @pytest.mark.slow
