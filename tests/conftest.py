@@ -48,7 +48,8 @@ def make_episode():
 
 
 def pytest_terminal_summary(terminalreporter) -> None:
-    """The fault campaigns' counts (tests/test_faults.py, tests/test_train_faults.py), when they ran: the numbers the issue asks to quote."""
+    """The fault campaigns' counts (tests/test_faults.py, tests/test_train_faults.py), when they ran: the numbers
+    the issue asks to quote."""
     import sys
 
     for module, title in (("test_faults", "fault campaign"), ("test_train_faults", "fault campaign (train)")):
