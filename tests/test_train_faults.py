@@ -128,9 +128,9 @@ def test_the_cli_builds_the_same_config_as_the_dataclass_defaults(monkeypatch, t
 def test_resume_refuses_a_changed_setting_in_one_line_and_accepts_steps(toy, tmp_path):
     out = tmp_path / "run"
     train(TrainConfig(**settings(toy, out), stop_at=3))
-    res = CliRunner().invoke(app, [*cli_args(toy, out, lr=2e-3, batch_size=4), "--resume"])
+    res = CliRunner().invoke(app, [*cli_args(toy, out, lr=2e-3, batch_size=2), "--resume"])
     assert res.exit_code == 2 and res.output.count("\n") == 1, res.output
-    assert res.output.startswith(f"error: --resume: {out} was trained with other settings (--batch-size 8 -> 4; "
+    assert res.output.startswith(f"error: --resume: {out} was trained with other settings (--batch-size 4 -> 2; "
                                  "--lr 0.001 -> 0.002)"), res.output
     res = CliRunner().invoke(app, [*cli_args(toy, out, steps=4, log_every=2, keep=3), "--resume"])
     assert res.exit_code == 0, res.output
