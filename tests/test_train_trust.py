@@ -121,3 +121,20 @@ def test_score_video_keeps_only_the_sampled_frames(tmp_path, monkeypatch):
     assert idx.tolist() == want[mask].tolist()
     np.testing.assert_array_equal(kept, frames[idx])
     assert len(converted) == 12  # 50 frames decoded as a stream, only the 12 sampled ones kept
+
+
+def test_every_vlcmodel_command_with_quiet_takes_q():
+    import typer.main
+
+    def commands(group, prefix: str = ""):
+        for name, cmd in group.commands.items():
+            if hasattr(cmd, "commands"):  # a group (typer ships its own click)
+                yield from commands(cmd, f"{prefix}{name} ")
+            else:
+                yield f"{prefix}{name}", cmd
+
+    quiet = {name: next((p.opts for p in cmd.params if "--quiet" in p.opts), None)
+             for name, cmd in commands(typer.main.get_command(app))}
+    with_quiet = {name: opts for name, opts in quiet.items() if opts}
+    assert {"train", "eval sac", "eval rank", "eval offline"} <= set(with_quiet), quiet
+    assert all("-q" in opts for opts in with_quiet.values()), with_quiet
