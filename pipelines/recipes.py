@@ -47,8 +47,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # without oversubscribing them
     "mw40-cpu": {"root": "runs/mw40-cpu", "data": "", "successes": 8, "failures": 6, "test_successes": 4,
                  "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 1500, "batch_size": 16,
-                 "train_lr": 1e-3, "text_lr_mult": 0.1, "alpha": 1.0, "ranking": "relative", "val_every": 250, "threads": 1, "workers": 1,
-                 "data_workers": 2,
+                 "train_lr": 1e-3, "text_lr_mult": 0.1, "alpha": 1.0, "ranking": "relative", "val_every": 250,
+                 "threads": 1, "workers": 1, "data_workers": 2,
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},

@@ -6,7 +6,6 @@ schedule (optim), the run directory and checkpoints (rundir).
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -17,29 +16,30 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file
 from torch import nn
 from tqdm import tqdm
 
 from vlcdata.core.errors import UserError
 from vlcmodel import losses
+from vlcmodel.bad_samples import BadSamples, next_batch
 from vlcmodel.batching import BatchSettings
-from vlcmodel.checkpoint import build_critic, load_critic
+from vlcmodel.checkpoint import build_critic
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.distributed import replica_difference, setup_distributed
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
 from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.rundir import (
-    OPT_FILE,
-    STATE_FILE,
+    METRICS_FILE,
     append_metrics,
     checkpoint_dirs,
+    load_checkpoint,
+    open_run,
     save_best,
     save_checkpoint,
     trim_metrics,
 )
-from vlcmodel.train_config import TrainConfig
+from vlcmodel.train_config import TrainConfig, changed_settings
 from vlcmodel.validation import collapse_warning, validate
 
 __all__ = ["TrainConfig", "train"]
@@ -57,6 +57,17 @@ def batch_settings(cfg: TrainConfig) -> BatchSettings:
     return settings
 
 
+def _shard_urls(option: str, spec: str) -> list[str]:
+    """The shards of a spec; a local path (a literal name, not a glob) that is not a file is one error line."""
+    urls = expand_shards(spec)
+    if not urls:
+        raise UserError(f"{option} {spec}: no shard matched")
+    for url in urls:
+        if "://" not in url and not url.startswith("pipe:") and not Path(url).expanduser().is_file():
+            raise UserError(f"{option}: {url} is not a file")
+    return urls
+
+
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
     batching = batch_settings(cfg)
@@ -65,9 +76,7 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
                              start_batches=start_batches, batching=batching)
     if not cfg.shards:
         raise UserError("give --shards or --lerobot")
-    urls = expand_shards(cfg.shards)
-    if not urls:
-        raise UserError(f"--shards {cfg.shards}: no shard matched")
+    urls = _shard_urls("--shards", cfg.shards)
     if len(urls) < world:
         raise UserError(f"{len(urls)} shards for {world} processes: every process needs at least one shard")
     return ShardStream(urls, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer, start_batches=start_batches,
@@ -77,9 +86,7 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
 def _val_loader(cfg: TrainConfig, image_size: int) -> Any:
     if not cfg.val_shards:
         return None
-    urls = expand_shards(cfg.val_shards)
-    if not urls:
-        raise UserError(f"--val-shards {cfg.val_shards}: no shard matched")
+    urls = _shard_urls("--val-shards", cfg.val_shards)
     stream = ShardStream(urls, StreamSettings(image_size=image_size, train=False, seed=cfg.seed), cfg.batch_size,
                          repeat=False, split_nodes=False)
     return lambda: make_loader(stream, min(cfg.workers, len(urls)))
@@ -99,24 +106,46 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
-    if d.main:
-        out.mkdir(parents=True, exist_ok=True)
-    d.barrier()
+    lock = open_run(out) if d.main else None  # one trainer per run directory: rank 0 holds the lock
+    try:
+        return _train(cfg, d, out)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dict[str, Any]]:
+    """(state, critic, optimizer tensors) of the last checkpoint, or a fresh state and critic."""
     existing = checkpoint_dirs(out)
     if existing and not cfg.resume:
         raise UserError(f"--out {out} already holds checkpoints; pass --resume to continue or choose a new --out")
-    state: dict[str, Any] = {"step": 0, "best": None}
     if cfg.resume and existing:
-        ckpt = existing[-1]
-        state = json.loads((ckpt / STATE_FILE).read_text())
-        critic = load_critic(ckpt / "critic").train()
-    else:
-        overrides = dict(cfg.model_overrides)
-        if cfg.objective == "lorel":
-            overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
-        if cfg.image_size:
-            overrides["image_size"] = cfg.image_size
-        critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
+        state, critic, tensors = load_checkpoint(existing[-1], existing[-2] if len(existing) > 1 else None)
+        changed = changed_settings(state.get("config") or {}, cfg)
+        if changed:
+            raise UserError(f"--resume: {out} was trained with other settings ({'; '.join(changed)}); give the "
+                            "run's own values or choose a new --out")
+        return state, critic, tensors
+    overrides = dict(cfg.model_overrides)
+    if cfg.objective == "lorel":
+        overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
+    if cfg.image_size:
+        overrides["image_size"] = cfg.image_size
+    critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
+    return {"step": 0, "best": None}, critic, {}
+
+
+def _restore_rng(tensors: dict[str, Any]) -> None:
+    """The CPU and (where the same GPUs are present) CUDA generators as they were at the checkpoint."""
+    torch.set_rng_state(tensors["rng.torch"])
+    cuda = [tensors.get(f"rng.cuda.{i}") for i in range(torch.cuda.device_count())]
+    if cuda and all(s is not None for s in cuda):
+        torch.cuda.set_rng_state_all(cuda)
+
+
+def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
+    d.barrier()
+    state, critic, tensors = _resume_point(cfg, out)
     torch.manual_seed(cfg.seed + d.rank)
     critic.to(d.device)
     objective = Objective(critic, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
@@ -127,14 +156,15 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     opt = torch.optim.AdamW(param_groups(critic, cfg), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6)
     start = int(state["step"])
     if start:
-        ckpt = existing[-1]
-        tensors = load_file(str(ckpt / OPT_FILE))
         load_optimizer(opt, tensors, state["optimizer"])
-        torch.set_rng_state(tensors["rng.torch"])
         if state.get("data", {}).get("world") not in (None, d.world):
             print(f"warning: resumed with {d.world} processes instead of {state['data']['world']}: "
                   "the data stream restarts its position approximately")
     workers = _workers_for(cfg, d.world)
+    if start and state.get("data", {}).get("workers") not in (None, workers) and d.main:
+        print(f"warning: resumed with {workers} data workers instead of {state['data']['workers']}: batches are "
+              "composed per worker, so the data stream continues only approximately where it stopped",
+              file=sys.stderr)
     loader = make_loader(_make_train_stream(cfg, critic.image_size, start, d.world), workers)
     val_loader = _val_loader(cfg, critic.image_size)
     use_bf16 = d.device.type == "cuda"
@@ -142,7 +172,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     def autocast() -> Any:
         return torch.autocast("cuda", dtype=torch.bfloat16) if use_bf16 else nullcontext()
 
-    metrics_path = out / "metrics.jsonl"
+    metrics_path = out / METRICS_FILE
     if d.main:
         trim_metrics(metrics_path, start)
     keys_file = open(out / f"keys-rank{d.rank}.txt", "a") if cfg.log_keys else None  # noqa: SIM115
@@ -153,9 +183,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     t0, seen = time.perf_counter(), 0
     trained_before = float(state.get("train_seconds", 0.0))  # wall time of the steps before a resume
     step = start
-    it = iter(loader)
+    it = iter(loader)  # draws a seed from torch's RNG: restore the saved state only after it
+    if start:
+        _restore_rng(tensors)
+    bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
     while step < stop:
-        batch = next(it)
+        batch = next_batch(it)
+        bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
         factor = lr_factor(step, cfg.warmup, cfg.steps)
@@ -179,7 +213,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 dist.all_reduce(vals)
                 vals /= d.world
             rate = seen / max(time.perf_counter() - t0, 1e-9)
-            last = {"step": step, "loss": vals[0].item(), "ce": vals[1].item(), "rank": vals[2].item(),
+            last = {**bad.metrics(), "step": step, "loss": vals[0].item(), "ce": vals[1].item(), "rank": vals[2].item(),
                     "lr": cfg.lr * factor, "grad_norm": float(grad_norm), "samples_per_s": rate,
                     "train_seconds": trained_before + time.perf_counter() - t0,
                     "temperature": losses.temperature(critic.logit_scale.detach()).item()}
@@ -202,7 +236,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             d.barrier()
         if step % cfg.save_every == 0 or step == cfg.steps or step == stop:
             if d.main:
-                state.update(step=step, config=asdict(cfg), train_seconds=trained_before + time.perf_counter() - t0,
+                state.update(step=step, config=asdict(cfg), bad_samples=bad.state(),
+                             train_seconds=trained_before + time.perf_counter() - t0,
                              data={"batches_per_rank": step, "world": d.world, "workers": workers})
                 save_checkpoint(out, critic, opt, state, cfg.keep)
             d.barrier()
