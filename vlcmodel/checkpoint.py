@@ -15,10 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_model, save_model
+from safetensors.torch import load_file, save_model
 
 from vlcdata.core.errors import UserError
 from vlcmodel.backbones import architecture, build_vision, vision_config
+from vlcmodel.distributed import resolve_device
 from vlcmodel.model import CriticConfig, HFTextTower, VideoLanguageCritic
 
 FORMAT = "vlc-critic"
@@ -86,7 +87,7 @@ def _modules_from_config(config: CriticConfig) -> tuple[torch.nn.Module, torch.n
     else:
         tc = dict(config.text_config)
         hf_cfg = AutoConfig.for_model(tc.pop("model_type"), **tc)
-        text = HFTextTower(AutoModel.from_config(hf_cfg), config.embed_dim)
+        text = HFTextTower(_without_pooler(lambda **kw: AutoModel.from_config(hf_cfg, **kw)), config.embed_dim)
     return vision, text
 
 
@@ -141,10 +142,19 @@ def build_critic(clip: str = TINY, **overrides: Any) -> VideoLanguageCritic:
     return VideoLanguageCritic(config, vision, text, tokenizer)
 
 
+def _without_pooler(make: Any) -> torch.nn.Module:
+    """The encoder without BERT's pooler: the tower mean-pools the last hidden state, so a pooler would hold
+    parameters that never get a gradient, and DDP (find_unused_parameters=False) stops at the second step."""
+    try:
+        return make(add_pooling_layer=False)
+    except TypeError:  # an architecture without that option (and, as a rule, without a pooler)
+        return make()
+
+
 def _load_hf_tower(tower_dir: Path, embed_dim: int) -> HFTextTower:
     from transformers import AutoModel
 
-    return HFTextTower(AutoModel.from_pretrained(str(tower_dir)), embed_dim)
+    return HFTextTower(_without_pooler(lambda **kw: AutoModel.from_pretrained(str(tower_dir), **kw)), embed_dim)
 
 
 def _build_pretrained(clip: str, tower_dir: Path | None, text_tower: str | None,
@@ -195,9 +205,7 @@ def save_critic(critic: VideoLanguageCritic, directory: str | Path, extra: dict[
 
 def write_critic_files(critic: VideoLanguageCritic, directory: Path, extra: dict[str, Any] | None = None) -> None:
     """The files of a critic checkpoint, into an existing (temporary) directory."""
-    was_device = critic.device
-    save_model(critic.cpu() if was_device.type != "cpu" else critic, str(directory / WEIGHTS_FILE))
-    critic.to(was_device)
+    save_model(critic, str(directory / WEIGHTS_FILE))  # copies tensor by tensor to the host; the model stays put
     critic.tokenizer.save_pretrained(str(directory))
     doc = {"format": FORMAT, "version": 1, "critic": critic.config.to_dict(), **(extra or {})}
     (directory / CONFIG_FILE).write_text(json.dumps(doc, indent=2, sort_keys=True))
@@ -235,5 +243,22 @@ def load_critic(directory: str | Path, device: str | torch.device = "cpu") -> Vi
     critic = VideoLanguageCritic(config, vision, text, _auto_tokenizer(directory))
     if not (directory / WEIGHTS_FILE).is_file():
         raise UserError(f"{directory}: no {WEIGHTS_FILE}")
-    load_model(critic, str(directory / WEIGHTS_FILE), strict=True, device="cpu")
-    return critic.to(device).eval()
+    weights = load_file(str(directory / WEIGHTS_FILE), device="cpu")
+    if config.text_kind == "hf" and getattr(critic.text.encoder, "pooler", None) is None:
+        for k in [k for k in weights if k.startswith("text.encoder.pooler.")]:
+            del weights[k]  # written before the tower dropped its (unused) pooler
+    missing, unexpected = critic.load_state_dict(weights, strict=False)
+    missing = [k for k in missing if k not in _tied_names(critic)]
+    if missing or unexpected:
+        raise UserError(f"{directory}: the weights do not match the config (missing {missing[:3]}, "
+                        f"unexpected {unexpected[:3]})")
+    return critic.to(resolve_device(str(device))).eval()
+
+
+def _tied_names(critic: torch.nn.Module) -> set[str]:
+    """State-dict names that share storage with another name (save_model writes only one of them)."""
+    by_ptr: dict[int, list[str]] = {}
+    for name, t in critic.state_dict().items():
+        if t.numel():
+            by_ptr.setdefault(t.data_ptr(), []).append(name)
+    return {name for names in by_ptr.values() if len(names) > 1 for name in names}

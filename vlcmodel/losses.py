@@ -6,11 +6,14 @@ or -1 for a failure (no caption: an extra negative video for every caption, neve
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from vlcmodel.model import last_valid_index
+from vlcmodel.targets import BatchTargets
 
 MAX_LOGIT_SCALE = 100.0
 
@@ -26,7 +29,8 @@ def final_scores(scores: Tensor, mask: Tensor) -> Tensor:
     return scores.gather(2, idx).squeeze(2)
 
 
-def contrastive_loss(logits: Tensor, positive: Tensor) -> Tensor:
+def contrastive_loss(logits: Tensor, positive: Tensor, vids: Tensor | None = None,
+                     caps: Tensor | None = None) -> Tensor:
     """Symmetric cross-entropy over the caption x video matrix `logits` [C, V] (already temperature-scaled).
 
     Text->video: for each captioned video v with caption c, softmax over videos in row c, where other
@@ -90,6 +94,41 @@ def vlc_loss(scores: Tensor, logit_scale: Tensor, mask: Tensor, positive: Tensor
     else:
         paired = scores[positive[vids], vids]  # [N, T]
     rank = sequential_ranking_loss(paired, mask[vids], alpha)
+    return {"loss": ce + rank, "ce": ce.detach(), "rank": rank.detach()}
+
+
+Gather = Callable[[Tensor], Tensor]
+
+
+def _identity(t: Tensor) -> Tensor:
+    return t
+
+
+def global_vlc_loss(scores: Tensor, logit_scale: Tensor, mask: Tensor, targets: BatchTargets, alpha: float = 33.0,
+                    ranking: str = "absolute", gather: Gather = _identity) -> dict[str, Tensor]:
+    """`vlc_loss` of the global batch, from this rank's columns: scores [C, V_local, T] of every global caption
+    against this rank's videos. `gather` concatenates every rank's tensor along dim 0 with gradients
+    (`vlcmodel.distributed.gather_with_grad`); one process: the identity, and this equals `vlc_loss`.
+
+    Only [C, V_local] final scores, [C, T] sums and one scalar travel; no index is computed on the device.
+    """
+    logits = gather((final_scores(scores, mask) * temperature(logit_scale)).t().contiguous()).t()  # [C, V]
+    ce = contrastive_loss(logits, targets.positive, targets.vids, targets.caps)
+    own = scores[targets.local_caps, targets.local_vids]  # [N_local, T]
+    own_mask = mask[targets.local_vids]
+    if ranking == "relative" and targets.num_videos > 1:
+        weight = mask.to(scores.dtype)  # [V_local, T]
+        sums = gather((scores * weight[None]).sum(1)[None]).sum(0)  # [C, T] over the global batch
+        counts = gather(weight.sum(0)[None]).sum(0)  # [T]
+        mine = weight[targets.local_vids]
+        baseline = (sums[targets.local_caps] - own * mine) / (counts[None] - mine).clamp(min=1.0)
+        own = own - baseline
+    if alpha == 0 or targets.num_positives == 0:
+        rank = own.sum() * 0.0
+    else:
+        valid = own_mask[:, 1:] & own_mask[:, :-1]
+        drops = ((own[:, :-1] - own[:, 1:]).clamp(min=0) * valid).sum()
+        rank = alpha * gather(drops[None]).sum() / targets.num_positives
     return {"loss": ce + rank, "ce": ce.detach(), "rank": rank.detach()}
 
 

@@ -132,7 +132,12 @@ class VideoLanguageCritic(nn.Module):
     def tokenize(self, captions: list[str]) -> dict[str, Tensor]:
         tok = self.tokenizer(list(captions), padding=True, truncation=True, max_length=self.config.max_text_len,
                              return_tensors="pt")
-        return {"input_ids": tok["input_ids"].to(self.device), "attention_mask": tok["attention_mask"].to(self.device)}
+        device = self.device
+        if device.type != "cuda":
+            return {"input_ids": tok["input_ids"].to(device), "attention_mask": tok["attention_mask"].to(device)}
+        both = torch.stack([tok["input_ids"], tok["attention_mask"].to(tok["input_ids"].dtype)]).pin_memory()
+        ids, att = both.to(device, non_blocking=True)  # one pinned copy; the step does not wait for it
+        return {"input_ids": ids, "attention_mask": att}
 
     def encode_text(self, captions: list[str]) -> Tensor:
         """[C] captions -> [C, D] caption features."""
@@ -181,7 +186,13 @@ class VideoLanguageCritic(nn.Module):
         bias = bias[:, None]  # [B, 1, L, L], broadcast over heads
         for block in self.blocks:
             x = block(x, bias)
-        return self.head(self.final_norm(x[:, 1:])).squeeze(-1)
+        return self._head(x[:, 1:])
+
+    def _head(self, x: Tensor) -> Tensor:
+        """final_norm and the score head in fp32, also under bf16 autocast: bf16 scores are spaced ~0.008 near 1,
+        coarser than the neighbouring-step differences the ranking loss compares and than validation's ties."""
+        with torch.autocast(x.device.type, enabled=False):
+            return self.head(self.final_norm(x.float())).squeeze(-1)
 
     def score_matrix(self, text: Tensor, frames: Tensor, mask: Tensor | None = None) -> Tensor:
         """Every caption against every video: text [C, D], frames [V, T, D] -> [C, V, T]."""

@@ -1,14 +1,21 @@
-"""The training objective: critic + loss in one module, so that DDP's gradient sync sees every parameter."""
+"""The training objective: critic + loss in one module, so that DDP's gradient sync sees every parameter.
+
+With several processes the vlc objective is global, as in CLIP: every rank scores its own videos against
+the captions of the whole global batch, and the final scores are all-gathered with gradients, so the
+contrastive negatives are all `world x batch_size` videos (`losses.global_vlc_loss`). LOReL stays per rank.
+"""
 
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 from torch import Tensor, nn
 
 from vlcdata.core.errors import UserError
 from vlcmodel import losses
+from vlcmodel.distributed import gather_objects, gather_with_grad
 from vlcmodel.model import VideoLanguageCritic
-from vlcmodel.validation import caption_targets
+from vlcmodel.targets import batch_targets, caption_targets
 
 
 class Objective(nn.Module):
@@ -23,15 +30,20 @@ class Objective(nn.Module):
         self.critic, self.objective, self.alpha, self.ranking = critic, objective, alpha, ranking
 
     def forward(self, pixels: Tensor, mask: Tensor, captions: list[str | None], success: Tensor) -> dict[str, Tensor]:
-        unique, positive = caption_targets(captions, success)
-        positive = positive.to(pixels.device)
-        text = self.critic.encode_text(unique or [""])  # a dummy caption keeps every parameter in the graph
+        """success: a host tensor (its flags are read on the host, with the captions)."""
         if self.objective == "lorel":
-            return self._lorel(pixels, mask, text, positive, bool(unique))
+            unique, positive = caption_targets(captions, success)
+            text = self.critic.encode_text(unique or [""])
+            return self._lorel(pixels, mask, text, positive.to(pixels.device, non_blocking=True), bool(unique))
+        world = dist.get_world_size() if dist.is_initialized() else 1
+        rank = dist.get_rank() if world > 1 else 0
+        targets = batch_targets(gather_objects((list(captions), success.tolist()), world), rank).to(pixels.device)
+        text = self.critic.encode_text(targets.unique or [""])  # a dummy caption keeps every parameter in the graph
         scores = self.critic.score_matrix(text, self.critic.encode_frames(pixels), mask)
-        if not unique:
+        if not targets.unique:
             return _zero_loss(scores.sum() + self.critic.logit_scale)
-        return losses.vlc_loss(scores, self.critic.logit_scale, mask, positive, self.alpha, self.ranking)
+        return losses.global_vlc_loss(scores, self.critic.logit_scale, mask, targets, self.alpha, self.ranking,
+                                      gather_with_grad)
 
     def _lorel(self, pixels: Tensor, mask: Tensor, text: Tensor, positive: Tensor,
                captioned: bool) -> dict[str, Tensor]:

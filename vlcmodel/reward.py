@@ -17,10 +17,9 @@ normaliser per env), combined as w_vlc * r_t + w_sparse * success_t (defaults 1 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 
@@ -273,34 +272,10 @@ class BatchedVLCReward:
         return self.w_vlc * vlc + self.w_sparse * sparse, scores, vlc
 
 
-class VLCRewardWrapper(gym.Wrapper):
-    """Replaces one environment's reward by w_vlc * normalised (S_t - S_1) + w_sparse * success.
+def __getattr__(name: str) -> Any:
+    """`VLCRewardWrapper` lives in `vlcmodel.reward_wrapper` (it needs gymnasium; the scorers here do not)."""
+    if name == "VLCRewardWrapper":
+        from vlcmodel.reward_wrapper import VLCRewardWrapper
 
-    `render` returns the current camera frame (uint8 HxWx3); the wrapper calls it after reset and after
-    every step. `info` gains `vlc_score` (raw S_t), `vlc_reward` (normalised shifted score) and
-    `sparse_reward`. N envs stepped together use `BatchedVLCReward` directly (`vlcmodel.eval.sac_envs`).
-    """
-
-    def __init__(self, env: gym.Env, critic: Any, caption: str, render: Callable[[], np.ndarray], *,
-                 w_vlc: float = 1.0, w_sparse: float = 50.0, gamma: float = 0.99, normalize: bool = True,
-                 max_steps: int = 1024) -> None:
-        super().__init__(env)
-        self.reward = BatchedVLCReward(critic, caption, 1, w_vlc=w_vlc, w_sparse=w_sparse, gamma=gamma,
-                                       normalize=normalize, max_steps=max_steps)
-        self.render_frame = render
-
-    @property
-    def normalizer(self) -> VectorReturnNormalizer | None:
-        return self.reward.normalizer
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self.reward.reset(self.render_frame()[None])
-        return obs, info
-
-    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        obs, _env_reward, terminated, truncated, info = self.env.step(action)
-        sparse = float(info.get("success", 0.0))
-        reward, score, vlc = self.reward.step(self.render_frame()[None], np.array([sparse]), np.array([terminated]))
-        info = dict(info, vlc_score=float(score[0]), vlc_reward=float(vlc[0]), sparse_reward=sparse)
-        return obs, float(reward[0]), terminated, truncated, info
+        return VLCRewardWrapper
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

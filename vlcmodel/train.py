@@ -8,16 +8,16 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
-from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm import tqdm
 
@@ -26,9 +26,10 @@ from vlcmodel import losses
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic, load_critic
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
-from vlcmodel.distributed import replica_difference, setup_distributed
+from vlcmodel.distributed import Dist, gather_objects, replica_difference, setup_distributed
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
+from vlcmodel.precision import autocast_for, resolve_precision
 from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.rundir import (
     OPT_FILE,
@@ -40,9 +41,11 @@ from vlcmodel.rundir import (
     trim_metrics,
 )
 from vlcmodel.train_config import TrainConfig
-from vlcmodel.validation import collapse_warning, validate
+from vlcmodel.validation import collapse_warning, encode_validation, merge_encoded, validation_metrics
 
 __all__ = ["TrainConfig", "train"]
+
+RNG_FILE = "rng.safetensors"  # every rank's CPU and CUDA generator states, beside optimizer.safetensors
 
 
 def batch_settings(cfg: TrainConfig) -> BatchSettings:
@@ -74,28 +77,102 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
                        batching=batching)
 
 
-def _val_loader(cfg: TrainConfig, image_size: int) -> Any:
+def _val_loader(cfg: TrainConfig, image_size: int, world: int) -> tuple[Any, bool]:
+    """(a factory of this rank's validation loader, whether the ranks split the shards between them).
+
+    With at least as many shards as processes each rank validates its own shards; with fewer, every rank
+    reads them all and encodes every world-th batch (`_strided`)."""
     if not cfg.val_shards:
-        return None
+        return None, False
     urls = expand_shards(cfg.val_shards)
     if not urls:
         raise UserError(f"--val-shards {cfg.val_shards}: no shard matched")
+    split = world > 1 and len(urls) >= world
     stream = ShardStream(urls, StreamSettings(image_size=image_size, train=False, seed=cfg.seed), cfg.batch_size,
-                         repeat=False, split_nodes=False)
-    return lambda: make_loader(stream, min(cfg.workers, len(urls)))
+                         repeat=False, split_nodes=split)
+    per_rank = len(urls) // world if split else len(urls)
+    workers = min(_auto_workers(world) if cfg.workers is None else cfg.workers, per_rank)
+    return (lambda: make_loader(stream, workers)), split
+
+
+def _strided(loader: Any, rank: int, world: int) -> Any:
+    for i, batch in enumerate(loader):
+        if i % world == rank:
+            yield batch
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _auto_workers(world: int) -> int:
+    """The cores left to each process of this node after its own main thread (at most 8 each)."""
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    return max(0, min(8, available_cores() // max(1, local_world) - 1))
 
 
 def _workers_for(cfg: TrainConfig, world: int) -> int:
-    """Every DataLoader worker needs a shard of its own (else batches would stop coming round-robin)."""
-    if cfg.lerobot or cfg.workers <= 0:
-        return max(0, cfg.workers)
+    """--workers, or (None) `_auto_workers`; every DataLoader worker needs a shard of its own (else batches would
+    stop coming round-robin), so never more workers than this rank's shards."""
+    wanted = _auto_workers(world) if cfg.workers is None else cfg.workers
+    if cfg.lerobot or wanted <= 0:
+        return max(0, wanted)
     per_rank = len(expand_shards(cfg.shards or "")) // max(1, world)
-    return max(0, min(cfg.workers, per_rank))
+    return max(0, min(wanted, per_rank))
+
+
+def _rng_states(d: Dist) -> dict[str, torch.Tensor]:
+    """Every rank's generator states (CPU, and CUDA where it trains on CUDA), gathered for rank 0 to save."""
+    mine = (torch.get_rng_state(), torch.cuda.get_rng_state(d.device) if d.device.type == "cuda" else None)
+    out: dict[str, torch.Tensor] = {}
+    for r, (cpu, cuda) in enumerate(gather_objects(mine, d.world)):
+        out[f"rank{r}.torch"] = cpu
+        if cuda is not None:
+            out[f"rank{r}.cuda"] = cuda
+    return out
+
+
+def _restore_rng(ckpt: Path, tensors: dict[str, torch.Tensor], d: Dist) -> None:
+    """This rank's own states where the checkpoint has them (else rank 0's CPU state, as older checkpoints)."""
+    saved = load_file(str(ckpt / RNG_FILE)) if (ckpt / RNG_FILE).is_file() else {}
+    torch.set_rng_state(saved.get(f"rank{d.rank}.torch", tensors["rng.torch"]))
+    if d.device.type == "cuda" and f"rank{d.rank}.cuda" in saved:
+        torch.cuda.set_rng_state(saved[f"rank{d.rank}.cuda"], d.device)
+
+
+def _make_optimizer(critic: nn.Module, cfg: TrainConfig, device: torch.device) -> torch.optim.Optimizer:
+    """AdamW, fused (one kernel for all parameters) where the parameters live on CUDA."""
+    fused = {"fused": True} if device.type == "cuda" else {}
+    return torch.optim.AdamW(param_groups(critic, cfg), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6, **fused)
+
+
+def _validate(critic: nn.Module, cfg: TrainConfig, val_loader: Any, split: bool, d: Dist,
+              autocast: Any) -> dict[str, float]:
+    """Every rank encodes its share of the validation videos; rank 0 merges them and computes the metrics (the
+    others go on to the next collective, which waits only for that: the scoring of cached features)."""
+    loader = val_loader() if split or d.world == 1 else _strided(val_loader(), d.rank, d.world)
+    limit = -(-cfg.val_limit // d.world) if cfg.val_limit and d.world > 1 else cfg.val_limit
+    encoded = encode_validation(critic, loader, d.device, limit, autocast)
+    parts = gather_objects(encoded, d.world)
+    if not d.main:
+        return {}
+    return validation_metrics(critic, merge_encoded(parts, cfg.val_limit), d.device, autocast)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) training; returns the last metrics. Call under torchrun for DDP."""
-    d = setup_distributed()
+    d = setup_distributed(cfg.device)
+    try:
+        return _train(cfg, d)
+    finally:
+        d.shutdown()
+
+
+def _train(cfg: TrainConfig, d: Dist) -> dict[str, Any]:
+    precision = resolve_precision(cfg.precision, d.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
@@ -124,23 +201,21 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[d.local_rank] if d.device.type == "cuda"
                                                     else None)
-    opt = torch.optim.AdamW(param_groups(critic, cfg), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6)
+    opt = _make_optimizer(critic, cfg, d.device)
     start = int(state["step"])
     if start:
         ckpt = existing[-1]
         tensors = load_file(str(ckpt / OPT_FILE))
         load_optimizer(opt, tensors, state["optimizer"])
-        torch.set_rng_state(tensors["rng.torch"])
+        _restore_rng(ckpt, tensors, d)
         if state.get("data", {}).get("world") not in (None, d.world):
             print(f"warning: resumed with {d.world} processes instead of {state['data']['world']}: "
                   "the data stream restarts its position approximately")
     workers = _workers_for(cfg, d.world)
     loader = make_loader(_make_train_stream(cfg, critic.image_size, start, d.world), workers)
-    val_loader = _val_loader(cfg, critic.image_size)
-    use_bf16 = d.device.type == "cuda"
-
-    def autocast() -> Any:
-        return torch.autocast("cuda", dtype=torch.bfloat16) if use_bf16 else nullcontext()
+    val_loader, val_split = _val_loader(cfg, critic.image_size, d.world)
+    autocast = autocast_for(precision, d.device)
+    runtime = {"device": str(d.device), "precision": precision, "world": d.world, "workers": workers}
 
     metrics_path = out / "metrics.jsonl"
     if d.main:
@@ -163,8 +238,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
-            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)), batch["mask"].to(d.device),
-                        batch["caption"], batch["success"])
+            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)),
+                        batch["mask"].to(d.device, non_blocking=True), batch["caption"], batch["success"])
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
@@ -188,8 +263,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             bar.set_postfix(loss=f"{last['loss']:.3f}", samples_per_s=f"{rate:.1f}")
         bar.update(1)
         if val_loader is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+            vm = _validate(critic, cfg, val_loader, val_split, d, autocast)
             if d.main:
-                vm = validate(critic, val_loader(), d.device, cfg.val_limit, autocast)
                 if vm:
                     append_metrics(metrics_path, {"step": step, **vm})
                     last.update(vm)
@@ -201,10 +276,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                         save_best(out, critic, step, vm)
             d.barrier()
         if step % cfg.save_every == 0 or step == cfg.steps or step == stop:
+            rng = _rng_states(d)
             if d.main:
                 state.update(step=step, config=asdict(cfg), train_seconds=trained_before + time.perf_counter() - t0,
-                             data={"batches_per_rank": step, "world": d.world, "workers": workers})
-                save_checkpoint(out, critic, opt, state, cfg.keep)
+                             data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime)
+                saved = save_checkpoint(out, critic, opt, state, cfg.keep)
+                save_file(rng, str(saved / f".{RNG_FILE}.tmp"))
+                os.replace(saved / f".{RNG_FILE}.tmp", saved / RNG_FILE)
             d.barrier()
     bar.close()
     if d.world > 1:

@@ -27,7 +27,7 @@ class TrainConfig:
     weight_decay: float = 0.2
     warmup: int = 100
     grad_clip: float = 1.0
-    workers: int = 2
+    workers: int | None = None  # DataLoader workers per process; None: from the free cores, within the shards
     threads: int | None = None  # torch CPU threads of each training process (None: torch's default)
     shuffle_buffer: int = 256
     batch_sampler: str = "grouped"  # "grouped": G tasks x (S successes + F failures); "random" (vlcmodel.batching)
@@ -45,3 +45,5 @@ class TrainConfig:
     quiet: bool = False
     stop_at: int | None = None  # stop after this step as if interrupted (the schedule still spans `steps`)
     model_overrides: dict[str, Any] = field(default_factory=dict)
+    precision: str = "auto"  # "fp32", "bf16" (autocast; final_norm and the score head stay fp32), "auto": bf16 on CUDA
+    device: str = "auto"  # "auto" (CUDA if there is one), "cpu", "cuda"; under torchrun each process takes its GPU

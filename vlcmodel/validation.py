@@ -27,21 +27,10 @@ from vlcmodel import losses
 from vlcmodel.metrics import auroc
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.preprocess import pixels_from_uint8
+from vlcmodel.targets import caption_targets
 
 COLLAPSE_THRESHOLD = 0.2  # video_dependence below this: the scores hardly depend on the video
 _EPS = 1e-12
-
-
-def caption_targets(captions: list[str | None], success: Tensor) -> tuple[list[str], Tensor]:
-    """Unique captions of captioned successes, and each video's caption index (-1: a negative-only video)."""
-    unique: dict[str, int] = {}
-    positive = []
-    for cap, ok in zip(captions, success.tolist(), strict=True):
-        if cap is not None and ok:
-            positive.append(unique.setdefault(cap, len(unique)))
-        else:
-            positive.append(-1)
-    return list(unique), torch.tensor(positive, dtype=torch.long)
 
 
 def score_spreads(final: Tensor, own_curves: Tensor, own_mask: Tensor) -> dict[str, float]:
@@ -50,12 +39,13 @@ def score_spreads(final: Tensor, own_curves: Tensor, own_mask: Tensor) -> dict[s
     Returns video_spread, time_spread and their ratio video_dependence (see the module docstring).
     """
     video_spread = final.float().std(dim=1, unbiased=False).mean().item() if final.shape[1] > 1 else 0.0
-    spreads = []
-    for curve, m in zip(own_curves.float(), own_mask.bool(), strict=True):
-        valid = curve[m]
-        if valid.numel() > 1:
-            spreads.append(valid.std(unbiased=False).item())
-    time_spread = float(np.mean(spreads)) if spreads else 0.0
+    curves, m = own_curves.float(), own_mask.bool()
+    n = m.sum(1)
+    w = m.to(curves.dtype)
+    mean = (curves * w).sum(1) / n.clamp(min=1)
+    std = (((curves - mean[:, None]) ** 2 * w).sum(1) / n.clamp(min=1)).sqrt()
+    multi = n > 1
+    time_spread = std[multi].mean().item() if bool(multi.any()) else 0.0  # one host copy, not one per video
     ratio = video_spread / time_spread if time_spread > _EPS else (0.0 if video_spread <= _EPS else float("inf"))
     return {"val_video_spread": video_spread, "val_time_spread": time_spread, "val_video_dependence": ratio}
 
@@ -72,55 +62,94 @@ def collapse_warning(metrics: dict[str, float], step: int) -> str | None:
 
 
 @torch.no_grad()
-def validate(critic: VideoLanguageCritic, loader: Any, device: torch.device, limit: int | None,
-             autocast: Any) -> dict[str, float]:
-    """Video->text cross-entropy over the validation captions (model selection), success-vs-failure AUROC,
-    and the collapse check (`score_spreads`).
-
-    Every video's final score is computed against every unique caption; a failure is scored with the
-    caption of its task (taken from the successes of that task) for the AUROC.
-    """
+def encode_validation(critic: VideoLanguageCritic, loader: Any, device: torch.device, limit: int | None,
+                      autocast: Any) -> dict[str, Any]:
+    """This rank's share of the validation videos: frame features (fp32, on the host) and their labels."""
     was_training = critic.training
     critic.eval()
     feats, masks, captions, success, tasks = [], [], [], [], []
     for batch in loader:
         with autocast():
-            feats.append(critic.encode_frames(pixels_from_uint8(batch["frames"].to(device))).float())
-        masks.append(batch["mask"].to(device))
+            feats.append(critic.encode_frames(pixels_from_uint8(batch["frames"].to(device, non_blocking=True))))
+        masks.append(batch["mask"])
         captions += batch["caption"]
         success += batch["success"].tolist()
         tasks += batch["task"]
         if limit and len(captions) >= limit:
             break
     critic.train(was_training)
+    features = torch.cat(feats).float().cpu() if feats else torch.zeros(0)
+    mask = torch.cat(masks).bool() if masks else torch.zeros(0, dtype=torch.bool)
+    return {"features": features, "mask": mask, "caption": captions, "success": success, "task": tasks}
+
+
+def merge_encoded(parts: list[dict[str, Any]], limit: int | None = None) -> dict[str, Any]:
+    """The encoded shares of every rank as one set (the first `limit` videos, rank by rank)."""
+    parts = [p for p in parts if p["caption"]]
+    if not parts:
+        return {"features": torch.zeros(0), "mask": torch.zeros(0, dtype=torch.bool), "caption": [], "success": [],
+                "task": []}
+    out = {"features": torch.cat([p["features"] for p in parts]), "mask": torch.cat([p["mask"] for p in parts]),
+           "caption": [c for p in parts for c in p["caption"]], "success": [s for p in parts for s in p["success"]],
+           "task": [t for p in parts for t in p["task"]]}
+    if limit:
+        out = {k: v[:limit] for k, v in out.items()}
+    return out
+
+
+@torch.no_grad()
+def validation_metrics(critic: VideoLanguageCritic, encoded: dict[str, Any], device: torch.device,
+                       autocast: Any) -> dict[str, float]:
+    """Metrics of encoded validation videos. The temporal pass runs in fp32 (no autocast): validation picks
+    `best/` on these scores, and bf16 would round neighbouring scores together (ties in the AUROC)."""
+    captions, success, tasks = encoded["caption"], encoded["success"], encoded["task"]
     if not captions:
         return {}
-    frames, mask = torch.cat(feats), torch.cat(masks)
-    unique, positive = caption_targets(captions, torch.tensor(success))
+    unique, positive = caption_targets(captions, success)
     if not unique:
         return {"val_videos": float(len(captions))}
-    task_caption = {t: p for t, p in zip(tasks, positive.tolist(), strict=True) if p >= 0}
-    positive = positive.to(device)
-    vids = torch.nonzero(positive >= 0).squeeze(1)
+    was_training = critic.training
+    critic.eval()
+    frames, mask = encoded["features"].to(device), encoded["mask"].to(device)
+    pos = positive.numpy()
+    task_caption = {t: int(p) for t, p in zip(tasks, pos, strict=True) if p >= 0}
+    vids_np = np.flatnonzero(pos >= 0)
+    positive, vids = positive.to(device), torch.from_numpy(vids_np).to(device)
     with autocast():
-        text = critic.encode_text(unique).float()
-        final, own = [], []
-        for v0 in range(0, frames.shape[0], 64):
-            s = critic.score_matrix(text, frames[v0:v0 + 64], mask[v0:v0 + 64]).float()
-            final.append(losses.final_scores(s, mask[v0:v0 + 64]))
-            chunk = vids[(vids >= v0) & (vids < v0 + 64)]
-            own.append(s[positive[chunk], chunk - v0])
+        text = critic.encode_text(unique)
+    text = text.float()
+    final, own = [], []
+    for v0 in range(0, frames.shape[0], 64):
+        s = critic.score_matrix(text, frames[v0:v0 + 64], mask[v0:v0 + 64]).float()
+        final.append(losses.final_scores(s, mask[v0:v0 + 64]))
+        chunk = vids_np[(vids_np >= v0) & (vids_np < v0 + 64)]
+        chunk_t = torch.from_numpy(chunk).to(device)
+        own.append(s[positive[chunk_t], chunk_t - v0])
+    critic.train(was_training)
     final_scores = torch.cat(final, 1)  # [C, V]
     logits = final_scores * losses.temperature(critic.logit_scale.float())
     caps = positive[vids]
-    ce = torch.nn.functional.cross_entropy(logits[:, vids].t(), caps).item()
-    acc = (logits[:, vids].argmax(0) == caps).float().mean().item()
-    metrics = {"val_v2t_ce": ce, "val_v2t_acc": acc, "val_videos": float(len(captions)),
+    ce = torch.nn.functional.cross_entropy(logits[:, vids].t(), caps)
+    acc = (logits[:, vids].argmax(0) == caps).float().mean()
+    labelled = [(task_caption[t], v, bool(ok)) for v, (t, ok) in enumerate(zip(tasks, success, strict=True))
+                if t in task_caption]
+    picked = final_scores[[c for c, _, _ in labelled], [v for _, v, _ in labelled]].cpu().numpy()  # one copy
+    metrics = {"val_v2t_ce": ce.item(), "val_v2t_acc": acc.item(), "val_videos": float(len(captions)),
                "val_captions": float(len(unique))}
     metrics.update(score_spreads(final_scores, torch.cat(own), mask[vids]))
-    labelled = [(final_scores[task_caption[t], v].item(), ok)
-                for v, (t, ok) in enumerate(zip(tasks, success, strict=True)) if t in task_caption]
-    scores_, labels = [s for s, _ in labelled], [bool(ok) for _, ok in labelled]
-    if any(labels) and not all(labels):
-        metrics["val_auroc"] = auroc(np.asarray(scores_), np.asarray(labels))
+    labels = np.asarray([ok for _, _, ok in labelled], dtype=bool)
+    if labels.any() and not labels.all():
+        metrics["val_auroc"] = auroc(picked.astype(np.float64), labels)
     return metrics
+
+
+def validate(critic: VideoLanguageCritic, loader: Any, device: torch.device, limit: int | None,
+             autocast: Any) -> dict[str, float]:
+    """Video->text cross-entropy over the validation captions (model selection), success-vs-failure AUROC,
+    and the collapse check (`score_spreads`), in one process.
+
+    Every video's final score is computed against every unique caption; a failure is scored with the
+    caption of its task (taken from the successes of that task) for the AUROC. The trainer with several
+    processes encodes a share of the videos on every rank and merges them (`merge_encoded`) instead.
+    """
+    return validation_metrics(critic, encode_validation(critic, loader, device, limit, autocast), device, autocast)
