@@ -32,7 +32,8 @@ def train(
     weight_decay: float = typer.Option(0.2, "--weight-decay"),
     warmup: int = typer.Option(100, "--warmup", min=0),
     grad_clip: float = typer.Option(1.0, "--grad-clip"),
-    workers: int = typer.Option(2, "--workers", min=0, help="DataLoader workers per process (spawned)."),
+    workers: int = typer.Option(None, "--workers", min=0, help="DataLoader workers per process (spawned); default: "
+                                "the free cores of each process, at most its shards."),
     threads: int = typer.Option(None, "--threads", min=1, help="torch CPU threads per process (on a small CPU, "
                                 "1 thread per process plus 1 data worker avoids oversubscription)."),
     shuffle_buffer: int = typer.Option(256, "--shuffle-buffer", min=0),
@@ -52,6 +53,8 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue from the last checkpoint in --out."),
     log_keys: bool = typer.Option(False, "--log-keys", help="Write the keys each rank trained on."),
     quiet: bool = typer.Option(False, "--quiet"),
+    precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda (torchrun: each process its GPU)."),
 ) -> None:
     """Train the Video-Language Critic on streamed WebDataset shards (or a LeRobot dataset).
 
@@ -82,7 +85,7 @@ def train(
                       group_successes=group_successes, group_failures=group_failures, augment=augment, seed=seed,
                       save_every=save_every,
                       val_every=val_every, val_limit=val_limit, log_every=log_every, keep=keep, resume=resume,
-                      log_keys=log_keys, quiet=quiet)
+                      log_keys=log_keys, quiet=quiet, precision=precision, device=device)
     last = run(cfg)
     if last and not quiet:
         import os
