@@ -10,6 +10,7 @@ per-frame features. This module knows tensors, not files (see `vlcmodel.checkpoi
 from __future__ import annotations
 
 import math
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -123,6 +124,22 @@ class VideoLanguageCritic(nn.Module):
         nn.init.normal_(self.head.weight, std=float(config.head_init_std))
         nn.init.zeros_(self.head.bias)
         self.logit_scale = nn.Parameter(torch.tensor(float(config.init_logit_scale)))
+        self.compute_dtype: torch.dtype | None = None  # set_precision; None: fp32, or whatever autocast is active
+
+    def set_precision(self, precision: str) -> VideoLanguageCritic:
+        """"bf16": every forward runs under bf16 autocast (the head stays fp32); "fp32": no autocast of its own.
+
+        What `vlcmodel score`, the evaluations and the RL reward use (`vlcmodel.precision`); the trainer
+        autocasts around the whole step instead."""
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision {precision!r}: fp32 or bf16")
+        self.compute_dtype = torch.bfloat16 if precision == "bf16" else None
+        return self
+
+    def _autocast(self) -> AbstractContextManager:
+        if self.compute_dtype is None:
+            return nullcontext()
+        return torch.autocast(self.device.type, dtype=self.compute_dtype)
 
     # -- encoders ---------------------------------------------------------------------------------
     @property
@@ -142,14 +159,16 @@ class VideoLanguageCritic(nn.Module):
     def encode_text(self, captions: list[str]) -> Tensor:
         """[C] captions -> [C, D] caption features."""
         tok = self.tokenize(captions)
-        if self.config.text_kind == "clip":
-            return self.text(**tok).text_embeds
-        return self.text(**tok)
+        with self._autocast():
+            if self.config.text_kind == "clip":
+                return self.text(**tok).text_embeds
+            return self.text(**tok)
 
     def encode_frames(self, pixels: Tensor) -> Tensor:
         """[B, T, 3, S, S] normalised pixels -> [B, T, D] frame features (frames are independent)."""
         b, t = pixels.shape[:2]
-        feats = frame_features(self.vision, pixels.reshape(b * t, *pixels.shape[2:]))
+        with self._autocast():
+            feats = frame_features(self.vision, pixels.reshape(b * t, *pixels.shape[2:]))
         return feats.reshape(b, t, -1)
 
     # -- temporal part ----------------------------------------------------------------------------
@@ -163,6 +182,11 @@ class VideoLanguageCritic(nn.Module):
         b, t, d = frames.shape
         if t > self.config.max_frames:
             raise ValueError(f"{t} frames > max_frames {self.config.max_frames}")
+        with self._autocast():
+            return self._score_conditioned(text, frames, mask)
+
+    def _score_conditioned(self, text: Tensor, frames: Tensor, mask: Tensor | None) -> Tensor:
+        b, t, d = frames.shape
         if self.config.frame_conditioning == "first_last":
             pairs = torch.stack([frames[:, :1].expand(b, t, d), frames], dim=2).reshape(b * t, 2, d)
             rows_text = text[:, None, :].expand(b, t, text.shape[-1]).reshape(b * t, -1)

@@ -18,7 +18,8 @@ def score(
     limit: int = typer.Option(4, "--limit", min=1, help="Episodes scored from --shards."),
     plot: str = typer.Option(None, "--plot", help="Write a PNG plot of the scores here."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON line per episode."),
-    device: str = typer.Option("cpu", "--device"),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA if there is one), cpu or cuda[:N]."),
+    precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
 ) -> None:
     """Print the critic's score S(v_1:t, c) at every sampled time step.
 
@@ -29,13 +30,16 @@ def score(
       vlcmodel score --critic runs/mw40/best --video episode.mp4 --caption "Open a drawer"
     """
     from vlcmodel.checkpoint import load_critic
+    from vlcmodel.distributed import resolve_device
+    from vlcmodel.precision import resolve_precision
     from vlcmodel.score import iter_shard_episodes, plot_scores, score_stored, score_video
 
     if bool(shards) == bool(video):
         raise UserError("give exactly one of --shards and --video")
     if video and not caption:
         raise UserError("--video needs --caption")
-    model = load_critic(critic, device=device)
+    dev = resolve_device(device)
+    model = load_critic(critic, device=dev).set_precision(resolve_precision(precision, dev))
     results = [score_video(model, video, caption)] if video else score_stored(
         model, iter_shard_episodes(shards), limit, caption)
     for r in results:

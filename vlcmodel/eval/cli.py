@@ -28,14 +28,20 @@ def _device(name: str) -> str:
     return name
 
 
-def _load_critic(path: str | None, device: str):
+def _precision_of(model: Any) -> str:
+    return "bf16" if model.compute_dtype is not None else "fp32"
+
+
+def _load_critic(path: str | None, device: str, precision: str = "fp32"):
     from vlcmodel.checkpoint import load_critic
+    from vlcmodel.precision import resolve_precision
 
     if not path:
         raise UserError("--critic DIR is required")
     if not (Path(path) / "config.json").is_file():
         raise UserError(f"--critic {path}: not a critic directory (no config.json; e.g. runs/x/best)")
-    return load_critic(path, device=device).eval()
+    model = load_critic(path, device=device).eval()
+    return model.set_precision(resolve_precision(precision, model.device))
 
 
 def _seeds(spec: str) -> list[int]:
@@ -145,6 +151,7 @@ def rank(
     name: str = typer.Option("VLC", "--name", help="Row label of the table."),
     out: Path = typer.Option(None, "--out", help="Write the rows and mean as JSON here (+ .md table)."),
     device: str = typer.Option("auto", "--device"),
+    precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """The paper's model-based experiment: accuracy of scoring the successful run highest out of 1 + 5.
@@ -166,7 +173,7 @@ def rank(
     from vlcmodel.eval.envs import resolve_tasks
     from vlcmodel.eval.rank import columns_for, evaluate_column, format_table, mean_accuracy
 
-    model = _load_critic(critic, _device(device))
+    model = _load_critic(critic, _device(device), precision)
     cols = columns_for(resolve_tasks(tasks))
     bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
     pairs = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
@@ -179,6 +186,7 @@ def rank(
     print(table)
     if out is not None:
         result = {"critic": critic, "inits": inits, "failures": failures, "rows": rows, "mean": mean_accuracy(rows),
+                  "device": str(model.device), "precision": _precision_of(model),
                   "baselines": {"motion": {"rows": motion, "mean": mean_accuracy(motion)}, "chance": chance}}
         if paper is not None:
             result["paper"] = paper
@@ -195,6 +203,7 @@ def offline(
     limit: int = typer.Option(None, "--limit", min=1, help="At most this many episodes."),
     name: str = typer.Option("VLC", "--name", help="Column label of the critic in the table."),
     device: str = typer.Option("auto", "--device"),
+    precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Offline metrics: success-vs-failure AUROC, caption retrieval R@1, monotonicity, group accuracy.
@@ -215,12 +224,13 @@ def offline(
     from vlcmodel.eval.offline import encode_episodes, format_table, offline_metrics
     from vlcmodel.score import iter_shard_episodes
 
-    model = _load_critic(critic, _device(device))
+    model = _load_critic(critic, _device(device), precision)
     bar = tqdm(desc="encode", disable=quiet, unit="episode")
     videos = encode_episodes(model, iter_shard_episodes(shards), limit=limit, progress=bar)
     bar.close()
     result = offline_metrics(model, videos)
     result["critic"], result["shards"] = critic, shards
+    result["device"], result["precision"] = str(model.device), _precision_of(model)
     print(format_table(result, name))
     if out is not None:
         atomic_write_json(out, result)
@@ -236,6 +246,7 @@ def curves(
     resolution: int = typer.Option(None, "--resolution", help="Render size (default: the critic's input size)."),
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),
+    precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
 ) -> None:
     """Reward over time of a successful and unsuccessful episode (offset so r_1 = 0, scaled to the success peak).
 
@@ -250,10 +261,11 @@ def curves(
     from vlcmodel.eval.plots import plot_reward_curves
 
     caption_for(task)
-    model = _load_critic(critic, _device(device))
+    model = _load_critic(critic, _device(device), precision)
     episodes = reward_curves(model, task, resolution=resolution or model.image_size, failures=failures, seed=seed)
     plot_reward_curves(episodes, out, title=f"{task}: {caption_for(task)}")
-    atomic_write_json(out.with_suffix(".json"), {"task": task, "critic": critic, "episodes": episodes})
+    atomic_write_json(out.with_suffix(".json"), {"task": task, "critic": critic, "episodes": episodes,
+                                                  "device": str(model.device), "precision": _precision_of(model)})
     for ep in episodes:
         print(f"{ep['label']}: final reward {ep['normalized'][-1]:+.2f} (x success peak), {len(ep['rewards'])} steps")
     print(f"wrote {out}")

@@ -60,6 +60,8 @@ class RunConfig:
     num_envs: int = setting(1, "Training envs stepped together (one batched critic call and one policy call "
                             "for all); --steps, --eval-every, --checkpoint-every count transitions of all envs.",
                             min=1)
+    precision: str = setting("auto", "The critic's reward in fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU); "
+                             "SAC's own networks stay fp32.")
     async_envs: bool = setting(False, "Step and render each training env in its own process (gymnasium "
                                "AsyncVectorEnv): pays with a free CPU core per env; same results.")
 
@@ -72,6 +74,7 @@ class RunConfig:
         d.pop("steps")
         d.pop("log_every")
         d.pop("async_envs")
+        d.pop("precision")  # how the reward is computed, like the device
         d["sac"].pop("update_mode")
         if d["num_envs"] == 1:
             d.pop("num_envs")

@@ -111,9 +111,11 @@ class TrainEnvs:
         self.num_scenes = NUM_SCENES
         if vlc:
             from vlcmodel.checkpoint import load_critic
+            from vlcmodel.precision import resolve_precision
             from vlcmodel.reward import BatchedVLCReward
 
             critic = load_critic(cfg.critic, device=str(device)).eval()
+            critic.set_precision(resolve_precision(cfg.precision, critic.device))
             caption = cfg.caption or caption_for(cfg.task)
             self.reward = BatchedVLCReward(critic, caption, self.num_envs, w_vlc=cfg.w_vlc, w_sparse=cfg.w_sparse,
                                            gamma=cfg.sac.gamma, max_steps=cfg.episode_steps + 1)
