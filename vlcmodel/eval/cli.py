@@ -29,19 +29,27 @@ def _device(name: str) -> str:
 
 
 def _precision_of(model: Any) -> str:
-    return "bf16" if model.compute_dtype is not None else "fp32"
+    return "bf16" if getattr(model, "compute_dtype", None) is not None else "fp32"
 
 
-def _load_critic(path: str | None, device: str, precision: str = "fp32"):
-    from vlcmodel.checkpoint import load_critic
+def _with_precision(model: Any, precision: str) -> Any:
+    """--precision on a loaded critic (`VideoLanguageCritic.set_precision`; auto: bf16 on CUDA)."""
+    import torch
+
     from vlcmodel.precision import resolve_precision
+
+    resolved = resolve_precision(precision, getattr(model, "device", None) or torch.device("cpu"))
+    return model.set_precision(resolved) if hasattr(model, "set_precision") else model
+
+
+def _load_critic(path: str | None, device: str):
+    from vlcmodel.checkpoint import load_critic
 
     if not path:
         raise UserError("--critic DIR is required")
     if not (Path(path) / "config.json").is_file():
         raise UserError(f"--critic {path}: not a critic directory (no config.json; e.g. runs/x/best)")
-    model = load_critic(path, device=device).eval()
-    return model.set_precision(resolve_precision(precision, model.device))
+    return load_critic(path, device=device).eval()
 
 
 def _seeds(spec: str) -> list[int]:
@@ -173,7 +181,7 @@ def rank(
     from vlcmodel.eval.envs import resolve_tasks
     from vlcmodel.eval.rank import columns_for, evaluate_column, format_table, mean_accuracy
 
-    model = _load_critic(critic, _device(device), precision)
+    model = _with_precision(_load_critic(critic, _device(device)), precision)
     cols = columns_for(resolve_tasks(tasks))
     bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
     pairs = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
@@ -224,7 +232,7 @@ def offline(
     from vlcmodel.eval.offline import encode_episodes, format_table, offline_metrics
     from vlcmodel.score import iter_shard_episodes
 
-    model = _load_critic(critic, _device(device), precision)
+    model = _with_precision(_load_critic(critic, _device(device)), precision)
     bar = tqdm(desc="encode", disable=quiet, unit="episode")
     videos = encode_episodes(model, iter_shard_episodes(shards), limit=limit, progress=bar)
     bar.close()
@@ -261,7 +269,7 @@ def curves(
     from vlcmodel.eval.plots import plot_reward_curves
 
     caption_for(task)
-    model = _load_critic(critic, _device(device), precision)
+    model = _with_precision(_load_critic(critic, _device(device)), precision)
     episodes = reward_curves(model, task, resolution=resolution or model.image_size, failures=failures, seed=seed)
     plot_reward_curves(episodes, out, title=f"{task}: {caption_for(task)}")
     atomic_write_json(out.with_suffix(".json"), {"task": task, "critic": critic, "episodes": episodes,
