@@ -37,6 +37,7 @@ def main() -> None:
     ap.add_argument("--critic", default=None, help="a critic directory instead of --clip")
     ap.add_argument("--batch", type=int, default=1, help="envs scored together per step")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--precision", default="fp32", help="fp32 or bf16 (the critic's own autocast; head in fp32)")
     add_threads_option(ap)
     args = ap.parse_args()
     apply_threads(args)
@@ -46,6 +47,7 @@ def main() -> None:
     else:
         critic = build_critic(args.clip).eval().to(args.device)
         torch.nn.init.normal_(critic.head.weight, std=0.05)  # a new head is zero: nonzero scores make the check real
+    critic.set_precision(args.precision)
     caption, b, size = "Open the drawer", args.batch, critic.image_size
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(steps, b, size, size, 3), dtype=np.uint8)  # [step, env, ...]
@@ -77,6 +79,7 @@ def main() -> None:
     ms_ours, ms_base = 1000 * float(np.median(ours)), 1000 * float(np.median(base))
     name = args.critic or args.clip
     print(f"critic: {name} (image {size}px, embed {critic.config.embed_dim}), device {args.device}, "
+          f"precision {args.precision}, "
           f"torch threads {torch.get_num_threads()}, episode of {steps} steps, {b} env(s) per step")
     print(f"incremental (encode the {b} new frame(s) + temporal transformer, one call each): {ms_ours:.2f} ms/step "
           f"(median; {ms_ours / b:.2f} ms per env step)")
