@@ -60,7 +60,7 @@ def synthetic_batch(batch: int, frames: int, size: int) -> dict[str, Any]:
 
     g = torch.Generator().manual_seed(0)
     captions = [f"task number {i // 4}" if i % 4 < 2 else None for i in range(batch)]
-    return {"frames": torch.randint(0, 256, (batch, frames, 3, size, size), dtype=torch.uint8, generator=g),
+    return {"frames": torch.randint(0, 256, (batch, frames, size, size, 3), dtype=torch.uint8, generator=g),
             "mask": torch.ones(batch, frames, dtype=torch.bool), "caption": captions,
             "success": torch.tensor([i % 4 < 2 for i in range(batch)])}
 
@@ -87,7 +87,7 @@ def cmd_train_bench(args: argparse.Namespace) -> int:
     objective = Objective(critic, "vlc", 33.0).to(dev)
     opt = _make_optimizer(critic, TrainConfig(out="unused"), dev)
     batch = synthetic_batch(args.batch, args.frames, critic.image_size)
-    frames = batch["frames"].pin_memory() if dev.type == "cuda" else batch["frames"]
+    frames = batch["frames"].pin_memory() if dev.type == "cuda" else batch["frames"]  # [B, T, S, S, 3] as loaded
     autocast = autocast_for(precision, dev)
 
     def sync() -> None:
@@ -167,8 +167,12 @@ def cmd_torchrun(args: argparse.Namespace) -> int:
     """torchrun with 1 process (nccl on CUDA, gloo on the CPU): 4 steps cut at step 2, then resumed."""
     out = Path(args.runs) / "ddp"
     base = _tiny_train(args.data, str(out), args.device, "--nproc-per-node", "1")
+    help_text = subprocess.run([sys.executable, "-m", "vlcmodel", "train", "--help"], cwd=ROOT, capture_output=True,
+                               text=True).stdout
+    # cut at step 2: --stop-at where the CLI has it (TrainConfig.stop_at), else a 2-step run resumed to 4 steps
+    first = ["--stop-at", "2"] if "--stop-at" in help_text else ["--steps", "2"]
     t0 = time.perf_counter()
-    for extra in (["--stop-at", "2"], ["--resume"]):
+    for extra in (first, ["--resume"]):
         print("$ " + " ".join(base + extra), flush=True)
         rc = subprocess.run(base + extra, cwd=ROOT).returncode
         if rc:
@@ -257,8 +261,9 @@ def cmd_summary(args: argparse.Namespace) -> int:
     rows = [json.loads(ln) for ln in (out / "summary.jsonl").read_text().splitlines() if ln.strip()]
     md = ["| part | status | s | numbers |", "| --- | --- | --- | --- |"]
     for r in rows:
-        nums = "; ".join(", ".join(f"{k}={v}" for k, v in res.items() if k != "part") for res in r["results"])
-        nums = nums or "; ".join(r["lines"][-3:])
+        nums = "; ".join(", ".join(f"{k}={v}" for k, v in res.items() if k != "part" and v is not None)
+                         for res in r["results"])
+        nums = "; ".join(x for x in [nums, *r["lines"][-2:]] if x)
         md.append(f"| {r['part']} | {r['status']} | {r['seconds']:.0f} | {nums.replace('|', '/')} |")
     failed = [r["part"] for r in rows if r["status"] != "ok"]
     md.append("")

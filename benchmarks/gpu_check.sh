@@ -3,6 +3,7 @@
 #
 #   benchmarks/gpu_check.sh                # on the GPU machine; results under $OUT (or ./gpu-check-out)
 #   benchmarks/gpu_check.sh --cpu-smoke    # here: every part tiny on the CPU (checks the script end to end)
+#   VLC_CHECK_ONLY="train_bf16 reward_b1" benchmarks/gpu_check.sh   # only these parts (a rerun)
 #
 # Needs the wheelhouse (benchmarks/build_device_wheelhouse.sh, run here first): .whl/ and .gl/, carried by the
 # device tool (README, "Running on a GPU"). Every part is time-boxed (gpu_check.py part) and the whole check
@@ -16,7 +17,7 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --cpu-smoke) smoke=1 ;;
     --budget) budget=$2; shift ;;
-    -h|--help) sed -n 2,11p "$0"; exit 0 ;;
+    -h|--help) sed -n 2,12p "$0"; exit 0 ;;
     *) echo "error: unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
   shift
@@ -32,6 +33,7 @@ deadline=$((SECONDS + budget))
 # --- what the machine lacks: wheels, the weights-free MiniLM tokenizer, the GL loaders --------------------
 if [ -d .whl/minilm-tokenizer ]; then export VLC_MINILM_TOKENIZER=$PWD/.whl/minilm-tokenizer; fi
 if [ "$smoke" = 0 ]; then
+  PYTHONPATH=$PWD "$py" benchmarks/gpu_check.py env || exit $?  # no CUDA: says so and exits 3, before anything
   if ls .whl/*.whl >/dev/null 2>&1; then
     "$py" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/vlc-site \
       .whl/*.whl || { echo "error: installing .whl/*.whl failed" >&2; exit 1; }
@@ -48,7 +50,6 @@ if [ "$smoke" = 0 ]; then
   if [ -f /usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json ]; then
     export __EGL_VENDOR_LIBRARY_FILENAMES=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
   fi
-  "$py" benchmarks/gpu_check.py env || exit $?  # no CUDA: says so, exits non-zero
   dev=cuda
 else
   export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} CUDA_VISIBLE_DEVICES=
@@ -60,6 +61,7 @@ fi
 part() {  # part NAME BOX -- command...: time-boxed, skipped once the deadline is near
   local name=$1 box=$2
   shift 2
+  if [ -n "${VLC_CHECK_ONLY:-}" ] && [[ " $VLC_CHECK_ONLY " != *" $name "* ]]; then return; fi
   local left=$((deadline - SECONDS))
   if [ "$left" -lt 15 ]; then
     echo "{\"part\": \"$name\", \"status\": \"skipped (deadline)\", \"seconds\": 0, \"results\": [], \"lines\": []}" \

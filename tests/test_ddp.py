@@ -218,3 +218,61 @@ def test_reward_scorers_import_no_gymnasium():
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_cpu_env(), capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_gpu_check_without_cuda_says_so_and_exits_non_zero(tmp_path):
+    proc = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_check.sh")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120, env=_cpu_env(PYTHON=sys.executable, OUT=str(tmp_path)))
+    assert proc.returncode == 3
+    assert "error: no CUDA device here" in proc.stderr
+
+
+@pytest.mark.gpu
+def test_loss_and_temporal_pass_on_cuda_need_no_host_sync():
+    """Targets built on the host and sent once: the scores and the loss of a step run without a device->host wait."""
+    from vlcmodel import losses
+    from vlcmodel.checkpoint import build_critic
+    from vlcmodel.targets import batch_targets
+
+    critic = build_critic("tiny", image_size=32, max_frames=4).cuda()
+    batch = global_batch()
+    text, frames = torch.randn(3, 64, device="cuda"), torch.randn(8, 4, 64, device="cuda")
+    mask = batch["mask"].cuda()
+    critic.score_matrix(text, frames, mask)  # warm-up (lazy CUDA initialisation may sync)
+    targets = batch_targets([(batch["caption"], batch["success"].tolist())])
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        t = targets.to(torch.device("cuda"))
+        with torch.autocast("cuda", dtype=torch.bfloat16):
+            scores = critic.score_matrix(text, frames, mask)
+            out = losses.global_vlc_loss(scores, critic.logit_scale, mask, t, 5.0, "relative")
+        out["loss"].backward()
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    assert scores.dtype == torch.float32  # the head ran in fp32 under bf16 autocast
+    cpu = losses.global_vlc_loss(scores.detach().cpu(), critic.logit_scale.detach().cpu(), mask.cpu(), targets, 5.0,
+                                 "relative")
+    torch.testing.assert_close(out["loss"].detach().cpu(), cpu["loss"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.gpu
+def test_saving_a_cuda_critic_leaves_it_on_the_gpu(tmp_path):
+    from vlcmodel.checkpoint import build_critic, load_critic, save_critic
+
+    critic = build_critic("tiny", image_size=32).cuda()
+    before = {n: p.data_ptr() for n, p in critic.named_parameters()}
+    save_critic(critic, tmp_path / "c")
+    assert {n: p.data_ptr() for n, p in critic.named_parameters()} == before  # not moved to the host and back
+    loaded = load_critic(tmp_path / "c", device="cuda")
+    for name, t in critic.state_dict().items():
+        torch.testing.assert_close(loaded.state_dict()[name], t, msg=name)
+
+
+@pytest.mark.gpu
+def test_fused_adamw_on_cuda():
+    from vlcmodel.checkpoint import build_critic
+    from vlcmodel.train import _make_optimizer
+
+    critic = build_critic("tiny", image_size=32).cuda()
+    opt = _make_optimizer(critic, TrainConfig(out="x"), torch.device("cuda"))
+    assert all(g["fused"] for g in opt.param_groups)
