@@ -33,6 +33,7 @@ class Dist:
     world: int = 1
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
+    owns_group: bool = False  # this process group was started here (and is ended by `shutdown`)
 
     @property
     def main(self) -> bool:
@@ -44,7 +45,7 @@ class Dist:
 
     def shutdown(self) -> None:
         """End the process group this process started (torchrun's processes then exit cleanly)."""
-        if self.world > 1 and dist.is_initialized():
+        if self.owns_group and dist.is_initialized():
             dist.destroy_process_group()
 
 
@@ -83,9 +84,10 @@ def setup_distributed(device: str | None = "auto") -> Dist:
                             f"torchrun with --nproc-per-node {visible} or less, or train on the CPU with "
                             "--device cpu")
         torch.cuda.set_device(local)
-    if not dist.is_initialized():
+    owns = not dist.is_initialized()
+    if owns:
         dist.init_process_group("nccl" if use_cuda else "gloo", timeout=COLLECTIVE_TIMEOUT)
-    return Dist(rank, world, local, torch.device(f"cuda:{local}" if use_cuda else "cpu"))
+    return Dist(rank, world, local, torch.device(f"cuda:{local}" if use_cuda else "cpu"), owns)
 
 
 class _GatherWithGrad(torch.autograd.Function):

@@ -155,11 +155,16 @@ def _validate(critic: nn.Module, cfg: TrainConfig, val_loader: Any, split: bool,
     others go on to the next collective, which waits only for that: the scoring of cached features)."""
     loader = val_loader() if split or d.world == 1 else _strided(val_loader(), d.rank, d.world)
     limit = -(-cfg.val_limit // d.world) if cfg.val_limit and d.world > 1 else cfg.val_limit
+    t0 = time.perf_counter()
     encoded = encode_validation(critic, loader, d.device, limit, autocast)
     parts = gather_objects(encoded, d.world)
     if not d.main:
         return {}
-    return validation_metrics(critic, merge_encoded(parts, cfg.val_limit), d.device, autocast)
+    t1 = time.perf_counter()
+    metrics = validation_metrics(critic, merge_encoded(parts, cfg.val_limit), d.device, autocast)
+    if metrics:  # val_metrics_seconds: what the other ranks wait for (with the saving of best/)
+        metrics.update(val_encode_seconds=t1 - t0, val_metrics_seconds=time.perf_counter() - t1)
+    return metrics
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
