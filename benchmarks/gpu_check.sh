@@ -94,6 +94,8 @@ else
 fi
 
 # --- the parts, most important first ------------------------------------------------------------------------
+# every module our code paths and the carried wheels import is on the machine or carried
+part import_audit 40 -- "$py" benchmarks/gpu_check.py import-audit
 part train_fp32 60 -- "$py" benchmarks/gpu_check.py train-bench --name train_fp32 --precision fp32 "${tb[@]}"
 part train_bf16 50 -- "$py" benchmarks/gpu_check.py train-bench --name train_bf16 --precision bf16 "${tb[@]}"
 "$py" benchmarks/gpu_check.py toy-shards --out "$data" "${shards[@]}"
