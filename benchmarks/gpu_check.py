@@ -341,7 +341,7 @@ def cmd_part(args: argparse.Namespace) -> int:
     text = log.read_text(errors="replace")
     seconds = round(time.perf_counter() - t0, 1)
     lines = [ln.strip() for ln in text.splitlines() if any(k in ln for k in KEY_PHRASES)
-             and not ln.startswith(RESULT)][-args.keep_lines:]
+             and not ln.startswith(RESULT) and not ln.lstrip().startswith("train:")][-args.keep_lines:]  # no bars
     row = {"part": args.name, "status": status, "seconds": seconds, "results": _result_lines(text), "lines": lines}
     with open(out / "summary.jsonl", "a") as fh:
         fh.write(json.dumps(row) + "\n")
@@ -362,7 +362,7 @@ def cmd_summary(args: argparse.Namespace) -> int:
     for r in rows:
         nums = "; ".join(", ".join(f"{k}={v}" for k, v in res.items() if k != "part" and v is not None)
                          for res in r["results"])
-        nums = "; ".join(x for x in [nums, *r["lines"][-2:]] if x)
+        nums = "; ".join(x for x in [nums, *r["lines"][-3:]] if x)
         md.append(f"| {r['part']} | {r['status']} | {r['seconds']:.0f} | {nums.replace('|', '/')} |")
     failed = [r["part"] for r in rows if r["status"] != "ok"]
     md.append("")

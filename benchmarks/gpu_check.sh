@@ -12,10 +12,11 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 smoke=0
-budget=${VLC_CHECK_SECONDS:-470}
+budget=${VLC_CHECK_SECONDS:-}
+scale=1  # time boxes are sized for the GPU; the CPU smoke (a shared 2-core machine) gets 3x
 while [ $# -gt 0 ]; do
   case "$1" in
-    --cpu-smoke) smoke=1 ;;
+    --cpu-smoke) smoke=1; scale=3 ;;
     --budget) budget=$2; shift ;;
     -h|--help) sed -n 2,12p "$0"; exit 0 ;;
     *) echo "error: unknown option $1 (see --help)" >&2; exit 2 ;;
@@ -28,6 +29,7 @@ rm -rf "$logs"
 mkdir -p "$out" "$logs"
 py=${PYTHON:-python3}
 export PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1 TOKENIZERS_PARALLELISM=false MUJOCO_GL=egl PYOPENGL_PLATFORM=egl
+[ -z "$budget" ] && budget=$((smoke == 1 ? 1800 : 470))
 deadline=$((SECONDS + budget))
 
 # --- what the machine lacks: wheels, the weights-free MiniLM tokenizer, the GL loaders --------------------
@@ -59,7 +61,7 @@ fi
 [ -d .whl ] && du -sb .whl .gl 2>/dev/null | awk '{printf "carried: %s %.1f MB\n", $2, $1 / 1e6}'
 
 part() {  # part NAME BOX -- command...: time-boxed, skipped once the deadline is near
-  local name=$1 box=$2
+  local name=$1 box=$(($2 * scale))
   shift 2
   if [ -n "${VLC_CHECK_ONLY:-}" ] && [[ " $VLC_CHECK_ONLY " != *" $name "* ]]; then return; fi
   local left=$((deadline - SECONDS))
