@@ -32,7 +32,7 @@ pkgs=("${base[@]}")
 [ "$envs" = 1 ] && pkgs+=("${sim[@]}")
 
 mkdir -p .whl
-grep -qx '/.whl/' .gitignore || echo '/.whl/' >>.git/info/exclude
+grep -qx '/.whl/' .gitignore || echo '/.whl/' >>"$(git rev-parse --git-path info/exclude)"
 rm -f .whl/*.whl
 for p in "${pkgs[@]}"; do
   "$py" -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
@@ -55,7 +55,7 @@ done
 if [ "$envs" = 1 ]; then
   # the device README's recipe: amd64 packages of the loaders, unpacked on the machine with dpkg -x
   mkdir -p .gl /tmp/amd64/partial
-  grep -qx '/.gl/' .gitignore || echo '/.gl/' >>.git/info/exclude
+  grep -qx '/.gl/' .gitignore || echo '/.gl/' >>"$(git rev-parse --git-path info/exclude)"
   o=(-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64)
   if ! ls .gl/*.deb >/dev/null 2>&1; then
     apt-get "${o[@]}" update -qq >/dev/null
