@@ -106,7 +106,8 @@ def checkpoint_dirs(out: Path) -> list[Path]:
 
 
 def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Optimizer, state: dict[str, Any],
-                    keep: int) -> Path:
+                    keep: int, rng: dict[str, torch.Tensor] | None = None) -> Path:
+    """`rng`: every rank's generator states (`rng.rankR.torch`, `rng.rankR.cuda`), saved with the optimizer."""
     final = out / CKPT_DIR / f"step-{state['step']:07d}"
     with writing(final), staged_dir(final) as tmp:
         (tmp / "critic").mkdir()
@@ -116,6 +117,7 @@ def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Opt
         if torch.cuda.is_available():
             for i, s in enumerate(torch.cuda.get_rng_state_all()):
                 tensors[f"rng.cuda.{i}"] = s
+        tensors.update(rng or {})
         save_file(tensors, str(tmp / OPT_FILE))
         (tmp / STATE_FILE).write_text(json.dumps({**state, "optimizer": opt_meta}, indent=1, default=float))
     for old in checkpoint_dirs(out)[:-max(1, keep)]:  # only now that the new one is durable

@@ -7,9 +7,9 @@ schedule (optim), the run directory and checkpoints (rundir).
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
-from contextlib import nullcontext
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -25,9 +25,10 @@ from vlcmodel.bad_samples import BadSamples, next_batch
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
-from vlcmodel.distributed import replica_difference, setup_distributed
+from vlcmodel.distributed import Dist, gather_objects, replica_difference, setup_distributed
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
+from vlcmodel.precision import autocast_for, resolve_precision
 from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.rundir import (
     METRICS_FILE,
@@ -40,9 +41,10 @@ from vlcmodel.rundir import (
     trim_metrics,
 )
 from vlcmodel.train_config import TrainConfig, changed_settings
-from vlcmodel.validation import collapse_warning, validate
+from vlcmodel.validation import collapse_warning, encode_validation, merge_encoded, validation_metrics
 
 __all__ = ["TrainConfig", "train"]
+
 
 
 def batch_settings(cfg: TrainConfig) -> BatchSettings:
@@ -83,32 +85,103 @@ def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, wo
                        batching=batching)
 
 
-def _val_loader(cfg: TrainConfig, image_size: int) -> Any:
+def _val_loader(cfg: TrainConfig, image_size: int, world: int) -> tuple[Any, bool]:
+    """(a factory of this rank's validation loader, whether the ranks split the shards between them).
+
+    With at least as many shards as processes each rank validates its own shards; with fewer, every rank
+    reads them all and encodes every world-th batch (`_strided`)."""
     if not cfg.val_shards:
-        return None
+        return None, False
     urls = _shard_urls("--val-shards", cfg.val_shards)
+    split = world > 1 and len(urls) >= world
     stream = ShardStream(urls, StreamSettings(image_size=image_size, train=False, seed=cfg.seed), cfg.batch_size,
-                         repeat=False, split_nodes=False)
-    return lambda: make_loader(stream, min(cfg.workers, len(urls)))
+                         repeat=False, split_nodes=split)
+    per_rank = len(urls) // world if split else len(urls)
+    workers = min(_auto_workers(world) if cfg.workers is None else cfg.workers, per_rank)
+    return (lambda: make_loader(stream, workers)), split
+
+
+def _strided(loader: Any, rank: int, world: int) -> Any:
+    for i, batch in enumerate(loader):
+        if i % world == rank:
+            yield batch
+
+
+def available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _auto_workers(world: int) -> int:
+    """The cores left to each process of this node after its own main thread (at most 8 each)."""
+    local_world = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)))
+    return max(0, min(8, available_cores() // max(1, local_world) - 1))
 
 
 def _workers_for(cfg: TrainConfig, world: int) -> int:
-    """Every DataLoader worker needs a shard of its own (else batches would stop coming round-robin)."""
-    if cfg.lerobot or cfg.workers <= 0:
-        return max(0, cfg.workers)
+    """--workers, or (None) `_auto_workers`; every DataLoader worker needs a shard of its own (else batches would
+    stop coming round-robin), so never more workers than this rank's shards."""
+    wanted = _auto_workers(world) if cfg.workers is None else cfg.workers
+    if cfg.lerobot or wanted <= 0:
+        return max(0, wanted)
     per_rank = len(expand_shards(cfg.shards or "")) // max(1, world)
-    return max(0, min(cfg.workers, per_rank))
+    return max(0, min(wanted, per_rank))
+
+
+def _rng_states(d: Dist) -> dict[str, torch.Tensor]:
+    """Every rank's generator states (CPU, and CUDA where it trains on CUDA), gathered for rank 0 to save."""
+    mine = (torch.get_rng_state(), torch.cuda.get_rng_state(d.device) if d.device.type == "cuda" else None)
+    out: dict[str, torch.Tensor] = {}
+    for r, (cpu, cuda) in enumerate(gather_objects(mine, d.world)):
+        out[f"rng.rank{r}.torch"] = cpu
+        if cuda is not None:
+            out[f"rng.rank{r}.cuda"] = cuda
+    return out
+
+
+def _make_optimizer(critic: nn.Module, cfg: TrainConfig, device: torch.device) -> torch.optim.Optimizer:
+    """AdamW, fused (one kernel for all parameters) where the parameters live on CUDA."""
+    fused = {"fused": True} if device.type == "cuda" else {}
+    return torch.optim.AdamW(param_groups(critic, cfg), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6, **fused)
+
+
+def _validate(critic: nn.Module, cfg: TrainConfig, val_loader: Any, split: bool, d: Dist,
+              autocast: Any) -> dict[str, float]:
+    """Every rank encodes its share of the validation videos; rank 0 merges them and computes the metrics (the
+    others go on to the next collective, which waits only for that: the scoring of cached features)."""
+    loader = val_loader() if split or d.world == 1 else _strided(val_loader(), d.rank, d.world)
+    limit = -(-cfg.val_limit // d.world) if cfg.val_limit and d.world > 1 else cfg.val_limit
+    t0 = time.perf_counter()
+    encoded = encode_validation(critic, loader, d.device, limit, autocast)
+    parts = gather_objects(encoded, d.world)
+    if not d.main:
+        return {}
+    t1 = time.perf_counter()
+    metrics = validation_metrics(critic, merge_encoded(parts, cfg.val_limit), d.device, autocast)
+    if metrics:  # val_metrics_seconds: what the other ranks wait for (with the saving of best/)
+        metrics.update(val_encode_seconds=t1 - t0, val_metrics_seconds=time.perf_counter() - t1)
+    return metrics
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) training; returns the last metrics. Call under torchrun for DDP."""
-    d = setup_distributed()
+    d = setup_distributed(cfg.device)
+    try:
+        return _locked_run(cfg, d)
+    finally:
+        d.shutdown()
+
+
+def _locked_run(cfg: TrainConfig, d: Dist) -> dict[str, Any]:
+    precision = resolve_precision(cfg.precision, d.device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     lock = open_run(out) if d.main else None  # one trainer per run directory: rank 0 holds the lock
     try:
-        return _train(cfg, d, out)
+        return _train(cfg, d, out, precision)
     finally:
         if lock is not None:
             lock.release()
@@ -135,15 +208,21 @@ def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dic
     return {"step": 0, "best": None}, critic, {}
 
 
-def _restore_rng(tensors: dict[str, Any]) -> None:
-    """The CPU and (where the same GPUs are present) CUDA generators as they were at the checkpoint."""
-    torch.set_rng_state(tensors["rng.torch"])
+def _restore_rng(tensors: dict[str, Any], d: Dist) -> None:
+    """This rank's CPU and CUDA generators as they were at the checkpoint (checkpoints from before per-rank states
+    hold rank 0's CPU state and every visible GPU's state)."""
+    torch.set_rng_state(tensors.get(f"rng.rank{d.rank}.torch", tensors["rng.torch"]))
+    if d.device.type != "cuda":
+        return
+    if f"rng.rank{d.rank}.cuda" in tensors:
+        torch.cuda.set_rng_state(tensors[f"rng.rank{d.rank}.cuda"], d.device)
+        return
     cuda = [tensors.get(f"rng.cuda.{i}") for i in range(torch.cuda.device_count())]
     if cuda and all(s is not None for s in cuda):
         torch.cuda.set_rng_state_all(cuda)
 
 
-def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
+def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, Any]:
     d.barrier()
     state, critic, tensors = _resume_point(cfg, out)
     torch.manual_seed(cfg.seed + d.rank)
@@ -153,7 +232,7 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[d.local_rank] if d.device.type == "cuda"
                                                     else None)
-    opt = torch.optim.AdamW(param_groups(critic, cfg), lr=cfg.lr, betas=(0.9, 0.98), eps=1e-6)
+    opt = _make_optimizer(critic, cfg, d.device)
     start = int(state["step"])
     if start:
         load_optimizer(opt, tensors, state["optimizer"])
@@ -166,11 +245,9 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
               "composed per worker, so the data stream continues only approximately where it stopped",
               file=sys.stderr)
     loader = make_loader(_make_train_stream(cfg, critic.image_size, start, d.world), workers)
-    val_loader = _val_loader(cfg, critic.image_size)
-    use_bf16 = d.device.type == "cuda"
-
-    def autocast() -> Any:
-        return torch.autocast("cuda", dtype=torch.bfloat16) if use_bf16 else nullcontext()
+    val_loader, val_split = _val_loader(cfg, critic.image_size, d.world)
+    autocast = autocast_for(precision, d.device)
+    runtime = {"device": str(d.device), "precision": precision, "world": d.world, "workers": workers}
 
     metrics_path = out / METRICS_FILE
     if d.main:
@@ -185,7 +262,7 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
     step = start
     it = iter(loader)  # draws a seed from torch's RNG: restore the saved state only after it
     if start:
-        _restore_rng(tensors)
+        _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
     while step < stop:
         batch = next_batch(it)
@@ -197,8 +274,8 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
-            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)), batch["mask"].to(d.device),
-                        batch["caption"], batch["success"])
+            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)),
+                        batch["mask"].to(d.device, non_blocking=True), batch["caption"], batch["success"])
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)
@@ -222,8 +299,8 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
             bar.set_postfix(loss=f"{last['loss']:.3f}", samples_per_s=f"{rate:.1f}")
         bar.update(1)
         if val_loader is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+            vm = _validate(critic, cfg, val_loader, val_split, d, autocast)
             if d.main:
-                vm = validate(critic, val_loader(), d.device, cfg.val_limit, autocast)
                 if vm:
                     append_metrics(metrics_path, {"step": step, **vm})
                     last.update(vm)
@@ -235,11 +312,12 @@ def _train(cfg: TrainConfig, d: Any, out: Path) -> dict[str, Any]:
                         save_best(out, critic, step, vm)
             d.barrier()
         if step % cfg.save_every == 0 or step == cfg.steps or step == stop:
+            rng = _rng_states(d)
             if d.main:
                 state.update(step=step, config=asdict(cfg), bad_samples=bad.state(),
                              train_seconds=trained_before + time.perf_counter() - t0,
-                             data={"batches_per_rank": step, "world": d.world, "workers": workers})
-                save_checkpoint(out, critic, opt, state, cfg.keep)
+                             data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime)
+                save_checkpoint(out, critic, opt, state, cfg.keep, rng)
             d.barrier()
     bar.close()
     if d.world > 1:

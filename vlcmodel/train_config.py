@@ -17,8 +17,9 @@ from vlcdata.core.settings import setting
 #   threads   torch CPU threads: speed only (float reductions may round differently in the last bit)
 #   quiet, log_every, log_keys, save_every, keep, stop_at   what is printed, logged or checkpointed, and when
 #   max_bad   only whether the run gives up on bad data, not what it learns from the good
+#   device    where the run continues (a run started on a GPU may finish on a CPU); the last bits may differ
 #   out, resume   where the run lives (a moved run directory still resumes) and the request to resume itself
-RESUMABLE_CHANGES = ("steps", "workers", "threads", "quiet", "log_every", "log_keys", "save_every", "keep",
+RESUMABLE_CHANGES = ("steps", "workers", "threads", "device", "quiet", "log_every", "log_keys", "save_every", "keep",
                      "stop_at", "max_bad", "out", "resume")
 
 
@@ -47,7 +48,8 @@ class TrainConfig:
     weight_decay: float = setting(0.2, "AdamW weight decay.")
     warmup: int = setting(100, "Linear learning-rate warm-up steps (then cosine to 0).", min=0)
     grad_clip: float = setting(1.0, "Gradient norm clip.")
-    workers: int = setting(2, "DataLoader workers per process (spawned).", min=0)
+    workers: int | None = setting(None, "DataLoader workers per process (spawned; default: from the free cores, "
+                                  "within what the shards allow).", min=0)
     threads: int | None = setting(None, "torch CPU threads per process (on a small CPU, 1 thread per process "
                                   "plus 1 data worker avoids oversubscription).", min=1)
     shuffle_buffer: int = setting(256, "Samples held by the seeded shuffle buffer.", min=0)
@@ -71,6 +73,10 @@ class TrainConfig:
     log_keys: bool = setting(False, "Write the keys each rank trained on.")
     quiet: bool = setting(False, cli=False)  # the command declares --quiet/-q itself (one flag, two names)
     stop_at: int | None = setting(None, cli=False)  # stop after this step as if interrupted (the schedule spans steps)
+    precision: str = setting("auto", "fp32, bf16 (autocast; final_norm and the score head stay fp32) or auto "
+                             "(bf16 on CUDA, fp32 on the CPU).")
+    device: str = setting("auto", "auto (CUDA if there is one), cpu or cuda; under torchrun each process takes "
+                          "its own GPU.")
     model_overrides: dict[str, Any] = setting(default_factory=dict, cli=False)  # CriticConfig fields (tests, recipes)
 
     def identity(self) -> dict[str, Any]:

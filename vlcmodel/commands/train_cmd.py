@@ -19,8 +19,8 @@ def train(quiet: bool = QUIET, **settings: Any) -> None:
     """Train the Video-Language Critic on streamed WebDataset shards (or a LeRobot dataset).
 
     --resume continues from the last checkpoint in --out and refuses changed settings (it names them), except
-    --steps, --workers, --threads, --max-bad and what is only logged or checkpointed (--log-every, --log-keys,
-    --save-every, --keep). Every setting's default is in vlcmodel/train_config.py.
+    --steps, --workers, --threads, --device, --max-bad and what is only logged or checkpointed (--log-every,
+    --log-keys, --save-every, --keep). Every setting's default is in vlcmodel/train_config.py.
 
     Examples:
 
