@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import io
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch
 
 import vlcmodel.data as data
+from vlcdata.core.errors import DataError
 from vlcdata.pipeline.job import DatasetJob, write_dataset
 from vlcdata.pipeline.units import WorkUnit
 from vlcdata.sources.toy import toy_episode, write_toy_dataset
-from vlcmodel.data import ShardStream, StreamSettings, expand_shards, make_loader
+from vlcmodel.data import ShardStream, StreamSettings, device_inputs, expand_shards, make_loader
 from vlcmodel.preprocess import pixels_from_uint8
 
 
@@ -54,8 +59,8 @@ def test_short_episodes_are_masked_by_distinct_stored_frames(tmp_path):
 
 def test_only_selected_jpegs_are_decoded(shards, monkeypatch):
     calls = []
-    real = data.decode_jpeg
-    monkeypatch.setattr(data, "decode_jpeg", lambda b: calls.append(1) or real(b))
+    real = data.decode_jpeg_for
+    monkeypatch.setattr(data, "decode_jpeg_for", lambda b, size: calls.append(1) or real(b, size))
     batch = next(iter(ShardStream(shards, StreamSettings(image_size=32), 4)))
     assert batch["mask"].all()  # 16 distinct stored frames -> 12 picked
     assert len(calls) == 4 * 12  # of 4 x 16 stored JPEGs
@@ -77,13 +82,16 @@ def test_augmentation_shares_parameters_across_frames_of_a_video(tmp_path):
                              fingerprint={"static": 1}, command="test", workers=0, quiet=True))
     paths = sorted(str(p) for p in (tmp_path / "static").glob("train-*.tar"))
     batch = next(iter(ShardStream(paths, StreamSettings(image_size=32), 2)))
-    px = batch["frames"]
+    assert batch["augment"].shape == (2, 8)  # workers only decode: the parameters travel with the batch
+    px = device_inputs(batch, torch.device("cpu"))  # what the trainer feeds the critic, augmented on its device
+    assert px.shape == (2, 12, 3, 32, 32)
     for v in range(2):  # identical stored frames stay identical after augmentation
         assert torch.equal(px[v], px[v, :1].expand_as(px[v]))
-    plain = next(iter(ShardStream(paths, StreamSettings(image_size=32, augment=False), 2)))["frames"]
+    plain_batch = next(iter(ShardStream(paths, StreamSettings(image_size=32, augment=False), 2)))
+    assert plain_batch["augment"] is None and torch.equal(plain_batch["frames"], batch["frames"])
+    plain = device_inputs(plain_batch, torch.device("cpu"))
+    assert torch.allclose(plain, pixels_from_uint8(batch["frames"]), atol=1e-6)
     assert not torch.equal(px, plain)  # ... but they are augmented
-    pixels = pixels_from_uint8(px)  # what the trainer feeds the critic
-    assert pixels.shape == (2, 12, 3, 32, 32) and pixels.mean().abs() < 3  # CLIP-normalised range
 
 
 def test_ranks_read_disjoint_shards(shards, monkeypatch):
@@ -145,3 +153,46 @@ def test_lerobot_stream_reads_episodes_through_the_reader(tmp_path):
     assert batches[0]["frames"].shape == (2, 12, 32, 32, 3)
     assert all(int(m.sum()) == 8 for b in batches for m in b["mask"])
     assert batches[0]["frames"].dtype == torch.uint8
+
+
+def _jpeg(width: int, height: int) -> bytes:
+    import io
+
+    from PIL import Image
+
+    yy, xx = np.mgrid[0:height, 0:width]
+    img = np.stack([(xx * 255 // width), (yy * 255 // height), np.full_like(xx, 90)], -1).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def test_large_jpegs_decode_at_reduced_dct_scale_never_below_the_training_size():
+    from vlcmodel.data import decode_jpeg_for
+
+    assert decode_jpeg_for(_jpeg(640, 480), 224).shape == (240, 320, 3)  # 1/2: short side 240 >= 224
+    assert decode_jpeg_for(_jpeg(640, 480), 64).shape == (60 * 2, 80 * 2, 3)  # 1/4: 120 >= 64 (1/8 gives 60)
+    assert decode_jpeg_for(_jpeg(400, 300), 224).shape == (300, 400, 3)  # under 2x: full size
+    with pytest.raises(DataError):
+        decode_jpeg_for(b"not a jpeg", 32)
+
+
+def test_the_tar_scanner_gives_the_readers_samples_and_falls_back_on_unusual_tars(shards, tmp_path):
+    import tarfile
+
+    from vlcdata.formats.webdataset.reader import iter_tar_samples
+    from vlcmodel.tarscan import iter_local_samples
+
+    for shard in shards:
+        assert list(iter_local_samples(shard)) == list(iter_tar_samples(shard))
+    long = tmp_path / "pax.tar"  # a long member name needs a pax header: the scanner hands over to tarfile
+    with tarfile.open(long, "w", format=tarfile.PAX_FORMAT) as tar:
+        for name, payload in (("k" * 120 + ".json", b"{}"), ("k" * 120 + ".f000.jpg", b"x")):
+            info = tarfile.TarInfo(name)
+            info.size = len(payload)
+            tar.addfile(info, io.BytesIO(payload))
+    assert list(iter_local_samples(long)) == [("k" * 120, {"json": b"{}", "f000.jpg": b"x"})]
+    broken = tmp_path / "broken.tar"
+    broken.write_bytes(Path(shards[0]).read_bytes()[:2000])  # inside the first JPEG
+    with pytest.raises(DataError):
+        list(iter_local_samples(broken))

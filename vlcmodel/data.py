@@ -4,8 +4,10 @@ Nothing is loaded into memory as a whole: shards (globs, brace lists, local path
 opened with webdataset's public `gopen`) stream through the project's one tar reader
 (`vlcdata.formats.webdataset.reader`), split by node (rank) and by DataLoader worker here, through a
 seeded shuffle buffer. Each sample keeps its JPEGs encoded until its 12 frame positions are chosen (shared
-`vlcdata.core.sampling` policies over the DISTINCT stored frames), and only those are decoded. Augmentation
-draws one set of random parameters per video and applies it to all its frames.
+`vlcdata.core.sampling` policies over the DISTINCT stored frames), and only those are decoded (at a reduced
+DCT scale where the stored frames are at least twice the training size). Workers only read and decode: each
+sample carries one set of augmentation parameters for all its frames, and the trainer augments and normalises
+the batch on its device (`device_inputs`, `vlcmodel.augment`).
 
 Determinism and resume: the stream is a pure function of (seed, epoch, rank, worker); the random
 frames and augmentation of a sample come from a seed derived from (seed, epoch, key). Batches are
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import io
 import itertools
 import json
 import os
@@ -28,13 +31,16 @@ from typing import Any, TypeVar
 
 import numpy as np
 import torch
+from PIL import Image
 from torch.utils.data import DataLoader, IterableDataset
 
-from vlcdata.core import sampling
-from vlcdata.core.errors import UserError
-from vlcdata.formats.webdataset.reader import decode_jpeg, frame_extensions, iter_tar_samples
+from vlcdata.core import limits, sampling
+from vlcdata.core.errors import DataError, UserError
+from vlcdata.formats.webdataset.reader import frame_extensions, iter_tar_samples
+from vlcmodel.augment import augment_pixels, draw_params
 from vlcmodel.batching import BatchSettings, Item, make_batches
 from vlcmodel.preprocess import resize_crop_uint8
+from vlcmodel.tarscan import iter_local_samples
 
 T = TypeVar("T")
 
@@ -68,21 +74,32 @@ def sample_seed(seed: int, epoch: int, key: str) -> int:
     return int.from_bytes(digest, "little") & 0x7FFFFFFF
 
 
-def build_augment(image_size: int, num_frames: int) -> Any:
-    """One albumentations pipeline whose random parameters are shared by all frames of a video."""
-    import albumentations as A
+def decode_jpeg_for(data: bytes, size: int) -> np.ndarray:
+    """One JPEG as uint8 [H, W, 3], decoded at a reduced DCT scale (1/2, 1/4, 1/8) where the stored frame's
+    short side is at least twice the training size `size` (libjpeg's `draft`: several times less work, and
+    never smaller than `size`, so the resize to `size` that follows loses nothing it would have kept)."""
+    try:
+        with Image.open(io.BytesIO(data), formats=("JPEG",)) as im:
+            limits.check_image(*im.size, "JPEG")
+            if min(im.size) >= 2 * size:
+                im.draft("RGB", (max(size, size * im.size[0] // min(im.size)),
+                                 max(size, size * im.size[1] // min(im.size))))
+            im.load()
+            return np.asarray(im.convert("RGB") if im.mode != "RGB" else im)
+    except DataError:
+        raise
+    except Exception as exc:  # PIL raises many types for bad data
+        raise DataError(f"undecodable JPEG ({exc})") from None
 
-    targets = {f"image{i}": "image" for i in range(1, num_frames)}
-    return A.Compose(
-        [
-            # crop-and-scale, brightness/contrast (a look-up table), hue/saturation: ~3 ms per 12 frames
-            # at 224 px; a rotation (A.Affine) would cost ~20 ms and ColorJitter ~14 ms more per video
-            A.RandomResizedCrop(size=(image_size, image_size), scale=(0.7, 1.0), ratio=(0.9, 1.1)),
-            A.RandomBrightnessContrast(brightness_limit=0.2, contrast_limit=0.2, p=0.8),
-            A.HueSaturationValue(hue_shift_limit=5, sat_shift_limit=20, val_shift_limit=0, p=0.3),
-        ],
-        additional_targets=targets,
-    )
+
+def device_inputs(batch: dict[str, Any], device: torch.device) -> torch.Tensor:
+    """What the critic's frame side eats, on `device`: stored features as they are (`vlcmodel.features`), or
+    the uint8 frames augmented (when the batch carries parameters) and normalised there (`vlcmodel.augment`)."""
+    if batch.get("features") is not None:
+        return batch["features"].to(device, non_blocking=True)
+    frames = batch["frames"].to(device, non_blocking=True)
+    params = batch.get("augment")
+    return augment_pixels(frames, None if params is None else params.to(device))
 
 
 @dataclass
@@ -112,25 +129,25 @@ class SampleMaker:
             idx, mask = sampling.eval_indices(len(distinct), self.s.num_frames)
         return distinct[idx], mask
 
-    def frames(self, frames: np.ndarray, seed: int) -> torch.Tensor:
-        """uint8 [T, S, S, 3]; the trainer normalises on its device (`vlcmodel.preprocess.pixels_from_uint8`)."""
-        s = self.s.image_size
+    def frames(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 [T, S, S, 3]; the trainer augments and normalises them on its device (`vlcmodel.augment`)."""
+        return torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, self.s.image_size)))
+
+    def augment_params(self, epoch: int, key: str) -> torch.Tensor | None:
+        """This video's augmentation (8 numbers, `vlcmodel.augment.draw_params`), None without augmentation."""
         if not (self.s.train and self.s.augment):
-            return torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, s)))
-        if self._augment is None:
-            self._augment = build_augment(s, self.s.num_frames)
-        self._augment.set_random_seed(seed)
-        out = self._augment(image=frames[0], **{f"image{i}": frames[i] for i in range(1, len(frames))})
-        return torch.from_numpy(np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))]))
+            return None
+        return torch.from_numpy(draw_params(sample_seed(self.s.seed + 1, epoch, key)))
 
     def make(self, meta: dict[str, Any], num_stored: int, fetch: Any, epoch: int) -> dict[str, Any]:
         positions, mask = self.choose(meta, num_stored, epoch)
         uniq, inverse = np.unique(positions, return_inverse=True)
-        frames = fetch(uniq)[inverse]  # decode each selected position once (padding repeats the last)
+        frames = fetch(uniq, self.s.image_size)[inverse]  # decode each chosen position once (padding repeats)
         steps = meta.get("frame_steps") or list(range(num_stored))
         caption = meta.get("caption")
         return {
-            "frames": self.frames(frames, sample_seed(self.s.seed + 1, epoch, str(meta.get("key")))),
+            "frames": self.frames(frames),
+            "augment": self.augment_params(epoch, str(meta.get("key"))),
             "mask": torch.from_numpy(mask),
             "caption": caption if caption else None,
             "success": bool(meta.get("success", False)),
@@ -141,8 +158,10 @@ class SampleMaker:
 
 
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    params = [s.get("augment") for s in samples]
     return {
         "frames": torch.stack([s["frames"] for s in samples]),  # uint8 [B, T, S, S, 3]
+        "augment": None if any(p is None for p in params) else torch.stack(params),  # [B, 8] or None
         "mask": torch.stack([s["mask"] for s in samples]),
         "caption": [s["caption"] for s in samples],
         "success": torch.tensor([s["success"] for s in samples]),
@@ -280,8 +299,9 @@ class ShardStream(_BatchStream):
             meta = json.loads(sample["json"])
             exts = frame_extensions(sample)
 
-            def fetch(positions: np.ndarray, sample: dict[str, bytes] = sample, exts: list[str] = exts) -> np.ndarray:
-                return np.stack([decode_jpeg(sample[exts[int(p)]]) for p in positions])
+            def fetch(positions: np.ndarray, size: int, sample: dict[str, bytes] = sample,
+                      exts: list[str] = exts) -> np.ndarray:
+                return np.stack([decode_jpeg_for(sample[exts[int(p)]], size) for p in positions])
 
             yield meta, len(exts), fetch
 
@@ -326,7 +346,7 @@ class LeRobotStream(_BatchStream):
                 continue
             n = int(meta.get("num_frames") or len(meta.get("frame_steps") or []))
 
-            def fetch(positions: np.ndarray, i: int = int(i)) -> np.ndarray:
+            def fetch(positions: np.ndarray, size: int, i: int = int(i)) -> np.ndarray:
                 return np.asarray(eps.frames(i, [int(p) for p in positions]))
 
             yield meta, n, fetch
@@ -335,7 +355,7 @@ class LeRobotStream(_BatchStream):
 def _tar_samples(url: str) -> Iterator[tuple[str, dict[str, bytes]]]:
     """The samples of one shard: a local path read directly, a URL or `pipe:` through webdataset's gopen."""
     if "://" not in url and not url.startswith("pipe:"):
-        yield from iter_tar_samples(os.path.expanduser(url))
+        yield from iter_local_samples(os.path.expanduser(url))
         return
     import webdataset as wds
 

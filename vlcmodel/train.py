@@ -25,11 +25,10 @@ from vlcdata.core.errors import UserError
 from vlcmodel import losses
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic, load_critic
-from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
+from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, device_inputs, expand_shards, make_loader
 from vlcmodel.distributed import replica_difference, setup_distributed
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
-from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.rundir import (
     OPT_FILE,
     STATE_FILE,
@@ -163,7 +162,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
-            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)), batch["mask"].to(d.device),
+            res = model(device_inputs(batch, d.device), batch["mask"].to(d.device),
                         batch["caption"], batch["success"])
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
