@@ -1,21 +1,24 @@
-"""Training-loader throughput: this project's streaming loader vs a reference-implementation-style loader.
+"""Training-loader throughput at 224 px: ours, the reference implementation's style, and the JPEG-decode ceiling.
 
-Ours: WebDataset shards with 48 stored JPEG frames per episode; 12 positions are chosen first and only
-those JPEGs are decoded, then augmented (one parameter set per video) and CLIP-normalised at 224 px.
-Baseline (the reference implementation's style): every item decodes the WHOLE episode video (MP4, all
-steps) with OpenCV, then picks 12 frames, then the same augmentation and normalisation.
-Same episodes, same number of DataLoader workers (spawned), same batch size, one run each.
+Same real Meta-World episodes, same number of spawned DataLoader workers, same batch size, one run; every
+loader's samples/s counts everything until a batch is augmented and CLIP-normalised where it now runs.
 
-Episodes (`--source`): `metaworld` (default) renders real Meta-World episodes with `vlcdata generate metaworld`
-(the same seeds twice: once storing 48 frames for ours, once storing every step for the baseline's MP4, h264 as
-the reference data); `toy` uses flat-coloured synthetic videos, which flatter the baseline (near-free decode).
+(a) ours: WebDataset shards with 48 stored JPEG frames per episode; 12 positions are chosen first and only those
+    JPEGs are decoded in the workers; the batch is augmented (one parameter set per video) and normalised by
+    `vlcmodel.data.device_inputs` in the training process, which on this CPU-only machine is the CPU: its cost
+    is inside ours (the main process runs 1 torch thread, as the CPU recipe's trainer does).
+(b) the reference style, at episode lengths 200 and 500 steps (a Meta-World failure runs 200 steps, a success up
+    to 500): every item decodes the WHOLE episode video (h264 MP4, one frame per step) with OpenCV in a worker,
+    then picks 12 frames, then the same augmentation and normalisation (`vlcmodel.augment`) in the worker.
+(c) the ceiling: the same workers decode 12 JPEGs of the same episodes held in memory, and nothing else.
 
-Also prints the critic's training step time (tiny, and ViT-B/32 shapes with random weights), to show
-whether training is data-bound.
+The videos for (b) hold the real rendered steps of each episode, resampled (np.linspace) to exactly 200 / 500
+frames, so only the length differs between the two columns.
 
-  python benchmarks/loader.py            # ~3-6 minutes on 2 CPU cores
+  python benchmarks/loader.py            # ~4-8 minutes on 2 CPU cores
   python benchmarks/loader.py --full     # more episodes and samples
-Last line: `ratio: <ours samples/s / baseline samples/s>`.
+Also printed: the share of the ceiling, the ratio at 500 steps, and the critic's training step time.
+Last line: `ratio: <ours samples/s / reference samples/s at 200 steps>`.
 """
 
 from __future__ import annotations
@@ -30,12 +33,11 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from vlcdata.core import sampling
-from vlcdata.sources.toy import TASKS, toy_episode, write_toy_dataset
-from vlcmodel.data import ShardStream, StreamSettings, build_augment, make_loader
-from vlcmodel.preprocess import normalize_uint8, pixels_from_uint8
+from vlcdata.formats.webdataset.reader import iter_stored
+from vlcmodel.augment import augment_pixels, draw_params
+from vlcmodel.data import ShardStream, StreamSettings, decode_jpeg_for, device_inputs, make_loader
 
-# 200 steps: the length of a Meta-World failure run of `vlcdata generate metaworld` (successes run up to 500)
-SIZE, STEPS, STORED, IMAGE = 256, 200, 48, 224
+STORED, IMAGE, LENGTHS = 48, 224, (200, 500)
 
 
 def generate_metaworld(out: Path, frames: int, per_task: int) -> list[Path]:
@@ -50,11 +52,9 @@ def generate_metaworld(out: Path, frames: int, per_task: int) -> list[Path]:
     return sorted(out.glob("train-*.tar"))
 
 
-def write_metaworld_videos(shards: list[Path], out: Path) -> list[str]:
-    """Every step of each episode as an h264 MP4 (one frame per original step, stored repeats dropped)."""
+def write_videos(shards: list[Path], out: Path, length: int) -> list[str]:
+    """Each episode's rendered steps (stored repeats dropped) resampled to `length` frames, as an h264 MP4."""
     import av
-
-    from vlcdata.formats.webdataset.reader import iter_stored
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -62,43 +62,31 @@ def write_metaworld_videos(shards: list[Path], out: Path) -> list[str]:
         for ep in iter_stored(shard):
             steps = ep.meta["frame_steps"]
             keep = [i for i in range(len(steps)) if i == 0 or steps[i] != steps[i - 1]]
-            path = out / f"{ep.key}.mp4"
+            frames = ep.frames(keep)
+            frames = frames[np.linspace(0, len(frames) - 1, length).round().astype(int)]
+            path = out / f"{ep.key}-{length}.mp4"
             with av.open(str(path), "w") as container:
                 stream = container.add_stream("libx264", rate=30)
                 stream.width = stream.height = IMAGE
                 stream.pix_fmt = "yuv420p"
-                for frame in ep.frames(keep):
+                for frame in frames:
                     container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
                 container.mux(stream.encode())
             paths.append(str(path))
     return paths
 
 
-def write_videos(out: Path, episodes: int) -> list[str]:
-    """The same toy episodes as full-rate MP4 files (every step), as the reference implementation stores them."""
-    import cv2
-
-    out.mkdir(parents=True, exist_ok=True)
-    tasks = list(TASKS)
-    paths = []
-    for i in range(episodes):
-        ep = toy_episode(i, tasks[i % len(tasks)], success=(i // len(tasks)) % 2 == 0, split="train",
-                         num_steps=STEPS, stored=STEPS, size=SIZE)
-        path = out / f"{i:05d}.mp4"
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (SIZE, SIZE))
-        for f in ep.frames:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        writer.release()
-        paths.append(str(path))
-    return paths
+def _augmented(frames: np.ndarray, seed: int) -> torch.Tensor:
+    """The augmentation and normalisation every loader gets, on one video (uint8 [12, S, S, 3])."""
+    params = torch.from_numpy(draw_params(seed))[None]
+    return augment_pixels(torch.from_numpy(np.ascontiguousarray(frames))[None], params)[0]
 
 
 class ReferenceStyleDataset(Dataset):
-    """Decode the whole video with OpenCV at every item, then pick 12 frames (random intervals)."""
+    """Decode the whole video with OpenCV at every item, then pick 12 frames (random intervals), then augment."""
 
     def __init__(self, paths: list[str], length: int) -> None:
         self.paths, self.length = paths, length
-        self._augment = None
 
     def __len__(self) -> int:
         return self.length
@@ -106,6 +94,7 @@ class ReferenceStyleDataset(Dataset):
     def __getitem__(self, i: int) -> torch.Tensor:
         import cv2
 
+        torch.set_num_threads(1)
         cap = cv2.VideoCapture(self.paths[i % len(self.paths)])
         frames = []
         while True:
@@ -116,12 +105,25 @@ class ReferenceStyleDataset(Dataset):
         cap.release()
         video = np.stack(frames)
         idx, _ = sampling.train_indices(len(video), 12, np.random.default_rng(i))
-        picked = video[idx]
-        if self._augment is None:
-            self._augment = build_augment(IMAGE, 12)
-        self._augment.set_random_seed(i)
-        out = self._augment(image=picked[0], **{f"image{k}": picked[k] for k in range(1, 12)})
-        return normalize_uint8(np.stack([out["image"]] + [out[f"image{k}"] for k in range(1, 12)]))
+        return _augmented(video[idx], i)
+
+
+class CeilingDataset(Dataset):
+    """The same episodes' 12 chosen JPEGs, held in memory: decoding them is all an item does."""
+
+    def __init__(self, shards: list[Path], length: int) -> None:
+        self.jpegs: list[list[bytes]] = []
+        for shard in shards:
+            for ep in iter_stored(shard):
+                idx, _ = sampling.train_indices(ep.num_frames, 12, np.random.default_rng(len(self.jpegs)))
+                self.jpegs.append([ep.encoded_frames[int(p)] for p in idx])
+        self.length = length
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        return torch.from_numpy(np.stack([decode_jpeg_for(b, IMAGE) for b in self.jpegs[i % len(self.jpegs)]]))
 
 
 def rate(loader, samples: int, batch: int) -> float:
@@ -131,8 +133,8 @@ def rate(loader, samples: int, batch: int) -> float:
     t0, n = time.perf_counter(), 0
     while n < samples:
         b = next(it)
-        if isinstance(b, dict):  # ours ships uint8 frames; the trainer normalises them (counted here, on the CPU)
-            b = pixels_from_uint8(b["frames"])
+        if isinstance(b, dict):  # ours ships uint8 frames + parameters: the trainer's step, here on the CPU
+            b = device_inputs(b, torch.device("cpu"))
         n += b.shape[0]
     elapsed = time.perf_counter() - t0
     shutdown = getattr(it, "_shutdown_workers", None)  # stop the (infinite) stream's workers now, quietly
@@ -170,33 +172,39 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--full", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--source", choices=("metaworld", "toy"), default="metaworld")
+    ap.add_argument("--no-step-time", action="store_true", help="skip the critic training-step timings")
     args = ap.parse_args()
-    episodes, samples, batch = (64, 512, 8) if args.full else (16, 96, 8)
+    torch.set_num_threads(1)
+    episodes, samples, batch = (64, 512, 8) if args.full else (16, 128, 8)
+    spawn = {"multiprocessing_context": "spawn"} if args.workers else {}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        if args.source == "metaworld":
-            per_task = episodes // 4
-            shards = generate_metaworld(root / "shards", STORED, per_task)
-            every_step = generate_metaworld(root / "every-step", 500, per_task)  # >= any episode's length
-            videos = write_metaworld_videos(every_step, root / "videos")
-            print(f"{len(videos)} Meta-World episodes, {IMAGE}px")
-        else:
-            shards = write_toy_dataset(root / "shards", episodes=episodes, shards=max(args.workers, 4),
-                                       num_steps=STEPS, stored=STORED, size=SIZE)
-            videos = write_videos(root / "videos", episodes)
-        ours_stream = ShardStream([str(p) for p in shards], StreamSettings(image_size=IMAGE), batch,
-                                  shuffle_buffer=16)
-        ours = rate(make_loader(ours_stream, args.workers), samples, batch)
-        print(f"ours (WebDataset, decode 12 of {STORED} JPEGs, {IMAGE}px, augmented): {ours:.1f} samples/s")
-        ref = DataLoader(ReferenceStyleDataset(videos, samples + batch * 4), batch_size=batch,
-                         num_workers=args.workers, multiprocessing_context="spawn" if args.workers else None)
-        base = rate(ref, samples, batch)
-        print(f"reference-style (OpenCV decodes the whole every-step MP4 per item): {base:.1f} samples/s")
-    for clip, b in (("tiny", 16), ("vit-b32-random", 4)):
-        t = step_time(clip, b)
-        print(f"critic train step ({clip}, batch {b} x 12 frames, CPU): {t:.3f} s = {b / t:.1f} samples/s")
-    print(f"ratio: {ours / base:.2f}")
+        per_task = episodes // 4
+        shards = generate_metaworld(root / "shards", STORED, per_task)
+        every_step = generate_metaworld(root / "every-step", 500, per_task)  # >= any episode's length
+        print(f"{episodes} Meta-World episodes, {IMAGE}px, {args.workers} workers, batch {batch}, {samples} samples")
+        stream = ShardStream([str(p) for p in shards], StreamSettings(image_size=IMAGE), batch, shuffle_buffer=16)
+        ours = rate(make_loader(stream, args.workers), samples, batch)
+        print(f"(a) ours (decode 12 of {STORED} stored JPEGs in the workers; augment + normalise in the trainer's "
+              f"process): {ours:.1f} samples/s")
+        ceiling = rate(DataLoader(CeilingDataset(shards, samples + batch * 4), batch_size=batch,
+                                  num_workers=args.workers, **spawn), samples, batch)
+        print(f"(c) ceiling (decode the same 12 JPEGs from memory, nothing else): {ceiling:.1f} samples/s")
+        ref = {}
+        for length in LENGTHS:
+            videos = write_videos(every_step, root / f"videos-{length}", length)
+            ref[length] = rate(DataLoader(ReferenceStyleDataset(videos, samples + batch * 4), batch_size=batch,
+                                          num_workers=args.workers, **spawn), samples, batch)
+            print(f"(b) reference style, {length}-step videos (OpenCV decodes the whole MP4 per item, then 12 "
+                  f"frames are picked and augmented): {ref[length]:.1f} samples/s")
+    if not args.no_step_time:
+        for clip, b in (("tiny", 16), ("vit-b32-random", 4)):
+            t = step_time(clip, b)
+            print(f"critic train step ({clip}, batch {b} x 12 frames, CPU): {t:.3f} s = {b / t:.1f} samples/s")
+    print(f"ours / ceiling: {ours / ceiling:.2f} (target >= 0.60)")
+    print(f"ours / reference at 500 steps: {ours / ref[500]:.2f} (target >= 10)")
+    print(f"ours / reference at 200 steps: {ours / ref[200]:.2f} (target >= 5)")
+    print(f"ratio: {ours / ref[200]:.2f}")
 
 
 if __name__ == "__main__":

@@ -111,6 +111,7 @@ class StreamSettings:
     train: bool = True  # random intervals + augmentation; False: linspace, no augmentation
     augment: bool = True
     seed: int = 0
+    features: bool = False  # items fetch stored frame features (`vlcmodel.features`), not JPEGs
 
 
 class SampleMaker:
@@ -145,23 +146,31 @@ class SampleMaker:
         frames = fetch(uniq, self.s.image_size)[inverse]  # decode each chosen position once (padding repeats)
         steps = meta.get("frame_steps") or list(range(num_stored))
         caption = meta.get("caption")
+        key = str(meta.get("key"))
+        features = self.s.features
         return {
-            "frames": self.frames(frames),
-            "augment": self.augment_params(epoch, str(meta.get("key"))),
+            "frames": None if features else self.frames(frames),
+            "features": torch.from_numpy(frames.astype(np.float32)) if features else None,  # [T, D]
+            "augment": None if features else self.augment_params(epoch, key),
             "mask": torch.from_numpy(mask),
             "caption": caption if caption else None,
             "success": bool(meta.get("success", False)),
-            "key": str(meta.get("key")),
+            "key": key,
             "task": str(meta.get("task", "")),
             "steps": torch.as_tensor([int(steps[p]) for p in positions], dtype=torch.long),
         }
 
 
+def _stack(samples: list[dict[str, Any]], name: str) -> torch.Tensor | None:
+    values = [s.get(name) for s in samples]
+    return None if any(v is None for v in values) else torch.stack(values)
+
+
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    params = [s.get("augment") for s in samples]
     return {
-        "frames": torch.stack([s["frames"] for s in samples]),  # uint8 [B, T, S, S, 3]
-        "augment": None if any(p is None for p in params) else torch.stack(params),  # [B, 8] or None
+        "frames": _stack(samples, "frames"),  # uint8 [B, T, S, S, 3] (None for stored features)
+        "features": _stack(samples, "features"),  # float [B, T, D] of stored features, else None
+        "augment": _stack(samples, "augment"),  # [B, 8] augmentation parameters, or None
         "mask": torch.stack([s["mask"] for s in samples]),
         "caption": [s["caption"] for s in samples],
         "success": torch.tensor([s["success"] for s in samples]),

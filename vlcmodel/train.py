@@ -27,6 +27,7 @@ from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic, load_critic
 from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, device_inputs, expand_shards, make_loader
 from vlcmodel.distributed import replica_difference, setup_distributed
+from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features, read_manifest
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
 from vlcmodel.rundir import (
@@ -59,6 +60,12 @@ def batch_settings(cfg: TrainConfig) -> BatchSettings:
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
     batching = batch_settings(cfg)
+    if cfg.features:  # stored frame features (vlcmodel embed): same order, positions and batches as the shards'
+        stream = FeatureStream(cfg.features, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer,
+                               start_batches=start_batches, batching=batching)
+        if len(stream.units) < world:
+            raise UserError(f"{len(stream.units)} feature units for {world} processes: every process needs one")
+        return stream
     if cfg.lerobot:
         return LeRobotStream(cfg.lerobot, settings, cfg.batch_size, camera=cfg.lerobot_camera,
                              start_batches=start_batches, batching=batching)
@@ -88,6 +95,8 @@ def _workers_for(cfg: TrainConfig, world: int) -> int:
     """Every DataLoader worker needs a shard of its own (else batches would stop coming round-robin)."""
     if cfg.lerobot or cfg.workers <= 0:
         return max(0, cfg.workers)
+    if cfg.features:
+        return max(0, min(cfg.workers, len(read_manifest(cfg.features)["units"]) // max(1, world)))
     per_rank = len(expand_shards(cfg.shards or "")) // max(1, world)
     return max(0, min(cfg.workers, per_rank))
 
@@ -115,10 +124,14 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
         if cfg.image_size:
             overrides["image_size"] = cfg.image_size
-        critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
+        if cfg.features:  # the encoder's frozen image tower, fresh temporal and text sides
+            critic = critic_for_features(cfg.features, cfg.text_tower, cfg.seed, overrides).train()
+        else:
+            critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
     torch.manual_seed(cfg.seed + d.rank)
     critic.to(d.device)
-    objective = Objective(critic, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
+    frame_side = FeatureCritic(critic) if cfg.features else critic  # features: the image tower is skipped
+    objective = Objective(frame_side, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
     model: nn.Module = objective
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[d.local_rank] if d.device.type == "cuda"

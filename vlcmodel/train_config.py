@@ -13,6 +13,7 @@ class TrainConfig:
     val_shards: str | None = None
     lerobot: str | None = None
     lerobot_camera: str | None = None
+    features: str | None = None  # a `vlcmodel embed` directory: train the temporal and text sides on its features
     clip: str = "tiny"
     text_tower: str | None = None
     image_size: int | None = None
