@@ -86,27 +86,35 @@ def _normalisers(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     return 1.0 / (255.0 * std), torch.tensor(CLIP_MEAN, device=device).view(3, 1, 1) / std
 
 
-def augment_pixels(frames: torch.Tensor, params: torch.Tensor | None, batched: bool | None = None) -> torch.Tensor:
+def augment_pixels(frames: torch.Tensor, params: torch.Tensor | None, batched: bool | None = None,
+                   out: torch.Tensor | None = None) -> torch.Tensor:
     """uint8 [B, T, S, S, 3] (+ [B, 8] parameters) -> augmented, CLIP-normalised float [B, T, 3, S, S].
 
     `params` None: no augmentation, only the normalisation. Runs where `frames` are (the trainer's device):
     on a GPU one batched pass (`batched`, the default there), on a CPU video by video on uint8 where that is
     cheaper (crop-and-resize in torch's uint8 kernels, colour and normalisation fused into a few in-place passes).
     Both sample the same integer crop box; they agree to rounding (the CPU path rounds the resized frame to uint8).
+    `out`: a float [B, T, 3, S, S] tensor to write into (CPU path; see `vlcmodel.data.DeviceInputs`).
     """
     b, t, s = frames.shape[0], frames.shape[1], frames.shape[2]
     x = frames.permute(0, 1, 4, 2, 3)  # [B, T, 3, S, S], a view (channels last in memory)
     scale, shift = _normalisers(frames.device)
-    if params is None:
+    if out is None or out.shape != x.shape or out.device != frames.device:
         out = torch.empty(x.shape, dtype=torch.float32, device=frames.device)
-        return out.copy_(x).mul_(scale).sub_(shift)
+    if params is None:
+        out.copy_(x)
+        for c, (m, sh) in enumerate(zip(scale.view(3).tolist(), shift.view(3).tolist(), strict=True)):
+            out[:, :, c].mul_(m).sub_(sh)
+        return out
     if batched is None:
         batched = frames.device.type != "cpu"
     matrix, offset = colour_matrices(params)
     if batched:
         return _augment_batched(x, params, matrix.to(frames.device), offset.to(frames.device), scale, shift)
     cpu_params = params.detach().cpu()
-    out = torch.empty(b, t, 3, s, s, dtype=torch.float32, device=frames.device)
+    scale_c, shift_c = scale.view(3).cpu(), shift.view(3).cpu()
+    mul, sub = scale_c.tolist(), shift_c.tolist()
+    lo, hi = (-shift_c).tolist(), (255.0 * scale_c - shift_c).tolist()  # 0 and 255, normalised
     for v in range(b):
         p = cpu_params[v]
         y0, x0, ch, cw = crop_box(p, s)
@@ -115,16 +123,20 @@ def augment_pixels(frames: torch.Tensor, params: torch.Tensor | None, batched: b
             video = F.interpolate(video.contiguous(memory_format=torch.channels_last), size=(s, s), mode="bilinear",
                                   antialias=True, align_corners=False)  # always upsampling: bilinear as is
         dst = out[v]
+        # colour, clamp and normalisation folded per channel into scalar in-place passes (torch's fast paths:
+        # broadcast tensor operands or uint8 inputs to a float multiply cost several times more on a CPU)
         if float(p[6]) != 0.0 or float(p[7]) != 1.0:  # chroma mixes the channels: the 3 x 3 matrix
-            flat = video.float().reshape(t, 3, s * s)
-            dst.view(t, 3, s * s).copy_(torch.matmul(matrix[v].to(flat.device), flat))
-            dst.add_(offset[v].to(dst.device).view(3, 1, 1)).clamp_(0.0, 255.0)
+            m = matrix[v] * scale_c.view(3, 1)
+            flat = torch.empty(t, 3, s, s, dtype=torch.float32).copy_(video).view(t, 3, s * s)
+            torch.matmul(m, flat, out=dst.view(t, 3, s * s))
+            add = (offset[v] * scale_c - shift_c).tolist()
+            for c in range(3):
+                dst[:, c].add_(add[c]).clamp_(lo[c], hi[c])
         else:
             dst.copy_(video)
             gain, bias = float(p[4]), 255.0 * float(p[5])
-            if gain != 1.0 or bias != 0.0:
-                dst.mul_(gain).add_(bias).clamp_(0.0, 255.0)
-        dst.mul_(scale).sub_(shift)
+            for c in range(3):
+                dst[:, c].mul_(gain * mul[c]).add_(bias * mul[c] - sub[c]).clamp_(lo[c], hi[c])
     return out
 
 

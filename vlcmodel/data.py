@@ -92,14 +92,36 @@ def decode_jpeg_for(data: bytes, size: int) -> np.ndarray:
         raise DataError(f"undecodable JPEG ({exc})") from None
 
 
-def device_inputs(batch: dict[str, Any], device: torch.device) -> torch.Tensor:
+def device_inputs(batch: dict[str, Any], device: torch.device, out: torch.Tensor | None = None) -> torch.Tensor:
     """What the critic's frame side eats, on `device`: stored features as they are (`vlcmodel.features`), or
     the uint8 frames augmented (when the batch carries parameters) and normalised there (`vlcmodel.augment`)."""
     if batch.get("features") is not None:
         return batch["features"].to(device, non_blocking=True)
     frames = batch["frames"].to(device, non_blocking=True)
     params = batch.get("augment")
-    return augment_pixels(frames, None if params is None else params.to(device))
+    return augment_pixels(frames, None if params is None else params.to(device), out=out)
+
+
+class DeviceInputs:
+    """`device_inputs` for a training loop: on a CPU it writes every batch into one reused pixel buffer.
+
+    Why: a batch of float pixels at 224 px is ~60 MB per 8 videos, above glibc's mmap threshold, so a fresh
+    tensor per batch is fresh pages from the kernel, zero-filled and faulted in: measured here, that cost more
+    than the augmentation itself. The previous batch's pixels are overwritten: a loop takes the next batch only
+    after its step is done (the backward pass has used them). CUDA's caching allocator already reuses memory.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self._buffer: torch.Tensor | None = None
+
+    def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
+        if self.device.type != "cpu":
+            return device_inputs(batch, self.device)
+        inputs = device_inputs(batch, self.device, self._buffer)
+        if batch.get("features") is None:
+            self._buffer = inputs
+        return inputs
 
 
 @dataclass

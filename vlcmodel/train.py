@@ -25,7 +25,7 @@ from vlcdata.core.errors import UserError
 from vlcmodel import losses
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic, load_critic
-from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, device_inputs, expand_shards, make_loader
+from vlcmodel.data import DeviceInputs, LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.distributed import replica_difference, setup_distributed
 from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features, read_manifest
 from vlcmodel.objective import Objective
@@ -166,6 +166,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     trained_before = float(state.get("train_seconds", 0.0))  # wall time of the steps before a resume
     step = start
     it = iter(loader)
+    to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
     while step < stop:
         batch = next(it)
         if keys_file:
@@ -175,7 +176,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
-            res = model(device_inputs(batch, d.device), batch["mask"].to(d.device),
+            res = model(to_inputs(batch), batch["mask"].to(d.device),
                         batch["caption"], batch["success"])
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
