@@ -35,7 +35,7 @@ from torch.utils.data import DataLoader, Dataset
 from vlcdata.core import sampling
 from vlcdata.formats.webdataset.reader import iter_stored
 from vlcmodel.augment import augment_pixels, draw_params
-from vlcmodel.data import ShardStream, StreamSettings, decode_jpeg_for, device_inputs, make_loader
+from vlcmodel.data import DeviceInputs, ShardStream, StreamSettings, decode_jpeg_for, make_loader
 
 STORED, IMAGE, LENGTHS = 48, 224, (200, 500)
 
@@ -130,11 +130,12 @@ def rate(loader, samples: int, batch: int) -> float:
     """samples/s after the first batch (worker start-up excluded for both loaders)."""
     it = iter(loader)
     next(it)
+    to_inputs = DeviceInputs(torch.device("cpu"))  # what the trainer does with each batch
     t0, n = time.perf_counter(), 0
     while n < samples:
         b = next(it)
         if isinstance(b, dict):  # ours ships uint8 frames + parameters: the trainer's step, here on the CPU
-            b = device_inputs(b, torch.device("cpu"))
+            b = to_inputs(b)
         n += b.shape[0]
     elapsed = time.perf_counter() - t0
     shutdown = getattr(it, "_shutdown_workers", None)  # stop the (infinite) stream's workers now, quietly
