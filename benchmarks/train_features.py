@@ -58,7 +58,7 @@ def measure(root: Path, name: str, clip: str, size: int, text_tower: str | None,
     train(TrainConfig(out=str(root / f"px-{name}"), shards=shards, clip=clip, image_size=size, **common))
     train(TrainConfig(out=str(root / f"ft-{name}"), features=str(root / f"features-{name}"), **common))
     px, ft = rate(root / f"px-{name}", warm, batch), rate(root / f"ft-{name}", warm, batch)
-    print(f"{name}: pixels {px:.1f} samples/s, features {ft:.1f} samples/s: {ft / px:.1f}x "
+    print(f"{name}: pixels {px:.3g} samples/s, features {ft:.3g} samples/s: {ft / px:.1f}x "
           f"(embed: {manifest['frames']} frames in {embed_s:.1f} s = {manifest['frames'] / embed_s:.0f} frames/s)")
     return px, ft, embed_s
 
