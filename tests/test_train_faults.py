@@ -284,8 +284,11 @@ def test_a_full_disk_is_one_error_line_and_a_rerun_with_space_completes(toy, tmp
     with monkeypatch.context() as m:
         m.setattr(sys.modules[module], name, full, raising=False)
         res = CliRunner().invoke(app, cli_args(toy, out))
-    assert res.exit_code == 1 and res.output.count("\n") == 1, res.output
-    assert res.output.startswith("error: cannot write ") and res.output.rstrip().endswith(
+    # the training's own warnings may come before it; the failure itself is one line, and the last
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert res.exit_code == 1 and len(errors) == 1 and "Traceback" not in res.output, res.output
+    assert res.output.rstrip().splitlines()[-1] == errors[0], res.output
+    assert errors[0].startswith("error: cannot write ") and errors[0].endswith(
         "(No space left on device); free space and rerun with --resume"), res.output
     res = CliRunner().invoke(app, [*cli_args(toy, out), "--resume"])
     assert res.exit_code == 0, res.output

@@ -4,8 +4,10 @@ Nothing is loaded into memory as a whole: shards (globs, brace lists, local path
 opened with webdataset's public `gopen`) stream through the project's one tar reader
 (`vlcdata.formats.webdataset.reader`), split by node (rank) and by DataLoader worker here, through a
 seeded shuffle buffer. Each sample keeps its JPEGs encoded until its 12 frame positions are chosen (shared
-`vlcdata.core.sampling` policies over the DISTINCT stored frames), and only those are decoded. Augmentation
-draws one set of random parameters per video and applies it to all its frames.
+`vlcdata.core.sampling` policies over the DISTINCT stored frames), and only those are decoded (at a reduced
+DCT scale where the stored frames are at least twice the training size). Workers only read and decode: each
+sample carries one set of augmentation parameters for all its frames, and the trainer augments and normalises
+the batch on its device (`device_inputs`, `vlcmodel.augment`).
 
 Determinism and resume: the stream is a pure function of (seed, epoch, rank, worker); the random
 frames and augmentation of a sample come from a seed derived from (seed, epoch, key). Batches are
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import io
 import itertools
 import os
 import random
@@ -27,14 +30,17 @@ from typing import Any, TypeVar
 
 import numpy as np
 import torch
+from PIL import Image
 from torch.utils.data import DataLoader, IterableDataset
 
-from vlcdata.core import safejson, sampling
+from vlcdata.core import limits, safejson, sampling
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.schema import metadata_problems
-from vlcdata.formats.webdataset.reader import decode_jpeg, frame_extensions, iter_tar_samples
+from vlcdata.formats.webdataset.reader import frame_extensions, iter_tar_samples
+from vlcmodel.augment import augment_pixels, draw_params
 from vlcmodel.batching import BatchSettings, Item, make_batches
 from vlcmodel.preprocess import resize_crop_uint8
+from vlcmodel.tarscan import iter_local_samples
 
 T = TypeVar("T")
 
@@ -68,21 +74,54 @@ def sample_seed(seed: int, epoch: int, key: str) -> int:
     return int.from_bytes(digest, "little") & 0x7FFFFFFF
 
 
-def build_augment(image_size: int, num_frames: int) -> Any:
-    """One albumentations pipeline whose random parameters are shared by all frames of a video."""
-    import albumentations as A
+def decode_jpeg_for(data: bytes, size: int) -> np.ndarray:
+    """One JPEG as uint8 [H, W, 3], decoded at a reduced DCT scale (1/2, 1/4, 1/8) where the stored frame's
+    short side is at least twice the training size `size` (libjpeg's `draft`: several times less work, and
+    never smaller than `size`, so the resize to `size` that follows loses nothing it would have kept)."""
+    try:
+        with Image.open(io.BytesIO(data), formats=("JPEG",)) as im:
+            limits.check_image(*im.size, "JPEG")
+            if min(im.size) >= 2 * size:
+                im.draft("RGB", (max(size, size * im.size[0] // min(im.size)),
+                                 max(size, size * im.size[1] // min(im.size))))
+            im.load()
+            return np.asarray(im.convert("RGB") if im.mode != "RGB" else im)
+    except DataError:
+        raise
+    except Exception as exc:  # PIL raises many types for bad data
+        raise DataError(f"undecodable JPEG ({exc})") from None
 
-    targets = {f"image{i}": "image" for i in range(1, num_frames)}
-    return A.Compose(
-        [
-            # crop-and-scale, brightness/contrast (a look-up table), hue/saturation: ~3 ms per 12 frames
-            # at 224 px; a rotation (A.Affine) would cost ~20 ms and ColorJitter ~14 ms more per video
-            A.RandomResizedCrop(size=(image_size, image_size), scale=(0.7, 1.0), ratio=(0.9, 1.1)),
-            A.RandomBrightnessContrast(brightness_limit=0.2, contrast_limit=0.2, p=0.8),
-            A.HueSaturationValue(hue_shift_limit=5, sat_shift_limit=20, val_shift_limit=0, p=0.3),
-        ],
-        additional_targets=targets,
-    )
+
+def device_inputs(batch: dict[str, Any], device: torch.device, out: torch.Tensor | None = None) -> torch.Tensor:
+    """What the critic's frame side eats, on `device`: stored features as they are (`vlcmodel.features`), or
+    the uint8 frames augmented (when the batch carries parameters) and normalised there (`vlcmodel.augment`)."""
+    if batch.get("features") is not None:
+        return batch["features"].to(device, non_blocking=True)
+    frames = batch["frames"].to(device, non_blocking=True)
+    params = batch.get("augment")
+    return augment_pixels(frames, None if params is None else params.to(device), out=out)
+
+
+class DeviceInputs:
+    """`device_inputs` for a training loop: on a CPU it writes every batch into one reused pixel buffer.
+
+    Why: a batch of float pixels at 224 px is ~60 MB per 8 videos, above glibc's mmap threshold, so a fresh
+    tensor per batch is fresh pages from the kernel, zero-filled and faulted in: measured here, that cost more
+    than the augmentation itself. The previous batch's pixels are overwritten: a loop takes the next batch only
+    after its step is done (the backward pass has used them). CUDA's caching allocator already reuses memory.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self._buffer: torch.Tensor | None = None
+
+    def __call__(self, batch: dict[str, Any]) -> torch.Tensor:
+        if self.device.type != "cpu":
+            return device_inputs(batch, self.device)
+        inputs = device_inputs(batch, self.device, self._buffer)
+        if batch.get("features") is None:
+            self._buffer = inputs
+        return inputs
 
 
 @dataclass
@@ -94,6 +133,7 @@ class StreamSettings:
     train: bool = True  # random intervals + augmentation; False: linspace, no augmentation
     augment: bool = True
     seed: int = 0
+    features: bool = False  # items fetch stored frame features (`vlcmodel.features`), not JPEGs
 
 
 class SampleMaker:
@@ -112,37 +152,47 @@ class SampleMaker:
             idx, mask = sampling.eval_indices(len(distinct), self.s.num_frames)
         return distinct[idx], mask
 
-    def frames(self, frames: np.ndarray, seed: int) -> torch.Tensor:
-        """uint8 [T, S, S, 3]; the trainer normalises on its device (`vlcmodel.preprocess.pixels_from_uint8`)."""
-        s = self.s.image_size
+    def frames(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 [T, S, S, 3]; the trainer augments and normalises them on its device (`vlcmodel.augment`)."""
+        return torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, self.s.image_size)))
+
+    def augment_params(self, epoch: int, key: str) -> torch.Tensor | None:
+        """This video's augmentation (8 numbers, `vlcmodel.augment.draw_params`), None without augmentation."""
         if not (self.s.train and self.s.augment):
-            return torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, s)))
-        if self._augment is None:
-            self._augment = build_augment(s, self.s.num_frames)
-        self._augment.set_random_seed(seed)
-        out = self._augment(image=frames[0], **{f"image{i}": frames[i] for i in range(1, len(frames))})
-        return torch.from_numpy(np.stack([out["image"]] + [out[f"image{i}"] for i in range(1, len(frames))]))
+            return None
+        return torch.from_numpy(draw_params(sample_seed(self.s.seed + 1, epoch, key)))
 
     def make(self, meta: dict[str, Any], num_stored: int, fetch: Any, epoch: int) -> dict[str, Any]:
         positions, mask = self.choose(meta, num_stored, epoch)
         uniq, inverse = np.unique(positions, return_inverse=True)
-        frames = fetch(uniq)[inverse]  # decode each selected position once (padding repeats the last)
+        frames = fetch(uniq, self.s.image_size)[inverse]  # decode each chosen position once (padding repeats)
         steps = meta.get("frame_steps") or list(range(num_stored))
         caption = meta.get("caption")
+        key = str(meta.get("key"))
+        features = self.s.features
         return {
-            "frames": self.frames(frames, sample_seed(self.s.seed + 1, epoch, str(meta.get("key")))),
+            "frames": None if features else self.frames(frames),
+            "features": torch.from_numpy(frames.astype(np.float32)) if features else None,  # [T, D]
+            "augment": None if features else self.augment_params(epoch, key),
             "mask": torch.from_numpy(mask),
             "caption": caption if caption else None,
             "success": bool(meta.get("success", False)),
-            "key": str(meta.get("key")),
+            "key": key,
             "task": str(meta.get("task", "")),
             "steps": torch.as_tensor([int(steps[p]) for p in positions], dtype=torch.long),
         }
 
 
+def _stack(samples: list[dict[str, Any]], name: str) -> torch.Tensor | None:
+    values = [s.get(name) for s in samples]
+    return None if any(v is None for v in values) else torch.stack(values)
+
+
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
     return {
-        "frames": torch.stack([s["frames"] for s in samples]),  # uint8 [B, T, S, S, 3]
+        "frames": _stack(samples, "frames"),  # uint8 [B, T, S, S, 3] (None for stored features)
+        "features": _stack(samples, "features"),  # float [B, T, D] of stored features, else None
+        "augment": _stack(samples, "augment"),  # [B, 8] augmentation parameters, or None
         "mask": torch.stack([s["mask"] for s in samples]),
         "caption": [s["caption"] for s in samples],
         "success": torch.tensor([s["success"] for s in samples]),
@@ -304,10 +354,10 @@ class ShardStream(_BatchStream):
                 continue
             exts = frame_extensions(sample)
 
-            def fetch(positions: np.ndarray, sample: dict[str, bytes] = sample, exts: list[str] = exts,
+            def fetch(positions: np.ndarray, size: int, sample: dict[str, bytes] = sample, exts: list[str] = exts,
                       where: str = where) -> np.ndarray:
                 try:
-                    frames = [decode_jpeg(sample[exts[int(p)]]) for p in positions]
+                    frames = [decode_jpeg_for(sample[exts[int(p)]], size) for p in positions]
                 except DataError as exc:
                     raise DataError(f"{where}: {exc}") from None
                 shapes = sorted({str(f.shape) for f in frames})
@@ -358,7 +408,7 @@ class LeRobotStream(_BatchStream):
                 continue
             n = int(meta.get("num_frames") or len(meta.get("frame_steps") or []))
 
-            def fetch(positions: np.ndarray, i: int = int(i)) -> np.ndarray:
+            def fetch(positions: np.ndarray, size: int, i: int = int(i)) -> np.ndarray:
                 return np.asarray(eps.frames(i, [int(p) for p in positions]))
 
             yield meta, n, fetch
@@ -367,7 +417,7 @@ class LeRobotStream(_BatchStream):
 def _tar_samples(url: str) -> Iterator[tuple[str, dict[str, bytes]]]:
     """The samples of one shard: a local path read directly, a URL or `pipe:` through webdataset's gopen."""
     if "://" not in url and not url.startswith("pipe:"):
-        yield from iter_tar_samples(os.path.expanduser(url))
+        yield from iter_local_samples(os.path.expanduser(url))
         return
     import webdataset as wds
 

@@ -24,12 +24,12 @@ from vlcmodel import losses
 from vlcmodel.bad_samples import BadSamples, next_batch
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic
-from vlcmodel.data import LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
+from vlcmodel.data import DeviceInputs, LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.distributed import Dist, gather_objects, replica_difference, setup_distributed
+from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features, read_manifest
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
 from vlcmodel.precision import autocast_for, resolve_precision
-from vlcmodel.preprocess import pixels_from_uint8
 from vlcmodel.rundir import (
     METRICS_FILE,
     append_metrics,
@@ -73,11 +73,17 @@ def _shard_urls(option: str, spec: str) -> list[str]:
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
     batching = batch_settings(cfg)
+    if cfg.features:  # stored frame features (vlcmodel embed): same order, positions and batches as the shards'
+        stream = FeatureStream(cfg.features, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer,
+                               start_batches=start_batches, batching=batching)
+        if len(stream.units) < world:
+            raise UserError(f"{len(stream.units)} feature units for {world} processes: every process needs one")
+        return stream
     if cfg.lerobot:
         return LeRobotStream(cfg.lerobot, settings, cfg.batch_size, camera=cfg.lerobot_camera,
                              start_batches=start_batches, batching=batching)
     if not cfg.shards:
-        raise UserError("give --shards or --lerobot")
+        raise UserError("give --shards, --lerobot or --features")
     urls = _shard_urls("--shards", cfg.shards)
     if len(urls) < world:
         raise UserError(f"{len(urls)} shards for {world} processes: every process needs at least one shard")
@@ -122,10 +128,12 @@ def _auto_workers(world: int) -> int:
 
 def _workers_for(cfg: TrainConfig, world: int) -> int:
     """--workers, or (None) `_auto_workers`; every DataLoader worker needs a shard of its own (else batches would
-    stop coming round-robin), so never more workers than this rank's shards."""
+    stop coming round-robin), so never more workers than this rank's shards (or feature units)."""
     wanted = _auto_workers(world) if cfg.workers is None else cfg.workers
     if cfg.lerobot or wanted <= 0:
         return max(0, wanted)
+    if cfg.features:
+        return max(0, min(wanted, len(read_manifest(cfg.features)["units"]) // max(1, world)))
     per_rank = len(expand_shards(cfg.shards or "")) // max(1, world)
     return max(0, min(wanted, per_rank))
 
@@ -204,7 +212,10 @@ def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dic
         overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
     if cfg.image_size:
         overrides["image_size"] = cfg.image_size
-    critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
+    if cfg.features:  # the encoder's frozen image tower, fresh temporal and text sides
+        critic = critic_for_features(cfg.features, cfg.text_tower, cfg.seed, overrides).train()
+    else:
+        critic = build_critic(cfg.clip, text_tower=cfg.text_tower, seed=cfg.seed, **overrides).train()
     return {"step": 0, "best": None}, critic, {}
 
 
@@ -227,7 +238,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     state, critic, tensors = _resume_point(cfg, out)
     torch.manual_seed(cfg.seed + d.rank)
     critic.to(d.device)
-    objective = Objective(critic, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
+    frame_side = FeatureCritic(critic) if cfg.features else critic  # features: the image tower is skipped
+    objective = Objective(frame_side, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
     model: nn.Module = objective
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[d.local_rank] if d.device.type == "cuda"
@@ -264,6 +276,7 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     if start:
         _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
+    to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
     while step < stop:
         batch = next_batch(it)
         bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
@@ -274,8 +287,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         with autocast():
-            res = model(pixels_from_uint8(batch["frames"].to(d.device, non_blocking=True)),
-                        batch["mask"].to(d.device, non_blocking=True), batch["caption"], batch["success"])
+            res = model(to_inputs(batch), batch["mask"].to(d.device, non_blocking=True), batch["caption"],
+                        batch["success"])
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)

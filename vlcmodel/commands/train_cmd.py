@@ -30,13 +30,16 @@ def train(quiet: bool = QUIET, **settings: Any) -> None:
 
       vlcmodel train --lerobot data/mw-lerobot --out runs/lr --clip tiny --steps 200
 
+      vlcmodel embed --shards 'data/mw40/train-*.tar' --critic runs/mw40/best --out feats/mw40
+      vlcmodel train --features feats/mw40 --val-shards 'data/mw40/val-*.tar' --out runs/mw40-frozen
+
       torchrun --nproc-per-node 8 -m vlcmodel train --shards 'openx/train-{000000..000999}.tar' \\
         --clip openai/clip-vit-base-patch32 --out runs/openx
     """
     from vlcmodel.train import train as run
 
-    if bool(settings["shards"]) == bool(settings["lerobot"]):
-        raise UserError("give exactly one of --shards and --lerobot")
+    if sum(bool(settings[k]) for k in ("shards", "lerobot", "features")) != 1:
+        raise UserError("give exactly one of --shards, --lerobot and --features")
     last = run(from_settings(TrainConfig, settings, quiet=quiet))
     if last and not quiet:
         import os
