@@ -18,7 +18,6 @@ line torn by a kill mid-write.
 from __future__ import annotations
 
 import errno
-import fcntl
 import json
 import os
 import shutil
@@ -34,6 +33,7 @@ from safetensors.torch import load_file, save_file
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import OLD_MARK, atomic_write_bytes, cleanup_tmp, fsync_dir, make_dirs, staged_dir
+from vlcdata.core.lock import DirLock
 from vlcmodel.checkpoint import load_critic, write_critic_files
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.optim import optimizer_tensors
@@ -59,27 +59,11 @@ def writing(what: Path) -> Iterator[None]:
         raise DataError(f"cannot write {exc.filename or what} ({exc.strerror or exc}); {hint}") from None
 
 
-class RunLock:
-    """An exclusive flock on OUT/.lock for the whole run; the kernel drops it when the process dies, however it
-    dies, so a killed run's lock is simply taken over. The file holds the holder's pid (for the message)."""
+class RunLock(DirLock):
+    """OUT/.lock, held by rank 0 for the whole run."""
 
     def __init__(self, out: Path) -> None:
-        path = Path(out) / LOCK_FILE
-        self.fd: int | None = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self.fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            self.release()
-            raise UserError(f"--out {out} is being written by another trainer (pid {holder}); wait for it to "
-                            "finish or choose another --out") from None
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
-
-    def release(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
+        super().__init__(Path(out) / LOCK_FILE, out, "trainer")
 
 
 def open_run(out: Path) -> RunLock:

@@ -12,7 +12,6 @@
 
 from __future__ import annotations
 
-import fcntl
 import os
 import shutil
 from collections.abc import Iterable
@@ -22,6 +21,7 @@ from typing import Any
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import atomic_write_json, cleanup_tmp, fsync_dir, is_our_temporary, make_dirs
+from vlcdata.core.lock import DirLock
 from vlcdata.pipeline.units import STATE_DIR
 
 RUN_FILE = "run.json"
@@ -29,33 +29,12 @@ LOCK_FILE = "lock"
 RUN_TOOL = "vlcdata"
 
 
-class OutLock:
+class OutLock(DirLock):
     """An exclusive lock on OUT for the whole run (see the module docstring); `release()` when done."""
 
     def __init__(self, out_dir: Path) -> None:
         self.out_dir = Path(out_dir)
-        path = self.out_dir / STATE_DIR / LOCK_FILE
-        self.fd: int | None = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), 0o644)
-        try:
-            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self.fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            self.release()
-            raise UserError(f"--out {out_dir} is being written by another vlcdata run (pid {holder}); wait for it "
-                            "to finish or choose another --out") from None
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
-
-    def release(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)  # closing drops the flock
-            self.fd = None
-
-    def __enter__(self) -> OutLock:
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.release()
+        super().__init__(self.out_dir / STATE_DIR / LOCK_FILE, out_dir, "vlcdata run")
 
 
 def _real(path: str | Path) -> Path:
