@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import io
+import os
 import pickle
+import signal
 import subprocess
 import tarfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -106,3 +109,23 @@ def add_tar_member(path: Path, name: str, data: bytes) -> None:
         info = tarfile.TarInfo(name)
         info.size = len(data)
         tar.addfile(info, io.BytesIO(data))
+
+
+def wait_until_holding(proc: subprocess.Popen, lock: Path) -> None:
+    """Until `proc` holds its run's lock file (the file names the holder's pid), or has ended."""
+    while proc.poll() is None and not (lock.is_file() and lock.read_text().strip() == str(proc.pid)):
+        time.sleep(0.01)
+
+
+def kill_after(proc: subprocess.Popen, seconds: float, poll: float = 0.01) -> bool:
+    """kill -9 the process group of `proc` after `seconds`; False (and no kill) when it finished first, which
+    it must have done successfully."""
+    deadline = time.monotonic() + seconds
+    while proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(poll)
+    if proc.poll() is not None:
+        assert proc.returncode == 0, proc.stderr.read()
+        return False
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return True

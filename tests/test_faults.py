@@ -14,7 +14,6 @@ import json
 import os
 import random
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ListedUnits, synthetic_episode
+from hostile import kill_after, wait_until_holding
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
@@ -310,17 +310,9 @@ def kill_campaign(name: str, make_args, clean: Path, seconds: float, base: Path,
         while in_chain < min(chain, kills - injected):
             proc = _cli(make_args(out, workers))
             if rng.random() < 0.75:  # most kills count from the moment the run holds OUT: they land in its work
-                lock = out / ".vlcdata" / "lock"
-                while proc.poll() is None and not (lock.is_file() and lock.read_text().strip() == str(proc.pid)):
-                    time.sleep(0.01)
-            deadline = time.monotonic() + rng.uniform(0.05, 1.0) * seconds
-            while proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.01)
-            if proc.poll() is not None:  # finished before the kill: no fault, end the chain
-                assert proc.returncode == 0, proc.stderr.read()
+                wait_until_holding(proc, out / ".vlcdata" / "lock")
+            if not kill_after(proc, rng.uniform(0.05, 1.0) * seconds):  # finished first: no fault, end the chain
                 break
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
             in_chain += 1
             lock = out / ".vlcdata" / "lock"  # holds the pid of the run that opened OUT
             opened = lock.is_file() and lock.read_text().strip() == str(proc.pid)

@@ -14,7 +14,6 @@ import json
 import os
 import random
 import shutil
-import signal
 import subprocess
 import sys
 import tarfile
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from hostile import kill_after, wait_until_holding
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
@@ -394,9 +394,7 @@ def kill_campaign(name: str, toy: Path, base: Path, kills: int, *, chain: int, s
     rng = random.Random(seed)
     t0 = time.monotonic()
     proc = _cli(cli_args(toy, base / "timing"))
-    lock = base / "timing" / rundir.LOCK_FILE
-    while proc.poll() is None and not (lock.is_file() and lock.read_text().strip() == str(proc.pid)):
-        time.sleep(0.01)
+    wait_until_holding(proc, base / "timing" / rundir.LOCK_FILE)
     locked = time.monotonic()
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
@@ -412,17 +410,9 @@ def kill_campaign(name: str, toy: Path, base: Path, kills: int, *, chain: int, s
         while in_chain < min(chain, kills - injected):
             before = max((int(p.name[5:]) for p in checkpoint_dirs(out)), default=0)
             proc = _cli([*cli_args(toy, out), "--resume"])
-            lock = out / rundir.LOCK_FILE
-            while proc.poll() is None and not (lock.is_file() and lock.read_text().strip() == str(proc.pid)):
-                time.sleep(0.01)
-            deadline = time.monotonic() + rng.uniform(0.0, 1.0) * seconds
-            while proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.005)
-            if proc.poll() is not None:  # finished before the kill: no fault, end the chain
-                assert proc.returncode == 0, proc.stderr.read()
+            wait_until_holding(proc, out / rundir.LOCK_FILE)
+            if not kill_after(proc, rng.uniform(0.0, 1.0) * seconds, poll=0.005):  # finished first: end the chain
                 break
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
             in_chain += 1
             kept = max((int(p.name[5:]) for p in checkpoint_dirs(out)), default=0)
             redone += max(0, _last_logged(out) - kept)
