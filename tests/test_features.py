@@ -109,3 +109,20 @@ def test_train_on_features_keeps_the_frozen_tower_and_learns_the_rest(toy, tmp_p
     assert not torch.equal(trained["head.weight"], fresh["head.weight"])  # the temporal side learned
     critic = load_critic(run / "best")  # and the saved critic scores pixels with the tower the features came from
     assert critic.config.embed_dim == 32 and critic.image_size == 32
+
+
+def test_a_manifest_naming_a_file_outside_the_directory_is_refused(toy, tmp_path):
+    import json
+
+    root, _ = toy
+    out = tmp_path / "f"
+    embed(f"{root}/train/train-*.tar", out, critic_dir=str(root / "encoder"), quiet=True)
+    (tmp_path / "secret").write_bytes(b"not ours")
+    manifest = json.loads((out / "features.json").read_text())
+    manifest["units"][0]["files"][0]["file"] = "../secret"
+    (out / "features.json").write_text(json.dumps(manifest))
+    res = CliRunner().invoke(app, ["train", "--features", str(out), "--out", str(tmp_path / "run"), "--steps", "1",
+                                   "--quiet"])
+    assert res.exit_code == 1 and res.output.startswith(f"error: {out}: features.json names a unit file outside it"), \
+        res.output
+    assert "Traceback" not in res.output and not (tmp_path / "run" / "checkpoints").exists()

@@ -19,7 +19,6 @@ stream (`vlcmodel.data.ShardStream`) does over those shards, and chooses the sam
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,7 @@ from torch import Tensor, nn
 
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
-from vlcdata.core.fsutil import sha256_file
+from vlcdata.core.fsutil import UnsafePath, checked_path, sha256_file
 from vlcmodel.batching import BatchSettings
 from vlcmodel.data import StreamSettings, _BatchStream, node_rank, sample_seed, shuffle_buffer
 
@@ -59,7 +58,10 @@ def verify(root: str | Path, manifest: dict[str, Any]) -> None:
     """Every unit file is there with the size and sha256 the manifest names (DataError otherwise)."""
     for unit in manifest["units"]:
         for f in unit["files"]:
-            p = Path(root) / f["file"]
+            try:  # a name from the manifest stays inside the directory
+                p = checked_path(Path(root), str(f["file"]))
+            except UnsafePath as exc:
+                raise DataError(f"{root}: {MANIFEST} names a unit file outside it ({exc})") from None
             if not p.is_file() or p.stat().st_size != f["bytes"] or sha256_file(p) != f["sha256"]:
                 raise DataError(f"{root}: {f['file']} is missing or differs from the manifest (re-run vlcmodel embed)")
 
@@ -68,7 +70,7 @@ def load_unit(root: str | Path, index: int) -> tuple[np.ndarray, np.ndarray, lis
     """(features [frames, D] float16, offsets [E + 1], episode metadata) of one unit."""
     tensors_file, meta_file = unit_files(index)
     tensors = load_file(str(Path(root) / tensors_file))
-    metas = json.loads((Path(root) / meta_file).read_text())
+    metas = safejson.load_file(Path(root) / meta_file)
     return tensors["features"], tensors["offsets"], metas
 
 
