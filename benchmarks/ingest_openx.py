@@ -1,19 +1,23 @@
-"""Benchmark `vlcdata ingest openx` against a plain `tfds` read of the same RLDS files.
+"""Benchmark `vlcdata ingest openx` against a plain `tfds` read of the same RLDS files, and its 1 -> 2 worker scaling.
 
 Data: a fractal20220817_data-shaped RLDS dataset written here with tensorflow_datasets (256x320 JPEG
 primary camera, a second camera, a 512-float instruction embedding per step, as in the release), several
-TFRecord files, episode lengths 30-120 steps.
+TFRecord files of 40 episodes, episode lengths 30-120 steps.
 
 Measured interleaved, best of --repeat 2, each from a cold Python process (TensorFlow import and process
-start-up included, as a user sees it):
+start-up included, as a user sees it), on the whole dataset and on its first half of the files:
   ours-1 / ours-2   `vlcdata ingest openx --workers 1|2` (48 frames at 224x224 into WebDataset shards)
   plain read        `builder.as_dataset(split="train")`, iterating every step of every episode (TFDS decodes
                     every image of the episode): the read-only floor the conversion adds to.
-Prints episodes/s and frames/s of each, the 2-vs-1-worker scaling, and last `ratio: X` = ours-2 episodes/s
-over the plain read's.
+Two sizes separate what a run pays once (process start-up, one TensorFlow import per worker, the dataset card)
+from what each episode costs: the line through (episodes, seconds) at both sizes gives the fixed seconds
+(intercept) and the per-episode seconds (slope), in wall time and in CPU time of the process tree.
+Prints episodes/s of each, the 2-vs-1-worker scaling of the whole run and of the per-episode work, the CPU
+seconds per episode of ours against the plain read, and last `ratio: X` = ours-2 episodes/s over the plain
+read's on the whole dataset.
 
-    python benchmarks/ingest_openx.py            # ~5 minutes on 2 cores
-    python benchmarks/ingest_openx.py --full     # about 5x the data
+    python benchmarks/ingest_openx.py            # ~6 minutes on 2 cores
+    python benchmarks/ingest_openx.py --full     # about 3x the data
 """
 
 from __future__ import annotations
@@ -131,48 +135,97 @@ def run_ours(data_dir: Path, out: Path, workers: int) -> tuple[float, float]:
     return wall, cpu
 
 
+def run_plain(version_dir: Path, episodes: int) -> tuple[float, float]:
+    res, wall, cpu = timed([sys.executable, "-c", PLAIN_READ, str(version_dir)])
+    if res.returncode != 0:
+        raise SystemExit(res.stderr[-2000:])
+    assert int(res.stdout.split()[0]) == episodes, res.stdout
+    return wall, cpu
+
+
+def half_copy(version_dir: Path, dest: Path, files: int) -> int:
+    """A builder of the first `files` TFRecord files (hard links) and a dataset_info.json that lists only them."""
+    dest.mkdir(parents=True)
+    info = json.loads((version_dir / "dataset_info.json").read_text())
+    split = info["splits"][0]
+    lengths = [int(n) for n in split["shardLengths"][:files]]
+    split["shardLengths"] = [str(n) for n in lengths]
+    names = sorted(p.name for p in version_dir.glob(f"{NAME}-train.tfrecord-*"))[:files]
+    for i, name in enumerate(names):
+        os.link(version_dir / name, dest / f"{NAME}-train.tfrecord-{i:05d}-of-{files:05d}")
+    split["numBytes"] = str(sum((dest / n).stat().st_size for n in os.listdir(dest)))
+    (dest / "dataset_info.json").write_text(json.dumps(info))
+    for extra in version_dir.iterdir():
+        if extra.suffix == ".json" and extra.name != "dataset_info.json":
+            (dest / extra.name).write_text(extra.read_text())
+    return sum(lengths)
+
+
+def fit(points: list[tuple[int, float]]) -> tuple[float, float]:
+    """(fixed seconds, seconds per episode) of the line through two (episodes, seconds) points."""
+    (n0, t0), (n1, t1) = points
+    slope = (t1 - t0) / (n1 - n0)
+    return t0 - slope * n0, slope
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--full", action="store_true", help="about 5x the data")
-    ap.add_argument("--files", type=int, default=None)
+    ap.add_argument("--full", action="store_true", help="about 3x the data")
+    ap.add_argument("--files", type=int, default=None, help="TFRecord files (even; default 12, --full 32)")
     ap.add_argument("--per-file", type=int, default=40)
     ap.add_argument("--repeat", type=int, default=2, help="runs of each measurement; the fastest counts")
     args = ap.parse_args()
-    files = args.files or (16 if args.full else 6)
-    per_file = args.per_file * (2 if args.full else 1)
+    files = args.files or (32 if args.full else 12)
+    if files < 2 or files % 2:
+        raise SystemExit("--files must be an even number >= 2")
     with tempfile.TemporaryDirectory(prefix="vlc-bench-openx-") as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
-        episodes, steps = build(tmp / "data", files, per_file)
-        print(f"data: {episodes} episodes, {steps} steps, {files} files "
-              f"({sum(f.stat().st_size for f in (tmp / 'data').rglob('*.tfrecord*')) / 2**20:.0f} MiB), "
-              f"built in {time.perf_counter() - t0:.0f}s", flush=True)
+        episodes, steps = build(tmp / "data", files, args.per_file)
         version_dir = tmp / "data" / NAME / "0.1.0"
-        plain: list[tuple[float, float]] = []
-        ours: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
-        for r in range(args.repeat):  # interleaved, best of N: a busy machine slows all three alike
-            res, wall, cpu = timed([sys.executable, "-c", PLAIN_READ, str(version_dir)])
-            if res.returncode != 0:
-                raise SystemExit(res.stderr[-2000:])
-            read_eps, read_steps, _ = res.stdout.split()
-            assert int(read_eps) == episodes and int(read_steps) == steps
-            plain.append((wall, cpu))
-            for w in (1, 2):
-                ours[w].append(run_ours(tmp / "data", tmp / f"out{w}-{r}", w))
-        plain_wall, plain_cpu = min(plain)
-        runs = {w: min(v) for w, v in ours.items()}
-        m = json.loads((tmp / "out2-0" / "manifest.json").read_text())
+        print(f"data: {episodes} episodes, {steps} steps, {files} files "
+              f"({sum(f.stat().st_size for f in version_dir.glob('*.tfrecord*')) / 2**20:.0f} MiB), "
+              f"built in {time.perf_counter() - t0:.0f}s", flush=True)
+        half_root = tmp / "half"
+        half_eps = half_copy(version_dir, half_root / NAME / "0.1.0", files // 2)
+        sizes = {"all": (tmp / "data", version_dir, episodes),
+                 "half": (half_root, half_root / NAME / "0.1.0", half_eps)}
+        best: dict[tuple[str, str], tuple[float, float]] = {}
+        for r in range(args.repeat):  # interleaved, best of N: a busy machine slows all alike
+            for size, (root, vdir, n_eps) in sizes.items():
+                runs = {"plain": run_plain(vdir, n_eps)}
+                for w in (1, 2):
+                    runs[f"ours-{w}"] = run_ours(root, tmp / f"out-{size}-{w}-{r}", w)
+                for name, v in runs.items():
+                    if (name, size) not in best or v < best[name, size]:
+                        best[name, size] = v
+        m = json.loads((tmp / "out-all-2-0" / "manifest.json").read_text())
         assert m["totals"]["episodes"] == episodes, m["totals"]
         stored = m["totals"]["frames"]
+    load = os.getloadavg()[0]
+    plain_wall, plain_cpu = best["plain", "all"]
     print(f"plain tfds read  : {episodes / plain_wall:6.2f} episodes/s {steps / plain_wall:7.1f} steps/s "
           f"(wall {plain_wall:.1f}s, cpu {plain_cpu:.1f}s)")
-    for w, (wall, cpu) in runs.items():
+    for w in (1, 2):
+        wall, cpu = best[f"ours-{w}", "all"]
         print(f"ours, {w} worker(s): {episodes / wall:6.2f} episodes/s {steps / wall:7.1f} source steps/s "
               f"{stored / wall:7.1f} stored frames/s (wall {wall:.1f}s, cpu {cpu:.1f}s)")
-    print(f"scaling 2 vs 1 workers (wall): {runs[1][0] / runs[2][0]:.2f}x on {os.cpu_count()} cores, "
-          f"load average {os.getloadavg()[0]:.1f}")
-    print(f"cpu seconds per episode: plain read {plain_cpu / episodes:.3f}, ours-1 {runs[1][1] / episodes:.3f}")
-    print(f"ratio: {plain_wall / runs[2][0]:.3f}")
+    per: dict[str, dict[str, tuple[float, float]]] = {}
+    n = {"half": half_eps, "all": episodes}
+    for name in ("plain", "ours-1", "ours-2"):
+        per[name] = {kind: fit([(n[s], best[name, s][k]) for s in ("half", "all")])
+                     for k, kind in enumerate(("wall", "cpu"))}
+        (fw, sw), (fc, sc) = per[name]["wall"], per[name]["cpu"]
+        print(f"{name:6s}: fixed {fw:5.1f}s wall / {fc:5.1f}s cpu, then {sw * 1e3:6.1f} ms wall / "
+              f"{sc * 1e3:6.1f} ms cpu per episode")
+    w1, w2 = best["ours-1", "all"][0], best["ours-2", "all"][0]
+    print(f"scaling 2 vs 1 workers, whole run (wall): {w1 / w2:.2f}x on {os.cpu_count()} cores, "
+          f"load average {load:.1f}")
+    print(f"scaling 2 vs 1 workers, per-episode work (wall slope): "
+          f"{per['ours-1']['wall'][1] / per['ours-2']['wall'][1]:.2f}x")
+    print(f"cpu seconds per episode (slope): plain read {per['plain']['cpu'][1]:.4f}, "
+          f"ours-1 {per['ours-1']['cpu'][1]:.4f} ({per['ours-1']['cpu'][1] / per['plain']['cpu'][1]:.2f}x the floor)")
+    print(f"ratio: {plain_wall / w2:.3f}")
 
 
 if __name__ == "__main__":

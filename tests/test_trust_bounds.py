@@ -215,6 +215,8 @@ def test_validate_flags_a_stray_shard_the_manifest_does_not_list(tmp_path):
     ("caption", "episode {key}: missing field caption"),
     ("fields", "episode {key}: field num_steps is str, expected int"),
     ("unknown", "episode {key}: unknown field colour"),
+    ("action", "episode {key}: field action is list, expected list[list[float]] | None"),
+    ("state", "episode {key}: field state is list, expected list[list[float]] | None"),
     ("frames", "episode {key}: 8 frame members, its metadata says 9"),
     ("size", "episode {key}: metadata says 16x16, manifest says 32x32"),
 ])
@@ -226,6 +228,8 @@ def test_validate_checks_each_episode_against_the_episode_schema(tmp_path, meta,
     good = dict(ep.meta)
     edit = {"fields": {**good, "num_steps": "16"}, "caption": {k: v for k, v in good.items() if k != "caption"},
             "unknown": {**good, "colour": "red"},
+            "action": {**good, "action": [[0.5, 1], [0.25, True]]},  # a bool is not a number
+            "state": {**good, "state": [[0.5, "1.0"]]},
             "frames": {**good, "num_frames": 9, "frame_steps": good["frame_steps"] + [99]},
             "size": {**good, "height": 16, "width": 16}}.get(meta, meta) if isinstance(meta, str) else meta
     hostile.rewrite_tar(shard, {f"{ep.key}.json": json.dumps(edit).replace("{key}", ep.key).encode()})

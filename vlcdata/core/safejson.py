@@ -8,6 +8,7 @@ so callers decide: a bad item is rejected, a bad manifest is a one-line error, a
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -41,14 +42,25 @@ def check_depth(obj: Any, max_depth: int, what: str) -> None:
             stack.extend((v, depth + 1) for v in node if isinstance(v, (dict, list)))
 
 
+def _long_number(data: str | bytes, max_digits: int) -> bool:
+    """Whether the text holds a run of number characters longer than `max_digits` (a superset of the numbers
+    the parser would see, so False means no number can be over the limit)."""
+    if isinstance(data, str):
+        return re.search(f"[-+.eE0-9]{{{max_digits + 1},}}", data) is not None
+    return re.search(f"[-+.eE0-9]{{{max_digits + 1},}}".encode(), data) is not None
+
+
 def loads(data: str | bytes, what: str) -> Any:
     """Parse one JSON document within the current limits; DataError (naming `what`) on anything wrong."""
     lim = limits.current()
     if len(data) > lim.json_bytes:
         raise DataError(f"{what}: {len(data)} bytes of JSON, over the limit json_bytes={lim.json_bytes}")
     try:
-        obj = json.loads(data, parse_int=_checked(int, lim.json_number_digits),
-                         parse_float=_checked(float, lim.json_number_digits))
+        if _long_number(data, lim.json_number_digits):
+            obj = json.loads(data, parse_int=_checked(int, lim.json_number_digits),
+                             parse_float=_checked(float, lim.json_number_digits))
+        else:  # no number can be over the limit: the C parser alone (a KEY.json holds thousands of numbers)
+            obj = json.loads(data)
     except _NumberTooLong as exc:
         raise DataError(f"{what}: a JSON number of {exc.args[0]} characters, over the limit "
                         f"json_number_digits={lim.json_number_digits}") from None

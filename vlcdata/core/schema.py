@@ -10,49 +10,80 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
+from collections.abc import Callable
+from functools import cache
 from typing import Any
 
 from vlcdata.core.episode import FRAME_SHAPE_FIELDS, SAFE_KEY, SAFE_SPLIT, Episode, metadata_schema
 
+Check = Callable[[Any], "bool | None"]
+
+
+@cache
+def _checker(kind: Any) -> Check:
+    """A function telling whether a value is of `kind`: True/False when `kind` is a type this check
+    understands, None when it cannot tell (left alone). Built once per type: a KEY.json holds thousands of
+    numbers (per-step actions and states), and the training loader checks every sample's."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        options = [_checker(a) for a in args]
+
+        def union(value: Any) -> bool | None:
+            results = [check(value) for check in options]
+            return True if True in results else (None if None in results else False)
+        return union
+    if kind is type(None):
+        return lambda value: value is None
+    if kind is bool:
+        return lambda value: isinstance(value, bool)
+    if kind is int:
+        return lambda value: isinstance(value, int) and not isinstance(value, bool)
+    if kind is float:
+        return lambda value: isinstance(value, (int, float)) and not isinstance(value, bool)
+    if kind is str:
+        return lambda value: isinstance(value, str)
+    if origin is list:
+        inner = _checker(args[0]) if args else None
+        if args and args[0] is float:  # the common bulk case (a row of numbers): one C-level pass
+            return lambda value: isinstance(value, list) and (all(type(v) in _NUMBERS for v in value)
+                                                             or all(inner(v) for v in value))
+
+        def items(value: Any) -> bool:
+            if not isinstance(value, list):
+                return False
+            return inner is None or False not in (inner(v) for v in value)
+        return items
+    if origin is dict or kind is dict:
+        return lambda value: isinstance(value, dict)
+    return lambda value: None
+
+
+_NUMBERS = (int, float)  # exact types (bool, an int subclass, is not a number here)
+
 
 def _matches(value: Any, kind: Any) -> bool | None:
     """True/False when `kind` is a type this check understands, None when it cannot tell (left alone)."""
-    origin, args = typing.get_origin(kind), typing.get_args(kind)
-    if origin in (typing.Union, types.UnionType):
-        results = [_matches(value, a) for a in args]
-        return True if True in results else (None if None in results else False)
-    if kind is type(None):
-        return value is None
-    if kind is bool:
-        return isinstance(value, bool)
-    if kind is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if kind is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if kind is str:
-        return isinstance(value, str)
-    if origin is list:
-        if not isinstance(value, list):
-            return False
-        inner = [_matches(v, args[0]) for v in value] if args else []
-        return False if False in inner else True
-    if origin is dict or kind is dict:
-        return isinstance(value, dict)
-    return None
+    return _checker(kind)(value)
 
 
 def _type_name(kind: Any) -> str:
     return getattr(kind, "__name__", None) or str(kind).replace("typing.", "")
 
 
+@cache
+def _schema() -> tuple[dict[str, Any], frozenset[str]]:
+    """(field -> type, the fields that may be missing), worked out once per process."""
+    optional = frozenset(f.name for f in dataclasses.fields(Episode)
+                         if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING)
+    return dict(metadata_schema()), optional
+
+
 def metadata_problems(meta: Any) -> list[str]:
     """What is wrong with one episode's metadata (`Episode.metadata()` shape); empty when it matches."""
     if not isinstance(meta, dict):
         return [f"metadata is a JSON {type(meta).__name__}, not an object with the Episode fields"]
-    optional = {f.name for f in dataclasses.fields(Episode)
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING}
+    schema, optional = _schema()
     problems = []
-    schema = dict(metadata_schema())
     missing = [name for name in schema if name not in meta and name not in optional]
     if missing:
         more = ", ..." if len(missing) > 5 else ""

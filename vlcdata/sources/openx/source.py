@@ -55,6 +55,14 @@ def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
     return plans
 
 
+def _record_dataset(tf, path: str):
+    """A plain TFRecord reader: no autotuning. tf.data's autotune thread sleeps with a growing backoff, and
+    destroying the iterator waits for it to wake: measured, up to 2 s of idle wall time per file."""
+    options = tf.data.Options()
+    options.autotune.enabled = False
+    return tf.data.TFRecordDataset(path).with_options(options)
+
+
 @dataclass(frozen=True)
 class Options:
     """Per-run conversion options that every unit needs (and that define the output)."""
@@ -101,7 +109,7 @@ class OpenXSource:
         spec = parse_spec(builder, p)
         image_path = f"steps/observation/{p['image_key']}"
         stem = p["file"].rsplit("/", 1)[-1]
-        records = iter(tf.data.TFRecordDataset(p["file"]))
+        records = iter(_record_dataset(tf, p["file"]))
         i = 0
         while True:
             try:
