@@ -167,14 +167,33 @@ def _jpeg(width: int, height: int) -> bytes:
     return buf.getvalue()
 
 
-def test_large_jpegs_decode_at_reduced_dct_scale_never_below_the_training_size():
-    from vlcmodel.data import decode_jpeg_for
+@pytest.mark.parametrize("decoder", ["simplejpeg", "pil"])
+def test_large_jpegs_decode_at_reduced_dct_scale_never_below_the_training_size(monkeypatch, decoder):
+    from vlcmodel import data
 
+    if decoder == "pil":
+        monkeypatch.setattr(data, "simplejpeg", None)
+    else:
+        assert data.simplejpeg is not None  # a project dependency: the fast path is what runs
+    decode_jpeg_for = data.decode_jpeg_for
     assert decode_jpeg_for(_jpeg(640, 480), 224).shape == (240, 320, 3)  # 1/2: short side 240 >= 224
     assert decode_jpeg_for(_jpeg(640, 480), 64).shape == (60 * 2, 80 * 2, 3)  # 1/4: 120 >= 64 (1/8 gives 60)
+    assert decode_jpeg_for(_jpeg(600, 600), 224).shape == (300, 300, 3)  # 1/2, never libjpeg's 3/8 (225)
     assert decode_jpeg_for(_jpeg(400, 300), 224).shape == (300, 400, 3)  # under 2x: full size
-    with pytest.raises(DataError):
-        decode_jpeg_for(b"not a jpeg", 32)
+    for bad in (b"not a jpeg", _jpeg(64, 48)[:300]):  # garbage, and a truncated file
+        with pytest.raises(DataError, match="undecodable JPEG"):
+            decode_jpeg_for(bad, 32)
+
+
+def test_the_fast_and_the_pil_jpeg_decoders_give_the_same_pixels(monkeypatch):
+    from vlcmodel import data
+
+    cases = [(_jpeg(w, h), size) for (w, h), size in [((224, 224), 224), ((640, 480), 224), ((640, 480), 64),
+                                                      ((601, 449), 224), ((96, 72), 32)]]
+    fast = [data.decode_jpeg_for(b, size) for b, size in cases]
+    monkeypatch.setattr(data, "simplejpeg", None)
+    for (b, size), got in zip(cases, fast, strict=True):
+        assert np.array_equal(got, data.decode_jpeg_for(b, size))
 
 
 def test_the_tar_scanner_gives_the_readers_samples_and_falls_back_on_unusual_tars(shards, tmp_path):

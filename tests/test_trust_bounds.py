@@ -275,6 +275,14 @@ def test_bounded_json():
         safejson.loads(hostile.long_number_json(), "doc")
     with pytest.raises(DataError, match="invalid JSON"):
         safejson.loads(b"\xff\xfe{", "doc")
+    # brackets and quotes inside strings, escapes, another encoding: the nesting is the parsed object's
+    tricky = {"a[": ["]]]\\", {"b": ["\"[[[", [["\n{"]]]}], "u": "\u005b\\"}
+    assert safejson.text_depth(json.dumps(tricky).encode()) == 6
+    assert safejson.loads(json.dumps(tricky).encode("utf-16"), "doc") == tricky
+    with pytest.raises(DataError, match="JSON nested deeper than 64 levels"):
+        safejson.loads(json.dumps({"s": "[" * 100, "deep": json.loads(hostile.deep_json(65))}).encode("utf-16"),
+                       "doc")
+    assert safejson.loads(json.dumps({"s": "[" * 100}), "doc") == {"s": "[" * 100}  # strings are not nesting
 
 
 @pytest.mark.parametrize("text,message", [

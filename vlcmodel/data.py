@@ -42,6 +42,11 @@ from vlcmodel.batching import BatchSettings, Item, make_batches
 from vlcmodel.preprocess import resize_crop_uint8
 from vlcmodel.tarscan import iter_local_samples
 
+try:
+    import simplejpeg
+except ImportError:  # a platform without its wheel: PIL decodes (same pixels, slower)
+    simplejpeg = None
+
 T = TypeVar("T")
 
 
@@ -74,16 +79,48 @@ def sample_seed(seed: int, epoch: int, key: str) -> int:
     return int.from_bytes(digest, "little") & 0x7FFFFFFF
 
 
+def _draft_request(width: int, height: int, size: int) -> tuple[int, int] | None:
+    """The smallest (w, h) a frame may decode at for training size `size` (short side `size`, same aspect), or
+    None when its short side is under twice `size` (no reduced scale then)."""
+    short = min(width, height)
+    if short < 2 * size:
+        return None
+    return max(size, size * width // short), max(size, size * height // short)
+
+
+def _draft_factor(width: int, height: int, size: int) -> int:
+    """The DCT scale divisor (1, 2, 4 or 8) for `_draft_request`, chosen as PIL's `draft` chooses it."""
+    request = _draft_request(width, height, size)
+    if request is None:
+        return 1
+    room = min(width // request[0], height // request[1])
+    return next(f for f in (8, 4, 2, 1) if room >= f)
+
+
 def decode_jpeg_for(data: bytes, size: int) -> np.ndarray:
     """One JPEG as uint8 [H, W, 3], decoded at a reduced DCT scale (1/2, 1/4, 1/8) where the stored frame's
-    short side is at least twice the training size `size` (libjpeg's `draft`: several times less work, and
-    never smaller than `size`, so the resize to `size` that follows loses nothing it would have kept)."""
+    short side is at least twice the training size `size` (several times less work, and never smaller than
+    `size`, so the resize to `size` that follows loses nothing it would have kept).
+
+    Through simplejpeg (libjpeg-turbo straight into a numpy array: a third less time per frame than PIL here,
+    the same pixels) where it is installed, else PIL; both decode with the same DCT and upsampling."""
+    if simplejpeg is not None:
+        try:
+            height, width, _, _ = simplejpeg.decode_jpeg_header(data)
+        except ValueError as exc:
+            raise DataError(f"undecodable JPEG ({exc})") from None
+        limits.check_image(width, height, "JPEG")
+        f = _draft_factor(width, height, size)
+        try:
+            return simplejpeg.decode_jpeg(data, "RGB", min_height=-(-height // f), min_width=-(-width // f))
+        except ValueError as exc:  # corrupt or truncated data (strict: warnings are errors too)
+            raise DataError(f"undecodable JPEG ({exc})") from None
     try:
         with Image.open(io.BytesIO(data), formats=("JPEG",)) as im:
             limits.check_image(*im.size, "JPEG")
-            if min(im.size) >= 2 * size:
-                im.draft("RGB", (max(size, size * im.size[0] // min(im.size)),
-                                 max(size, size * im.size[1] // min(im.size))))
+            request = _draft_request(*im.size, size)
+            if request is not None:
+                im.draft("RGB", request)
             im.load()
             return np.asarray(im.convert("RGB") if im.mode != "RGB" else im)
     except DataError:

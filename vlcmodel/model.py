@@ -87,6 +87,9 @@ class TemporalBlock(nn.Module):
         return x + self.mlp.fc2(h)
 
 
+TEXT_CACHE_ENTRIES = 200_000  # distinct captions a frozen text encoder keeps (~0.3 GB at width 384)
+
+
 class HFTextTower(nn.Module):
     """Any Hugging Face text encoder (e.g. MiniLM): mean-pooled last hidden state -> linear to embed_dim."""
 
@@ -95,10 +98,14 @@ class HFTextTower(nn.Module):
         self.encoder = encoder
         self.projection = nn.Linear(encoder.config.hidden_size, embed_dim, bias=False)
 
-    def forward(self, input_ids: Tensor, attention_mask: Tensor) -> Tensor:
+    def pooled(self, input_ids: Tensor, attention_mask: Tensor) -> Tensor:
+        """The encoder's output, mean-pooled over the caption's tokens (what a frozen encoder caches)."""
         hidden = self.encoder(input_ids=input_ids, attention_mask=attention_mask).last_hidden_state
         m = attention_mask.unsqueeze(-1).to(hidden.dtype)
-        return self.projection((hidden * m).sum(1) / m.sum(1).clamp(min=1.0))
+        return (hidden * m).sum(1) / m.sum(1).clamp(min=1.0)
+
+    def forward(self, input_ids: Tensor, attention_mask: Tensor) -> Tensor:
+        return self.projection(self.pooled(input_ids, attention_mask))
 
 
 class VideoLanguageCritic(nn.Module):
@@ -125,6 +132,7 @@ class VideoLanguageCritic(nn.Module):
         nn.init.zeros_(self.head.bias)
         self.logit_scale = nn.Parameter(torch.tensor(float(config.init_logit_scale)))
         self.compute_dtype: torch.dtype | None = None  # set_precision; None: fp32, or whatever autocast is active
+        self._text_cache: dict[str, Tensor] | None = None  # freeze_text_encoder: caption -> frozen encoder output
 
     def set_precision(self, precision: str) -> VideoLanguageCritic:
         """"bf16": every forward runs under bf16 autocast (the head stays fp32); "fp32": no autocast of its own.
@@ -156,8 +164,47 @@ class VideoLanguageCritic(nn.Module):
         ids, att = both.to(device, non_blocking=True)  # one pinned copy; the step does not wait for it
         return {"input_ids": ids, "attention_mask": att}
 
+    def frozen_text_part(self) -> nn.Module:
+        """The text side's pretrained encoder: MiniLM's transformer (its new projection stays trainable), or the
+        whole CLIP text model, whose projection is pretrained too."""
+        return self.text.encoder if isinstance(self.text, HFTextTower) else self.text
+
+    def freeze_text_encoder(self) -> None:
+        """No gradient for `frozen_text_part`, and each caption's output from it is computed once (in eval mode,
+        without dropout) and kept: a training step then runs no text encoder at all once its captions are known,
+        which is most of a step when the frames come as stored features."""
+        for p in self.frozen_text_part().parameters():
+            p.requires_grad_(False)
+        self._text_cache = {}
+
+    def _frozen_text(self, captions: list[str]) -> Tensor:
+        cache = self._text_cache
+        assert cache is not None
+        missing = [c for c in dict.fromkeys(captions) if c not in cache]
+        if missing:
+            if len(cache) + len(missing) > TEXT_CACHE_ENTRIES:
+                cache.clear()  # a bound on memory for data with very many distinct captions
+            part = self.frozen_text_part()
+            was_training = part.training
+            part.eval()
+            try:
+                with torch.no_grad(), self._autocast():
+                    tok = self.tokenize(missing)
+                    out = (self.text(**tok).text_embeds if self.config.text_kind == "clip"
+                           else self.text.pooled(**tok))
+            finally:
+                part.train(was_training)
+            cache.update(zip(missing, out.float(), strict=True))
+        rows = torch.stack([cache[c] for c in captions])
+        if isinstance(self.text, HFTextTower):
+            with self._autocast():
+                return self.text.projection(rows)
+        return rows
+
     def encode_text(self, captions: list[str]) -> Tensor:
         """[C] captions -> [C, D] caption features."""
+        if self._text_cache is not None:
+            return self._frozen_text(captions)
         tok = self.tokenize(captions)
         with self._autocast():
             if self.config.text_kind == "clip":

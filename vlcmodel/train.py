@@ -238,6 +238,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     state, critic, tensors = _resume_point(cfg, out)
     torch.manual_seed(cfg.seed + d.rank)
     critic.to(d.device)
+    if cfg.freeze_text:
+        critic.freeze_text_encoder()
     frame_side = FeatureCritic(critic) if cfg.features else critic  # features: the image tower is skipped
     objective = Objective(frame_side, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
     model: nn.Module = objective

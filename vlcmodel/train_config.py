@@ -47,6 +47,9 @@ class TrainConfig:
     batch_size: int = setting(16, "Batch size per process.", min=1)
     lr: float = setting(1e-4, "New layers; pretrained CLIP weights get lr x --clip-lr-mult.")
     clip_lr_mult: float = setting(1e-3, "Learning-rate factor of pretrained CLIP weights.")
+    freeze_text: bool = setting(False, "Freeze the pretrained text encoder (MiniLM's transformer, or the whole "
+                                "CLIP text model): no gradient, and each caption is encoded once and cached. With "
+                                "--features the step then runs no encoder at all.")
     weight_decay: float = setting(0.2, "AdamW weight decay.")
     warmup: int = setting(100, "Linear learning-rate warm-up steps (then cosine to 0).", min=0)
     grad_clip: float = setting(1.0, "Gradient norm clip.")

@@ -12,6 +12,8 @@ import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vlcdata.core import limits
 from vlcdata.core.errors import DataError
 
@@ -29,25 +31,43 @@ def _checked(convert: Any, max_digits: int) -> Any:
     return parse
 
 
-def check_depth(obj: Any, max_depth: int, what: str) -> None:
-    """DataError when containers nest deeper than `max_depth` (iterative: no recursion of our own)."""
-    stack = [(obj, 1)]
-    while stack:
-        node, depth = stack.pop()
-        if depth > max_depth:
-            raise DataError(f"{what}: JSON nested deeper than {max_depth} levels (limit json_depth)")
-        if isinstance(node, dict):
-            stack.extend((v, depth + 1) for v in node.values() if isinstance(v, (dict, list)))
-        elif isinstance(node, list):
-            stack.extend((v, depth + 1) for v in node if isinstance(v, (dict, list)))
+_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
+_BRACKETS = b"[]{}"
+_STRUCTURE = _BRACKETS + b'"\\' + b"bfnrtu/"  # what string removal needs: quotes, escapes and their letters
+_ALL = bytes(range(256))
+_NOT_STRUCTURE = bytes(c for c in _ALL if c not in _STRUCTURE)
+_NOT_BRACKETS = bytes(c for c in _ALL if c not in _BRACKETS)
+_STEP = np.zeros(256, dtype=np.int8)
+_STEP[[ord("["), ord("{")]], _STEP[[ord("]"), ord("}")]] = 1, -1
 
 
-def _long_number(data: str | bytes, max_digits: int) -> bool:
+def text_depth(data: bytes) -> int:
+    """How deep the containers of a valid JSON text nest, from the text alone: strings removed, then the
+    running count of open brackets (C-speed passes; walking the parsed object costs a Python step per value,
+    and a KEY.json holds thousands)."""
+    structure = data.translate(None, _NOT_STRUCTURE)  # digits, commas, spaces gone in one C pass
+    brackets = _STRING.sub(b"", structure).translate(None, _NOT_BRACKETS)
+    if not brackets:
+        return 0
+    return int(np.cumsum(_STEP[np.frombuffer(brackets, dtype=np.uint8)], dtype=np.int64).max())
+
+
+def _utf8(data: str | bytes) -> bytes:
+    """The text as UTF-8 (where a quote or backslash byte is always that character), as `json` decoded it."""
+    if isinstance(data, str):
+        return data.encode("utf-8", errors="surrogatepass")
+    encoding = json.detect_encoding(data)
+    return bytes(data) if encoding in ("utf-8", "utf-8-sig") else data.decode(encoding).encode("utf-8")
+
+
+_NUMBER_CHARS = b"-+.eE0123456789"
+_AS_DIGITS = bytes.maketrans(_ALL, bytes(ord("0") if c in _NUMBER_CHARS else ord(" ") for c in _ALL))
+
+
+def _long_number(raw: bytes, max_digits: int) -> bool:
     """Whether the text holds a run of number characters longer than `max_digits` (a superset of the numbers
     the parser would see, so False means no number can be over the limit)."""
-    if isinstance(data, str):
-        return re.search(f"[-+.eE0-9]{{{max_digits + 1},}}", data) is not None
-    return re.search(f"[-+.eE0-9]{{{max_digits + 1},}}".encode(), data) is not None
+    return b"0" * (max_digits + 1) in raw.translate(_AS_DIGITS)
 
 
 def loads(data: str | bytes, what: str) -> Any:
@@ -56,7 +76,8 @@ def loads(data: str | bytes, what: str) -> Any:
     if len(data) > lim.json_bytes:
         raise DataError(f"{what}: {len(data)} bytes of JSON, over the limit json_bytes={lim.json_bytes}")
     try:
-        if _long_number(data, lim.json_number_digits):
+        raw = _utf8(data)
+        if _long_number(raw, lim.json_number_digits):
             obj = json.loads(data, parse_int=_checked(int, lim.json_number_digits),
                              parse_float=_checked(float, lim.json_number_digits))
         else:  # no number can be over the limit: the C parser alone (a KEY.json holds thousands of numbers)
@@ -70,7 +91,8 @@ def loads(data: str | bytes, what: str) -> Any:
         raise DataError(f"{what}: invalid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
     except (ValueError, UnicodeDecodeError) as exc:
         raise DataError(f"{what}: invalid JSON ({type(exc).__name__})") from None
-    check_depth(obj, lim.json_depth, what)
+    if text_depth(raw) > lim.json_depth:
+        raise DataError(f"{what}: JSON nested deeper than {lim.json_depth} levels (limit json_depth)")
     return obj
 
 
