@@ -44,8 +44,8 @@ def _checker(kind: Any) -> Check:
         return lambda value: isinstance(value, str)
     if origin is list:
         inner = _checker(args[0]) if args else None
-        if args and args[0] is float:  # the common bulk case (a row of numbers): one C-level pass
-            return lambda value: isinstance(value, list) and (all(type(v) in _NUMBERS for v in value)
+        if args and args[0] is float:  # the common bulk case (a row of numbers): the types in one C-level pass
+            return lambda value: isinstance(value, list) and (set(map(type, value)) <= _NUMBERS
                                                              or all(inner(v) for v in value))
 
         def items(value: Any) -> bool:
@@ -58,7 +58,7 @@ def _checker(kind: Any) -> Check:
     return lambda value: None
 
 
-_NUMBERS = (int, float)  # exact types (bool, an int subclass, is not a number here)
+_NUMBERS = frozenset((int, float))  # exact types (bool, an int subclass, is not a number here)
 
 
 def _matches(value: Any, kind: Any) -> bool | None:
