@@ -11,6 +11,8 @@ loader's samples/s counts everything until a batch is augmented and CLIP-normali
     to 500): every item decodes the WHOLE episode video (h264 MP4, one frame per step) with OpenCV in a worker,
     then picks 12 frames, then the same augmentation and normalisation (`vlcmodel.augment`) in the worker.
 (c) the ceiling: the same workers decode 12 JPEGs of the same episodes held in memory, and nothing else.
+Also printed, for information only: (a') ours without the trainer-side step, what the workers alone deliver (on a
+GPU node the augmentation is the GPU's work; the targets are judged on (a)).
 
 The videos for (b) hold the real rendered steps of each episode, resampled (np.linspace) to exactly 200 / 500
 frames, so only the length differs between the two columns.
@@ -126,15 +128,16 @@ class CeilingDataset(Dataset):
         return torch.from_numpy(np.stack([decode_jpeg_for(b, IMAGE) for b in self.jpegs[i % len(self.jpegs)]]))
 
 
-def rate(loader, samples: int, batch: int) -> float:
-    """samples/s after the first batch (worker start-up excluded for both loaders)."""
+def rate(loader, samples: int, batch: int, trainer_side: bool = True) -> float:
+    """samples/s after the first batch (worker start-up excluded for both loaders); `trainer_side` False: ours'
+    batches are taken as the workers ship them (what a GPU node's CPU cores face)."""
     it = iter(loader)
     next(it)
     to_inputs = DeviceInputs(torch.device("cpu"))  # what the trainer does with each batch
     t0, n = time.perf_counter(), 0
     while n < samples:
         b = next(it)
-        if isinstance(b, dict):  # ours ships uint8 frames + parameters: the trainer's step, here on the CPU
+        if isinstance(b, dict) and trainer_side:  # ours ships uint8 frames + parameters: the trainer's step, here
             b = to_inputs(b)
         n += b.shape[0]
     elapsed = time.perf_counter() - t0
@@ -188,6 +191,10 @@ def main() -> None:
         ours = rate(make_loader(stream, args.workers), samples, batch)
         print(f"(a) ours (decode 12 of {STORED} stored JPEGs in the workers; augment + normalise in the trainer's "
               f"process): {ours:.1f} samples/s")
+        stream = ShardStream([str(p) for p in shards], StreamSettings(image_size=IMAGE), batch, shuffle_buffer=16)
+        workers_only = rate(make_loader(stream, args.workers), samples, batch, trainer_side=False)
+        print(f"(a') ours, the workers' side alone (on a GPU node the augmentation is the device's): "
+              f"{workers_only:.1f} samples/s")
         ceiling = rate(DataLoader(CeilingDataset(shards, samples + batch * 4), batch_size=batch,
                                   num_workers=args.workers, **spawn), samples, batch)
         print(f"(c) ceiling (decode the same 12 JPEGs from memory, nothing else): {ceiling:.1f} samples/s")
@@ -202,9 +209,11 @@ def main() -> None:
         for clip, b in (("tiny", 16), ("vit-b32-random", 4)):
             t = step_time(clip, b)
             print(f"critic train step ({clip}, batch {b} x 12 frames, CPU): {t:.3f} s = {b / t:.1f} samples/s")
-    print(f"ours / ceiling: {ours / ceiling:.2f} (target >= 0.60)")
-    print(f"ours / reference at 500 steps: {ours / ref[500]:.2f} (target >= 10)")
-    print(f"ours / reference at 200 steps: {ours / ref[200]:.2f} (target >= 5)")
+    print(f"ours / ceiling: {ours / ceiling:.2f} (target >= 0.60); workers' side alone: {workers_only / ceiling:.2f}")
+    print(f"ours / reference at 500 steps: {ours / ref[500]:.2f} (target >= 10); workers' side alone: "
+          f"{workers_only / ref[500]:.2f}")
+    print(f"ours / reference at 200 steps: {ours / ref[200]:.2f} (target >= 5); workers' side alone: "
+          f"{workers_only / ref[200]:.2f}")
     print(f"ratio: {ours / ref[200]:.2f}")
 
 

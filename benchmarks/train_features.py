@@ -4,9 +4,9 @@ Both go through `vlcmodel.train.train` on the same real Meta-World episodes, sam
 workers (1) and torch threads (1, as the CPU recipe): pixels decode 12 JPEGs per video, augment, normalise and
 run the image tower forward and backward; features read 12 stored vectors and skip the tower. The rate is
 samples/s between the logged training-time stamps of steps `warm` and `steps` (worker start-up excluded).
-The one-off cost of `vlcmodel embed` over the same shards is printed too. A third run trains on the features
-with `--freeze-text` (the pretrained text encoder frozen, each caption encoded once): the temporal transformer,
-the score head and the text projection are all a step still runs.
+The one-off cost of `vlcmodel embed` over the same shards is printed too. A second pair of runs adds
+`--freeze-text` to both (the pretrained text encoder frozen, each caption encoded once): the feature run then
+trains only the temporal transformer, the score head and the text projection.
 
 Models: ViT-B/32 shapes with random weights at 224 px (the paper's image tower, with the arch's random CLIP
 text tower), and `conv` at 64 px with the MiniLM text tower (the mw40-cpu recipe's critic, whose step is
@@ -47,7 +47,7 @@ def rate(out: Path, warm: int, batch: int) -> float:
 
 
 def measure(root: Path, name: str, clip: str, size: int, text_tower: str | None, batch: int, steps: int,
-            warm: int) -> tuple[float, float, float, float]:
+            warm: int) -> tuple[float, float, float, float, float]:
     shards = generate(root / f"data-{name}", size)
     encoder = build_critic(clip, image_size=size, text_tower=text_tower, seed=0)
     save_critic(encoder, root / f"encoder-{name}")
@@ -59,14 +59,17 @@ def measure(root: Path, name: str, clip: str, size: int, text_tower: str | None,
                   group_successes=1, group_failures=1)
     train(TrainConfig(out=str(root / f"px-{name}"), shards=shards, clip=clip, image_size=size, **common))
     train(TrainConfig(out=str(root / f"ft-{name}"), features=str(root / f"features-{name}"), **common))
+    train(TrainConfig(out=str(root / f"pxf-{name}"), shards=shards, clip=clip, image_size=size, freeze_text=True,
+                      **common))
     train(TrainConfig(out=str(root / f"ftf-{name}"), features=str(root / f"features-{name}"), freeze_text=True,
                       **common))
     px, ft = rate(root / f"px-{name}", warm, batch), rate(root / f"ft-{name}", warm, batch)
-    frozen = rate(root / f"ftf-{name}", warm, batch)
-    print(f"{name}: pixels {px:.3g} samples/s, features {ft:.3g} samples/s: {ft / px:.1f}x; features with the "
-          f"text encoder frozen {frozen:.3g} samples/s: {frozen / px:.1f}x "
-          f"(embed: {manifest['frames']} frames in {embed_s:.1f} s = {manifest['frames'] / embed_s:.0f} frames/s)")
-    return px, ft, frozen, embed_s
+    px_frozen, ft_frozen = rate(root / f"pxf-{name}", warm, batch), rate(root / f"ftf-{name}", warm, batch)
+    print(f"{name}: text encoder trained: pixels {px:.3g} samples/s, features {ft:.3g} samples/s: {ft / px:.1f}x; "
+          f"text encoder frozen (--freeze-text): pixels {px_frozen:.3g}, features {ft_frozen:.3g}: "
+          f"{ft_frozen / px_frozen:.1f}x (embed: {manifest['frames']} frames in {embed_s:.1f} s = "
+          f"{manifest['frames'] / embed_s:.0f} frames/s)")
+    return px, ft, px_frozen, ft_frozen, embed_s
 
 
 def main() -> None:
@@ -76,8 +79,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         k = 2 if args.full else 1
-        px, ft, _, _ = measure(root, "vit-b32-224px", "vit-b32-random", 224, None, 4, 6 * k, 2)
+        px, ft, px_frozen, ft_frozen, _ = measure(root, "vit-b32-224px", "vit-b32-random", 224, None, 4, 6 * k, 2)
         measure(root, "conv-64px-minilm", "conv", 64, "minilm", 16, 30 * k, 10)
+    print(f"vit-b32-224px, --freeze-text in both: features / pixels {ft_frozen / px_frozen:.2f}x")
     print(f"ratio: {ft / px:.2f}")
 
 
