@@ -26,7 +26,7 @@ done
 
 # the machine has numpy, scipy, pyyaml, cloudpickle, typing-extensions, absl-py, etils, imageio (KINDS.md);
 # one version of each, pinned to what this project is tested with
-base=(webdataset==1.0.2 braceexpand==0.1.7 gymnasium==1.4.0 farama-notifications==0.0.6)
+base=(webdataset==1.0.2 braceexpand==0.1.7 gymnasium==1.4.0 farama-notifications==0.0.6 simplejpeg==1.9.0)
 sim=(mujoco==3.3.0 metaworld==3.1.1 PyOpenGL==4.0.0 glfw==2.11.1)  # glfw: gymnasium's MuJoCo renderer imports it
 pkgs=("${base[@]}")
 [ "$envs" = 1 ] && pkgs+=("${sim[@]}")

@@ -139,7 +139,7 @@ def rate(loader, samples: int, batch: int, trainer_side: bool = True) -> float:
         b = next(it)
         if isinstance(b, dict) and trainer_side:  # ours ships uint8 frames + parameters: the trainer's step, here
             b = to_inputs(b)
-        n += b.shape[0]
+        n += (b["frames"] if isinstance(b, dict) else b).shape[0]
     elapsed = time.perf_counter() - t0
     shutdown = getattr(it, "_shutdown_workers", None)  # stop the (infinite) stream's workers now, quietly
     if shutdown:
