@@ -106,13 +106,14 @@ def test_checkpoint_written_with_a_pooler_still_loads(tmp_path):
         torch.testing.assert_close(t, critic.state_dict()[name], msg=name)
 
 
-def test_two_process_ddp_with_the_minilm_tower_trains_and_keeps_per_rank_rng_states(toy, tmp_path):
+@pytest.mark.parametrize("text", ["tuned", "frozen"])
+def test_two_process_ddp_with_the_minilm_tower_trains_and_keeps_per_rank_rng_states(toy, tmp_path, text):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
            str(_free_port()), "-m", "vlcmodel", "train", "--shards", f"{toy}/train/train-*.tar", "--out", str(out),
            "--clip", "tiny", "--text-tower", "minilm", "--image-size", "32", "--batch-size", "4", "--steps", "3",
            "--warmup", "1", "--workers", "0", "--save-every", "3", "--log-every", "1", "--quiet",
-           "--val-shards", f"{toy}/val/val-*.tar", "--val-every", "3"]
+           "--val-shards", f"{toy}/val/val-*.tar", "--val-every", "3"] + (["--freeze-text"] if text == "frozen" else [])
     proc = subprocess.run(cmd, cwd=ROOT, env=_cpu_env(), capture_output=True, text=True, timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -126,6 +127,13 @@ def test_two_process_ddp_with_the_minilm_tower_trains_and_keeps_per_rank_rng_sta
     assert not torch.equal(rng["rng.rank0.torch"], rng["rng.rank1.torch"])  # each rank's own generator
     state = json.loads((ckpt / "trainer_state.json").read_text())
     assert state["runtime"] == {"device": "cpu", "precision": "fp32", "world": 2, "workers": 0}
+    if text == "frozen":  # under DDP too the frozen encoder is exactly the pretrained one; the projection trained
+        from vlcmodel.checkpoint import build_critic, load_critic
+
+        trained, fresh = load_critic(ckpt / "critic"), build_critic("tiny", text_tower="minilm", image_size=32)
+        assert all(torch.equal(t, fresh.text.encoder.state_dict()[k])
+                   for k, t in trained.text.encoder.state_dict().items())
+        assert not torch.equal(trained.text.projection.weight, fresh.text.projection.weight)
 
 
 def test_more_processes_than_gpus_is_a_one_line_error(monkeypatch):
