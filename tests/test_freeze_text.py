@@ -36,6 +36,18 @@ def test_frozen_minilm_encodes_each_caption_once_and_matches_the_unfrozen_encode
     assert critic.text.projection.weight.grad is not None and critic.text.projection.weight.grad.abs().sum() > 0
 
 
+def test_a_full_caption_cache_starts_again_with_the_batch_it_was_given(monkeypatch):
+    from vlcmodel import model
+
+    critic = build_critic("tiny", text_tower="minilm", image_size=32, seed=0)
+    critic.freeze_text_encoder()
+    first = critic.encode_text(CAPTIONS[:2])
+    monkeypatch.setattr(model, "TEXT_CACHE_ENTRIES", 2)
+    both = critic.encode_text(["a third caption", CAPTIONS[0]])  # over the bound: cleared, both encoded
+    assert set(critic._text_cache) == {"a third caption", CAPTIONS[0]}
+    torch.testing.assert_close(both[1], first[0], atol=1e-5, rtol=1e-5)
+
+
 def test_training_with_freeze_text_leaves_the_encoder_as_it_was_and_trains_the_rest(tmp_path):
     write_toy_dataset(tmp_path / "ds", episodes=12, shards=2, seed=0)
     before = build_critic("tiny", text_tower="minilm", image_size=32, seed=0)

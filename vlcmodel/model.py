@@ -184,6 +184,7 @@ class VideoLanguageCritic(nn.Module):
         if missing:
             if len(cache) + len(missing) > TEXT_CACHE_ENTRIES:
                 cache.clear()  # a bound on memory for data with very many distinct captions
+                missing = list(dict.fromkeys(captions))
             part = self.frozen_text_part()
             was_training = part.training
             part.eval()
