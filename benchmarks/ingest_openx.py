@@ -211,7 +211,7 @@ def main() -> None:
         print(f"ours, {w} worker(s): {episodes / wall:6.2f} episodes/s {steps / wall:7.1f} source steps/s "
               f"{stored / wall:7.1f} stored frames/s (wall {wall:.1f}s, cpu {cpu:.1f}s)")
     per: dict[str, dict[str, tuple[float, float]]] = {}
-    n = {"half": half_eps, "all": episodes}
+    n = {size: n_eps for size, (_, _, n_eps) in sizes.items()}
     for name in ("plain", "ours-1", "ours-2"):
         per[name] = {kind: fit([(n[s], best[name, s][k]) for s in ("half", "all")])
                      for k, kind in enumerate(("wall", "cpu"))}

@@ -12,6 +12,14 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from vlcdata.core.episode import Episode, make_key  # noqa: E402
+from vlcdata.sources.toy import write_toy_dataset  # noqa: E402
+
+
+def write_toy_train_val(root, *, train: tuple[int, int], val: tuple[int, int], **options):
+    """Toy `train/` and `val/` shards under root, (episodes, shards) each, seeds 0 and 1; returns root."""
+    write_toy_dataset(root / "train", episodes=train[0], shards=train[1], seed=0, **options)
+    write_toy_dataset(root / "val", split="val", episodes=val[0], shards=val[1], seed=1, **options)
+    return root
 
 
 def synthetic_episode(i: int, *, split: str = "train", success: bool = True, num_frames: int = 8,

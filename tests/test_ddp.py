@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import write_toy_train_val
 from safetensors.torch import load_file
 
 from vlcdata.core.errors import UserError
-from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel import distributed
 from vlcmodel.rundir import checkpoint_dirs
 from vlcmodel.train import TrainConfig, _workers_for, train
@@ -41,10 +41,7 @@ def _cpu_env(**extra: str) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    write_toy_dataset(root / "train", episodes=32, shards=4, seed=0)
-    write_toy_dataset(root / "val", split="val", episodes=12, shards=2, seed=1)
-    return root
+    return write_toy_train_val(tmp_path_factory.mktemp("toy"), train=(32, 4), val=(12, 2))
 
 
 def test_gathered_negatives_give_the_one_process_loss_and_gradients_of_the_global_batch(tmp_path):

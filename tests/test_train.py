@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import write_toy_train_val
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from vlcdata.sources.toy import toy_episode, write_toy_dataset
+from vlcdata.sources.toy import toy_episode
 from vlcmodel.cli import app
 from vlcmodel.rundir import checkpoint_dirs
 from vlcmodel.train import TrainConfig, train
@@ -24,10 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
-    root = tmp_path_factory.mktemp("toy")
-    write_toy_dataset(root / "train", episodes=48, shards=4, seed=0)
-    write_toy_dataset(root / "val", split="val", episodes=24, shards=2, seed=1)
-    return root
+    return write_toy_train_val(tmp_path_factory.mktemp("toy"), train=(48, 4), val=(24, 2))
 
 
 def _cfg(toy: Path, out: Path, **kw) -> TrainConfig:

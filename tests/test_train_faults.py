@@ -23,13 +23,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import write_toy_train_val
 from hostile import kill_after, wait_until_holding
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from vlcdata.core import fsutil
 from vlcdata.core.errors import DataError
-from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel import rundir
 from vlcmodel.cli import app
 from vlcmodel.rundir import checkpoint_dirs
@@ -55,10 +55,7 @@ def summary_lines() -> list[str]:
 
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("toy")
-    write_toy_dataset(root / "train", episodes=24, shards=2, stored=8, size=32, seed=0)
-    write_toy_dataset(root / "val", split="val", episodes=8, shards=1, stored=8, size=32, seed=1)
-    return root
+    return write_toy_train_val(tmp_path_factory.mktemp("toy"), train=(24, 2), val=(8, 1), stored=8, size=32)
 
 
 def settings(toy: Path, out: Path) -> dict:
