@@ -28,6 +28,11 @@ logs=/tmp/vlc-gpu-check-logs  # $OUT brings back 8 files at most: the logs trave
 rm -rf "$logs"
 mkdir -p "$out" "$logs"
 py=${PYTHON:-python3}
+if ! "$py" -c "import torch" 2>/dev/null; then  # a traceback tells a newcomer nothing about what to do
+  echo "error: $(command -v "$py" || echo "$py") has no torch: run it with the project's interpreter," \
+    "PYTHON=.venv/bin/python bash $0, or with the venv activated" >&2
+  exit 2
+fi
 export PYTHONUNBUFFERED=1 HF_HUB_OFFLINE=1 TOKENIZERS_PARALLELISM=false MUJOCO_GL=egl PYOPENGL_PLATFORM=egl
 [ -z "$budget" ] && budget=$((smoke == 1 ? 1800 : 470))
 deadline=$((SECONDS + budget))

@@ -56,7 +56,7 @@ def _train_seconds(run: Path) -> float | None:
 def _training(run: Path) -> str:
     best = _load(run / "best" / "config.json") or {}
     critic = best.get("critic", {})
-    parts = [f"`--clip {critic.get('clip', '?')}`"]
+    parts = [f"`--clip {critic['clip']}`"] if critic.get("clip") else []
     if critic.get("text_tower"):
         parts.append(f"text tower `{critic['text_tower']}`")
     if best.get("step") is not None:
@@ -64,7 +64,7 @@ def _training(run: Path) -> str:
     seconds = _train_seconds(run)
     if seconds is not None:
         parts.append(f"{seconds / 60:.1f} min of training")
-    return ", ".join(parts)
+    return ", ".join(parts) or "-"
 
 
 def build_table(root: Path) -> str:
@@ -73,11 +73,15 @@ def build_table(root: Path) -> str:
     docs = {name: {k: _load(base / f"{k}.json") for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")}
             for name, base in runs.items()}
     vlc = docs["VLC (this recipe)"]
+    # a comparison row whose steps did not run (e.g. `--set lorel=0`) is left out, not shown as "?" and "-"
+    for name in list(runs)[1:]:
+        if not (runs[name] / "critic").exists() and not any(docs[name].values()):
+            del runs[name], docs[name]
     lines = ["# mw40-cpu: a critic trained from scratch on MW40 on a CPU", ""]
     lines.append("| critic | training |")
     lines.append("| --- | --- |")
-    lines.append(f"| VLC | {_training(root / 'critic')} |")
-    lines.append(f"| LOReL objective | {_training(root / 'lorel' / 'critic')} |")
+    for name, base in runs.items():
+        lines.append(f"| {name.split(' (')[0]} | {_training(base / 'critic')} |")
     lines += ["", "## 1-of-6: pick the successful run out of 6 from the same initial state", "",
               "Per task: one expert success against 5 runs of the expert driven to wrong targets (`vlcmodel eval "
               "rank`). MW40: the training tasks at initial states not in the training data; MW10: held-out tasks.",

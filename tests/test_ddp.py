@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import write_toy_train_val
+from numerics import assert_fp32_close, critic_reductions
 from safetensors.torch import load_file
 
 from vlcdata.core.errors import UserError
@@ -57,13 +58,18 @@ def test_gathered_negatives_give_the_one_process_loss_and_gradients_of_the_globa
         ref = objective(batch["pixels"], batch["mask"], batch["caption"], batch["success"])
         ref["loss"].backward()
         assert ref["rank"].item() > 0 and ref["ce"].item() > 0  # both terms are present
+        # two processes of 4 videos + all-gathers vs one process of 8: the same sums in other shapes. The loss
+        # carries the critic's forward bound; a gradient its backward too (twice the depth, and the weight
+        # gradients sum over all 8 x 4 frames' tokens), each at its own tensor's scale.
+        fwd = critic_reductions(objective.critic)
+        bwd = {"terms": max(fwd["terms"], 8 * 4 * 5), "depth": 2 * fwd["depth"]}
         for got in ranks:
-            torch.testing.assert_close(got[ranking]["loss"], ref["loss"].detach(), rtol=1e-5, atol=1e-6)
-            torch.testing.assert_close(got[ranking]["rank"], ref["rank"], rtol=1e-5, atol=1e-6)
+            assert_fp32_close(got[ranking]["loss"], ref["loss"].detach(), **fwd)
+            assert_fp32_close(got[ranking]["rank"], ref["rank"].detach(), **fwd, scale=float(ref["loss"].abs()))
             grads = {n: p.grad for n, p in objective.named_parameters() if p.grad is not None}
             assert got[ranking]["grads"].keys() == grads.keys()
             for name, g in grads.items():
-                torch.testing.assert_close(got[ranking]["grads"][name], g, rtol=1e-4, atol=1e-6, msg=name)
+                assert_fp32_close(got[ranking]["grads"][name], g, **bwd)
     # per-rank negatives (what the trainer did before) give another loss: the check above can fail
     objective = make_objective("absolute")
     half = objective(batch["pixels"][:4], batch["mask"][:4], batch["caption"][:4], batch["success"][:4])

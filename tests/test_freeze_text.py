@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+from numerics import assert_fp32_close
 
 from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel.checkpoint import build_critic, load_critic
@@ -28,7 +29,9 @@ def test_frozen_minilm_encodes_each_caption_once_and_matches_the_unfrozen_encode
     first = critic.encode_text(CAPTIONS)
     again = critic.encode_text(list(reversed(CAPTIONS)))
     assert len(calls) == 1  # one encoder pass for the two distinct captions, none for the repeat
-    torch.testing.assert_close(first, expected, atol=1e-5, rtol=1e-5)
+    # the cache was filled by one encoder pass over a batch of other shape (2 distinct captions, padded to the
+    # longer): MiniLM's 6 layers of width 384 (MLP 1536 terms) in fp32, at the embeddings' scale
+    assert_fp32_close(first.detach(), expected, terms=1536, depth=6 * 6 + 3)
     torch.testing.assert_close(again, first.flip(0), atol=0, rtol=0)
     assert critic.frozen_text_part().training  # the encoder's mode is given back
     assert not any(p.requires_grad for p in critic.frozen_text_part().parameters())
@@ -45,7 +48,7 @@ def test_a_full_caption_cache_starts_again_with_the_batch_it_was_given(monkeypat
     monkeypatch.setattr(model, "TEXT_CACHE_ENTRIES", 2)
     both = critic.encode_text(["a third caption", CAPTIONS[0]])  # over the bound: cleared, both encoded
     assert set(critic._text_cache) == {"a third caption", CAPTIONS[0]}
-    torch.testing.assert_close(both[1], first[0], atol=1e-5, rtol=1e-5)
+    assert_fp32_close(both[1].detach(), first[0].detach(), terms=1536, depth=6 * 6 + 3)  # as above
 
 
 def test_training_with_freeze_text_leaves_the_encoder_as_it_was_and_trains_the_rest(tmp_path):

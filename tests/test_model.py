@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from numerics import assert_fp32_close, temporal_reductions
 
 from vlcmodel.checkpoint import build_critic, load_critic, save_critic
 from vlcmodel.optim import param_groups
@@ -32,13 +33,15 @@ def test_score_at_t_equals_score_of_the_video_cut_at_t(critic):
     assert full.shape == (2, 12)
     for t in range(1, 13):  # the reference implementation re-runs every prefix: one pass must give the same
         prefix = critic.score_features(text, frames[:, :t])
-        torch.testing.assert_close(prefix, full[:, :t], rtol=1e-5, atol=1e-5)
+        # a shorter sequence: other attention shapes, other summation orders (fp32 bound of the temporal part)
+        assert_fp32_close(prefix, full[:, :t], **temporal_reductions(critic), scale=float(full.abs().max()))
     # padded frames (mask False) change nothing at valid positions
     mask = torch.ones(2, 12, dtype=torch.bool)
     mask[0, 7:] = False
     noisy = frames.clone()
     noisy[0, 7:] = torch.randn_like(noisy[0, 7:])
-    torch.testing.assert_close(critic.score_features(text, noisy, mask)[0, :7], full[0, :7], rtol=1e-5, atol=1e-5)
+    assert_fp32_close(critic.score_features(text, noisy, mask)[0, :7], full[0, :7], **temporal_reductions(critic),
+                      scale=float(full.abs().max()))
     # ... and the scores depend on the caption and on the frames
     assert not torch.allclose(full[0], critic.score_features(text.flip(0), frames)[0])
 
@@ -50,7 +53,9 @@ def test_score_matrix_matches_paired_rows(critic):
     m = critic.score_matrix(text, frames)
     assert m.shape == (2, 3, 12)
     for c in range(2):
-        torch.testing.assert_close(m[c], critic.score_features(text[c].expand(3, -1), frames), rtol=1e-5, atol=1e-5)
+        # all captions in one pass vs one caption at a time: the same sums in other GEMM shapes
+        assert_fp32_close(m[c], critic.score_features(text[c].expand(3, -1), frames), **temporal_reductions(critic),
+                          scale=float(m.abs().max()))
 
 
 def test_frames_to_pixels_resizes_crops_and_normalises():
@@ -159,7 +164,8 @@ def test_first_last_conditioning_scores_the_first_and_the_current_frame_only():
     full = critic.score_features(text, frames)
     for t in range(6):
         pair = critic.score_features(text, frames[:, [0, t]])[:, -1]
-        torch.testing.assert_close(full[:, t], pair, rtol=1e-5, atol=1e-5)
+        assert_fp32_close(full[:, t], pair, **temporal_reductions(critic), scale=float(full.abs().max()))
     changed = frames.clone()
     changed[:, 2] = torch.randn_like(changed[:, 2])
-    torch.testing.assert_close(critic.score_features(text, changed)[:, 4], full[:, 4], rtol=1e-5, atol=1e-5)
+    assert_fp32_close(critic.score_features(text, changed)[:, 4], full[:, 4], **temporal_reductions(critic),
+                      scale=float(full.abs().max()))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -65,3 +66,8 @@ def test_results_table_arranges_the_evaluations_numbers(tmp_path):
     assert "| MW40 held-out episodes AUROC >= 0.95 | 0.961 | yes |" in text
     assert "| MW40 1-of-6 at new initial states >= 90% | 92.5 | yes |" in text
     assert "aiming for the paper's 80% | 55.0 | yes |" in text
+    # a recipe run with `--set lorel=0` has no LOReL steps: no LOReL rows (they read "--clip ?" and "-" before)
+    shutil.rmtree(tmp_path / "lorel")
+    text = build_table(tmp_path)
+    assert "LOReL objective" not in text and "?" not in text
+    assert "| VLC (this recipe) | 92.5 | 55.0 |" in text

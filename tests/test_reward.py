@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from numerics import assert_fp32_close, critic_reductions
 
 from vlcmodel.checkpoint import build_critic
 from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, VLCRewardWrapper, score_video_from_scratch
@@ -29,7 +30,8 @@ def test_incremental_scores_equal_from_scratch(critic):
     scorer = EpisodeScorer(critic, "Open the drawer", max_steps=4)  # small buffer: exercises growth too
     incremental = [scorer.add_frame(f) for f in frames]
     scratch = [score_video_from_scratch(critic, "Open the drawer", frames[: t + 1]) for t in range(len(frames))]
-    np.testing.assert_allclose(incremental, scratch, rtol=1e-4, atol=1e-5)
+    # cached frame features + a re-run temporal pass vs everything from scratch: two fp32 summation orders
+    assert_fp32_close(incremental, scratch, **critic_reductions(critic))
     # the history really matters: scores change as frames arrive, and padding (t < 12) is handled
     assert len(set(np.round(incremental, 6))) > 10
 
@@ -98,10 +100,16 @@ def test_wrapper_shifts_normalises_and_adds_sparse(critic):
     assert infos[0]["vlc_reward"] == 0.0 and rewards[0] == 0.0  # r_1 = 0
     frames = np.stack([np.full((40, 40, 3), 20 * t, dtype=np.uint8) for t in range(7)])
     raw = [score_video_from_scratch(critic, "Reach a goal", frames[: t + 2]) for t in range(6)]
-    np.testing.assert_allclose([i["vlc_score"] for i in infos], raw, rtol=1e-4, atol=1e-5)
+    assert_fp32_close([i["vlc_score"] for i in infos], raw, **critic_reductions(critic))
     norm = ReturnNormalizer(0.99)
     expected = [norm(s - raw[0]) + 50.0 * float(t + 1 >= 3) for t, s in enumerate(raw)]
-    np.testing.assert_allclose(rewards, expected, rtol=1e-4, atol=1e-5)
+    # the normaliser divides the score's offset by the running std: the scores' error (at their scale) over that
+    # std; the 50 of the success steps is exact. 1 / std = normalised / offset, read off the largest offset.
+    offsets = np.array(raw) - raw[0]
+    normalised = np.array(expected) - 50.0 * (np.arange(1, 7) >= 3)
+    k = int(np.abs(offsets).argmax())
+    scale = float(np.abs(raw).max()) * abs(normalised[k] / offsets[k])
+    assert_fp32_close(rewards, expected, **critic_reductions(critic), scale=scale)
 
 
 def test_batched_scorer_equals_one_scorer_per_env(critic):
@@ -120,12 +128,14 @@ def test_batched_scorer_equals_one_scorer_per_env(critic):
             singles[1].reset()
         got.append(batched.add_frames(frames[t]))
         want.append([s.add_frame(frames[t, i]) for i, s in enumerate(singles)])
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    # one batched encoder + temporal call vs one call per env: other GEMM shapes, other summation orders
+    assert_fp32_close(got, want, **critic_reductions(critic))
     assert batched.num_seen.tolist() == [20, 13, 20]
     # a subset of envs: only their videos grow
     batched.add_frames(frames[0, :1], envs=[2])
     assert batched.num_seen.tolist() == [20, 13, 21]
-    assert batched.score_histories([2])[0] == pytest.approx(singles[2].add_frame(frames[0, 0]), rel=1e-5, abs=1e-6)
+    assert_fp32_close(batched.score_histories([2]), [singles[2].add_frame(frames[0, 0])],
+                      **critic_reductions(critic), scale=float(np.abs(want).max()))
 
 
 def test_vector_normalizer_equals_one_normalizer_per_env():
@@ -163,8 +173,13 @@ def test_batched_reward_equals_one_wrapper_per_env(critic):
         out = [w.step(np.zeros(1)) for w in wrappers]
         success = np.array([o[4]["sparse_reward"] for o in out])
         rewards, scores, _ = batched.step(np.stack([t.frame() for t in toys]), success, np.zeros(2, bool))
-        np.testing.assert_allclose(rewards, [o[1] for o in out], rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(scores, [o[4]["vlc_score"] for o in out], rtol=1e-5, atol=1e-6)
+        # batched vs one wrapper per env: scores at the critic's fp32 bound; rewards are their offsets over the
+        # running std (one normaliser per env, the same in both), so at the same bound over that std
+        want_scores = [o[4]["vlc_score"] for o in out]
+        assert_fp32_close(scores, want_scores, **critic_reductions(critic))
+        std = np.sqrt(batched.normalizer.var + batched.normalizer.epsilon).min()
+        assert_fp32_close(rewards, [o[1] for o in out], **critic_reductions(critic),
+                          scale=float(np.abs(want_scores).max()) / std)
     assert out[0][4]["vlc_score"] != pytest.approx(out[1][4]["vlc_score"], abs=1e-4)
     assert rewards[0] != pytest.approx(rewards[1], abs=1e-4)
 

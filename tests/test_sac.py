@@ -61,61 +61,6 @@ def test_update_reduces_td_error_and_checkpoint_roundtrip(tmp_path, one_thread):
         torch.testing.assert_close(a, b)
 
 
-# What main's single-env loop (commit fe59ca6, before `--num-envs`) wrote for the smoke runs below: sha256 of
-# the final buffer.npy bytes and of the final agent tensors (sorted names + bytes). One torch thread, on
-# torch 2.13.0+cpu with AVX512 kernels; the vlc runs with the tiny critic those tests build. Elsewhere the
-# float bits may differ, so the comparison is skipped there (and says so) rather than failing.
-PINNED_ON = {"torch": "2.13.0+cpu", "cpu": "AVX512",
-             "critic": "5a87861aeed9b77e02ea913d07bfa953588c11f798bfc42ec3d5f880d513391b"}
-PINNED = {
-    "sparse300": ("b530277496cc65ce91d5979f7c32941a70253c581cc16308eaeeae9aeb43d636",
-                  "3fdf7cbf2729cdc56ecea9d21c96225b7da1883119722eaf5db94066a03bee28"),
-    "vlc200": ("c70fd9c991d2176bf5c3145e9d0e47487a4f8a2bf94330252dcff0b2bd505e82",
-               "32cada68093a80b8a0160a836b91f6f79fac301ce3c49d8b000f54ff41ee4082"),
-    "vlc200to300": ("be86470b0f7b6c687c60a6e7b1fa8295b30730d4ec927787e6fbc59aaacdf9fd",
-                    "0522e7e03fcfa57241d45e06356c3ef55e5ca89006c00acf928a44993138dccf"),
-}
-PINNED_METRICS_SPARSE300 = [  # metrics.jsonl of main's sparse run (steps/s aside)
-    {"step": 200, "actor_loss": -5.162574291229248, "alpha": 0.9037978053092957, "alpha_loss": 6.07047176361084,
-     "q_loss": 0.10590997338294983, "q_values": [2.709537982940674, 2.708404302597046], "episodes": 1},
-    {"step": 300, "actor_loss": -5.602632522583008, "alpha": 0.8211634755134583, "alpha_loss": 5.5424652099609375,
-     "q_loss": 0.0752650648355484, "q_values": [3.3320043087005615, 3.348367691040039], "episodes": 2},
-]
-PINNED_NORMALIZER_VLC300 = {"discounted": -399.43890474017854, "mean": -278.89273709383, "var": 10879.24644484927,
-                            "count": 300.0001}
-
-
-def _tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
-    h = hashlib.sha256()
-    for k in sorted(tensors):
-        h.update(k.encode())
-        h.update(tensors[k].contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-def _run_digest(run) -> tuple[str, str]:
-    """(sha256 of the checkpoint's buffer bytes, sha256 of its agent tensors)."""
-    from safetensors.torch import load_file
-
-    buf = np.load(run / "checkpoint" / "buffer.npy")
-    return hashlib.sha256(buf.tobytes()).hexdigest(), _tensors_sha256(load_file(str(run / "checkpoint" /
-                                                                                   "agent.safetensors")))
-
-
-def _pinned_platform(critic_dir=None) -> str | None:
-    """None when this machine is the one the pins were made on; else why the bits may differ."""
-    here = {"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()}
-    for k, v in here.items():
-        if v != PINNED_ON[k]:
-            return f"pinned on {k} {PINNED_ON[k]}, this is {v}"
-    if critic_dir is not None:
-        from safetensors.torch import load_file
-
-        if _tensors_sha256(load_file(str(critic_dir / "model.safetensors"))) != PINNED_ON["critic"]:
-            return "the tiny test critic is not the one of the pinned runs (build_critic changed)"
-    return None
-
-
 def _cfg(reward: str, **kw) -> RunConfig:
     base = dict(task="reach-v3", reward=reward, seed=0, steps=300, episode_steps=100, eval_every=150,
                 eval_episodes=2, checkpoint_every=100, resolution=32,
@@ -128,7 +73,6 @@ def _cfg(reward: str, **kw) -> RunConfig:
 def test_sac_smoke_state_rewards(tmp_path, reward, one_thread):
     evals = train_run(_cfg(reward), tmp_path, torch.device("cpu"))
     assert [e["step"] for e in evals] == [150, 300]
-    assert all(0.0 <= e["success_rate"] <= 1.0 for e in evals)
     run = tmp_path / reward / "seed0"
     assert (run / "done.json").exists() and (run / "checkpoint" / "agent.safetensors").exists()
     assert np.load(run / "checkpoint" / "buffer.npy").shape == (300, 2 * 39 + 4 + 2)
@@ -142,13 +86,34 @@ def test_sac_smoke_state_rewards(tmp_path, reward, one_thread):
     from safetensors.torch import load_file
 
     log_alpha = load_file(str(run / "checkpoint" / "agent.safetensors"))["log_alpha"]
-    assert rows[-1]["alpha"] == pytest.approx(float(log_alpha.exp()), rel=1e-6)
-    if reward == "sparse":  # the single-env loop of before, bit for bit
-        why = _pinned_platform()
-        if why:
-            pytest.skip(f"bit-for-bit pins not comparable here: {why}")
-        assert _run_digest(run) == PINNED["sparse300"]
-        assert [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows] == PINNED_METRICS_SPARSE300
+    assert rows[-1]["alpha"] == float(log_alpha.exp())  # the same float32 exp, rounded to a Python float once
+    # the curve holds what the evaluator measured of the saved agent at the end
+    curve = json.loads((run / "curve.json").read_text())
+    assert [e["success_rate"] for e in curve["evaluations"]] == [e["success_rate"] for e in evals]
+
+
+class _Scripted:
+    """A known policy behind the agent's `act`: Meta-World's scripted expert, or no motion at all."""
+
+    def __init__(self, task: str, expert: bool) -> None:
+        from vlcdata.sim.metaworld import expert_policy
+
+        self.policy = expert_policy(task) if expert else None
+
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        assert deterministic  # evaluation uses the policy's mean
+        if self.policy is None:
+            return np.zeros((len(obs), 4), dtype=np.float32)
+        return np.stack([np.clip(self.policy.get_action(o), -1, 1) for o in obs]).astype(np.float32)
+
+
+@pytest.mark.parametrize("expert,rate", [(True, 1.0), (False, 0.0)])
+def test_evaluator_gives_the_success_rate_of_a_known_policy(expert, rate):
+    """The scripted expert reaches every goal in 150 steps; a robot that never moves reaches none of them."""
+    from vlcmodel.eval.sac_loop import Evaluator
+
+    cfg = _cfg("sparse", episode_steps=150, eval_episodes=4)
+    assert Evaluator(cfg, parallel=2)(_Scripted("reach-v3", expert)) == rate
 
 
 def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
@@ -184,13 +149,16 @@ def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     state = json.loads((tmp_path / "out" / "vlc" / "seed0" / "checkpoint" / "state.json").read_text())
     assert state["step"] == 300 and state["normalizer"]["count"] == [300.0001]
     assert [r["step"] for r in read_metrics(metrics)] == [200, 300]
-    # the single-env loop of before, bit for bit: buffers, weights and the reward normaliser
-    why = _pinned_platform(tmp_path / "critic")
-    if why:
-        pytest.skip(f"bit-for-bit pins not comparable here: {why}")
-    assert digest200 == PINNED["vlc200"]
-    assert _run_digest(tmp_path / "out" / "vlc" / "seed0") == PINNED["vlc200to300"]
-    assert {k: v[0] for k, v in state["normalizer"].items()} == PINNED_NORMALIZER_VLC300
+    # resume is exact: the same run without the interruption, in this process on this machine, has the same
+    # buffer, weights, optimiser state and reward normaliser, bit for bit
+    straight = train_run(_cfg("vlc", steps=300, critic=str(tmp_path / "critic")), tmp_path / "straight",
+                         torch.device("cpu"))
+    assert straight == more
+    assert _run_digest(tmp_path / "straight" / "vlc" / "seed0") == _run_digest(tmp_path / "out" / "vlc" / "seed0")
+    straight_state = json.loads((tmp_path / "straight" / "vlc" / "seed0" / "checkpoint" / "state.json").read_text())
+    assert straight_state["normalizer"] == state["normalizer"]
+    first200 = np.load(tmp_path / "straight" / "vlc" / "seed0" / "checkpoint" / "buffer.npy")[:200]
+    assert hashlib.sha256(first200.tobytes()).hexdigest() == digest200[0]
 
 
 def test_sac_options_come_from_the_config_dataclasses():
@@ -229,3 +197,80 @@ def test_cli_sac_writes_summary_and_rejects_mistakes(tmp_path, one_thread):
     assert bad.exit_code == 2 and "--reward" in bad.output
     bad = runner.invoke(app, common + ["--reward", "vlc"])
     assert bad.exit_code == 2 and "--critic" in bad.output
+
+
+# What main's single-env loop (commit fe59ca6, before `--num-envs`) wrote for the smoke runs below: sha256 of
+# the final buffer.npy bytes and of the final agent tensors (sorted names + bytes). One torch thread, on
+# torch 2.13.0+cpu with AVX512 kernels; the vlc runs with the tiny critic those tests build. Only the opt-in
+# `-m pinned` test below compares them: another CPU of the same capability already gave other bits (issue 21).
+PINNED_ON = {"torch": "2.13.0+cpu", "cpu": "AVX512",
+             "critic": "5a87861aeed9b77e02ea913d07bfa953588c11f798bfc42ec3d5f880d513391b"}
+PINNED = {
+    "sparse300": ("b530277496cc65ce91d5979f7c32941a70253c581cc16308eaeeae9aeb43d636",
+                  "3fdf7cbf2729cdc56ecea9d21c96225b7da1883119722eaf5db94066a03bee28"),
+    "vlc200": ("c70fd9c991d2176bf5c3145e9d0e47487a4f8a2bf94330252dcff0b2bd505e82",
+               "32cada68093a80b8a0160a836b91f6f79fac301ce3c49d8b000f54ff41ee4082"),
+}
+PINNED_METRICS_SPARSE300 = [  # metrics.jsonl of main's sparse run (steps/s aside)
+    {"step": 200, "actor_loss": -5.162574291229248, "alpha": 0.9037978053092957, "alpha_loss": 6.07047176361084,
+     "q_loss": 0.10590997338294983, "q_values": [2.709537982940674, 2.708404302597046], "episodes": 1},
+    {"step": 300, "actor_loss": -5.602632522583008, "alpha": 0.8211634755134583, "alpha_loss": 5.5424652099609375,
+     "q_loss": 0.0752650648355484, "q_values": [3.3320043087005615, 3.348367691040039], "episodes": 2},
+]
+
+
+def _tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        h.update(k.encode())
+        h.update(tensors[k].contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _run_digest(run) -> tuple[str, str]:
+    """(sha256 of the checkpoint's buffer bytes, sha256 of its agent tensors)."""
+    from safetensors.torch import load_file
+
+    buf = np.load(run / "checkpoint" / "buffer.npy")
+    return hashlib.sha256(buf.tobytes()).hexdigest(), _tensors_sha256(load_file(str(run / "checkpoint" /
+                                                                                   "agent.safetensors")))
+
+
+def _pinned_platform(critic_dir=None) -> str | None:
+    """None when this machine is the one the pins were made on; else why the bits may differ."""
+    here = {"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()}
+    for k, v in here.items():
+        if v != PINNED_ON[k]:
+            return f"pinned on {k} {PINNED_ON[k]}, this is {v}"
+    if critic_dir is not None:
+        from safetensors.torch import load_file
+
+        if _tensors_sha256(load_file(str(critic_dir / "model.safetensors"))) != PINNED_ON["critic"]:
+            return "the tiny test critic is not the one of the pinned runs (build_critic changed)"
+    return None
+
+
+@pytest.mark.pinned
+def test_sac_runs_match_the_pins_of_the_single_env_loop(tmp_path, one_thread):
+    """Opt-in (`pytest -m pinned`), never in the default run: float bits depend on the CPU model, MuJoCo's and
+    BLAS's kernel dispatch and thread counts, none of which `_pinned_platform` can see. On the machine that made
+    the pins it shows `--num-envs 1` still is the single-env loop of commit fe59ca6, bit for bit; the default
+    suite checks the properties that hold everywhere (determinism, exact resume) within one run instead."""
+    from vlcmodel.checkpoint import build_critic, save_critic
+
+    why = _pinned_platform()
+    if why:
+        pytest.skip(f"bit-for-bit pins not comparable here: {why}")
+    train_run(_cfg("sparse"), tmp_path / "s", torch.device("cpu"))
+    run = tmp_path / "s" / "sparse" / "seed0"
+    assert _run_digest(run) == PINNED["sparse300"]
+    rows = read_metrics(run / "metrics.jsonl")
+    assert [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows] == PINNED_METRICS_SPARSE300
+    critic = build_critic("tiny", image_size=32)
+    torch.nn.init.normal_(critic.head.weight, std=1.0)
+    save_critic(critic, tmp_path / "critic")
+    why = _pinned_platform(tmp_path / "critic")
+    if why:
+        pytest.skip(f"bit-for-bit pins not comparable here: {why}")
+    train_run(_cfg("vlc", steps=200, critic=str(tmp_path / "critic")), tmp_path / "v", torch.device("cpu"))
+    assert _run_digest(tmp_path / "v" / "vlc" / "seed0") == PINNED["vlc200"]

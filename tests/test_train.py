@@ -87,8 +87,8 @@ def test_resume_after_interruption_matches_an_uninterrupted_run(toy, tmp_path):
     a = load_file(str(checkpoint_dirs(tmp_path / "full")[-1] / "critic" / "model.safetensors"))
     b = load_file(str(checkpoint_dirs(tmp_path / "cut")[-1] / "critic" / "model.safetensors"))
     assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    for k in a:  # the same computations in the same order on the same machine: resume is exact
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     steps = [r["step"] for r in _rows(tmp_path / "cut") if "loss" in r]
     assert steps == [1, 2, 3, 4, 5, 6]  # metrics continue, no duplicates
     state = json.loads((checkpoint_dirs(tmp_path / "cut")[-1] / "trainer_state.json").read_text())
