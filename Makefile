@@ -7,7 +7,7 @@ TEST_EXTRAS := dev,openx,ray
 export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1
 
-.PHONY: setup setup-test demo test test-slow lint bench clean-demo
+.PHONY: setup setup-test demo test test-slow test-numerics lint bench clean-demo
 
 # torch first: the CPU build on these machines (`pip install torch==2.13.0`); a GPU user who installed their
 # own torch into .venv keeps it (the project's `torch>=2.1` range is then already satisfied).
@@ -35,3 +35,7 @@ test-slow: setup-test
 
 lint: setup
 	$(BIN)/ruff check .
+
+# the -m numerics tests under other CPU kernels and thread counts (what .ci/run does after `make test`)
+test-numerics: setup-test
+	bash .ci/other-kernels

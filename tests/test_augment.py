@@ -1,6 +1,7 @@
 """Device-side augmentation: per-video parameters from a seed, the CPU and batched (GPU) paths, exact colour maths."""
 
 import numpy as np
+import pytest
 import torch
 
 from vlcmodel.augment import IDENTITY, augment_pixels, crop_box, draw_params
@@ -26,6 +27,7 @@ def test_parameters_are_a_pure_function_of_the_seed_and_stay_in_their_ranges():
     assert crop_box(IDENTITY, 64) == (0, 0, 64, 64)
 
 
+@pytest.mark.numerics
 def test_no_parameters_is_exactly_the_normalisation():
     frames = _gradient_frames(2)
     assert torch.allclose(augment_pixels(frames, None), pixels_from_uint8(frames), atol=1e-6)

@@ -45,6 +45,7 @@ def toy(tmp_path_factory):
     return write_toy_train_val(tmp_path_factory.mktemp("toy"), train=(32, 4), val=(12, 2))
 
 
+@pytest.mark.numerics
 def test_gathered_negatives_give_the_one_process_loss_and_gradients_of_the_global_batch(tmp_path):
     env = _cpu_env(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()))
     procs = [subprocess.Popen([sys.executable, str(ROOT / "tests" / "ddp_worker.py"), str(r), "2", str(tmp_path)],

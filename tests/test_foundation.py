@@ -97,6 +97,7 @@ def test_dataset_round_trip_through_webdataset(tmp_path):
     assert validate_dataset(out, quiet=True) == []
 
 
+@pytest.mark.numerics
 def test_shards_are_byte_identical_across_runs_and_worker_counts(tmp_path):
     a = write_dataset(toy_job(tmp_path / "a"))
     b = write_dataset(toy_job(tmp_path / "b", workers=2))

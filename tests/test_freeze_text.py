@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from numerics import assert_fp32_close
 
@@ -18,6 +19,7 @@ def _encoder_calls(critic) -> list[int]:
     return calls
 
 
+@pytest.mark.numerics
 def test_frozen_minilm_encodes_each_caption_once_and_matches_the_unfrozen_encoder():
     critic = build_critic("tiny", text_tower="minilm", image_size=32, seed=0)
     critic.eval()

@@ -68,6 +68,7 @@ def test_seeded_task_is_mt1_task() -> None:
     assert np.array_equal(sim.physics_state(env), sim.physics_state(fresh))
 
 
+@pytest.mark.numerics
 def test_restored_states_render_like_direct_renders() -> None:
     """Rendering a saved state later equals rendering the live env at that step; none are black."""
     env = sim.make_env("reach-v3", 5)
@@ -151,6 +152,7 @@ def test_stored_episodes_match_the_simulator(dataset: Path) -> None:
         assert np.abs(last - ep.frames([7])[0].astype(int)).mean() < 3  # same image up to JPEG
 
 
+@pytest.mark.numerics
 def test_same_arguments_give_identical_shards_inline(dataset: Path, tmp_path: Path) -> None:
     """Inline (one process, task switches through one GL context) equals a 2-worker pool, byte for byte."""
     out = tmp_path / "again"

@@ -24,6 +24,7 @@ def critic():
     return critic
 
 
+@pytest.mark.numerics
 @torch.no_grad()
 def test_score_at_t_equals_score_of_the_video_cut_at_t(critic):
     torch.manual_seed(0)
@@ -46,6 +47,7 @@ def test_score_at_t_equals_score_of_the_video_cut_at_t(critic):
     assert not torch.allclose(full[0], critic.score_features(text.flip(0), frames)[0])
 
 
+@pytest.mark.numerics
 @torch.no_grad()
 def test_score_matrix_matches_paired_rows(critic):
     frames = critic.encode_frames(torch.randn(3, 12, 3, 32, 32))
@@ -66,6 +68,7 @@ def test_frames_to_pixels_resizes_crops_and_normalises():
     assert px.abs().max() < 0.02  # the CLIP mean maps to ~0
 
 
+@pytest.mark.numerics
 @torch.no_grad()
 def test_checkpoint_round_trip_is_exact_and_pickle_free(critic, tmp_path):
     save_critic(critic, tmp_path / "ck", extra={"step": 7})
@@ -155,6 +158,7 @@ def test_conv_frame_encoder_keeps_the_layout_of_the_scene():
     assert not torch.allclose(feats[0], feats[1], atol=1e-3)
 
 
+@pytest.mark.numerics
 @torch.no_grad()
 def test_first_last_conditioning_scores_the_first_and_the_current_frame_only():
     critic = build_critic("tiny", image_size=32, frame_conditioning="first_last").eval()

@@ -25,6 +25,7 @@ def _frames(n: int, size: int = 40, seed: int = 0) -> np.ndarray:
     return rng.integers(0, 256, size=(n, size, size, 3), dtype=np.uint8)
 
 
+@pytest.mark.numerics
 def test_incremental_scores_equal_from_scratch(critic):
     frames = _frames(30)
     scorer = EpisodeScorer(critic, "Open the drawer", max_steps=4)  # small buffer: exercises growth too
@@ -90,6 +91,7 @@ class _ToyEnv(gym.Env):
         return np.full((40, 40, 3), 20 * self.t, dtype=np.uint8)
 
 
+@pytest.mark.numerics
 def test_wrapper_shifts_normalises_and_adds_sparse(critic):
     toy = _ToyEnv()
     env = VLCRewardWrapper(toy, critic, "Reach a goal", toy.frame, w_vlc=1.0, w_sparse=50.0)
@@ -112,6 +114,7 @@ def test_wrapper_shifts_normalises_and_adds_sparse(critic):
     assert_fp32_close(rewards, expected, **critic_reductions(critic), scale=scale)
 
 
+@pytest.mark.numerics
 def test_batched_scorer_equals_one_scorer_per_env(critic):
     """N envs with their own captions, resetting at different times: each env's scores are the ones a
     scorer of its own gives (one encoder call and one temporal call per step for all of them)."""
@@ -138,6 +141,7 @@ def test_batched_scorer_equals_one_scorer_per_env(critic):
                       **critic_reductions(critic), scale=float(np.abs(want).max()))
 
 
+@pytest.mark.numerics
 def test_vector_normalizer_equals_one_normalizer_per_env():
     from vlcmodel.reward import VectorReturnNormalizer
 
@@ -155,6 +159,7 @@ def test_vector_normalizer_equals_one_normalizer_per_env():
         VectorReturnNormalizer(2).load_state_dict(vec.state_dict())
 
 
+@pytest.mark.numerics
 def test_batched_reward_equals_one_wrapper_per_env(critic):
     """`BatchedVLCReward` over 2 envs gives each env what the single-env wrapper gives it."""
     from vlcmodel.reward import BatchedVLCReward

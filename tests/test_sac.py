@@ -15,6 +15,7 @@ from vlcmodel.eval.sac_loop import RunConfig, train_run
 from vlcmodel.eval.sac_metrics import read_metrics
 
 
+@pytest.mark.numerics
 def test_q_ensemble_equals_two_separate_mlps():
     torch.manual_seed(0)
     q = QEnsemble(39, 4, 400, 3)
@@ -30,6 +31,7 @@ def test_q_ensemble_equals_two_separate_mlps():
     assert [tuple(w.shape[1:]) for w in q.weights] == [(43, 400), (400, 400), (400, 400), (400, 1)]
 
 
+@pytest.mark.numerics
 def test_actor_log_prob_matches_torch_distributions():
     torch.manual_seed(0)
     actor = Actor(39, 4, 400, 3, -np.ones(4), np.ones(4))
@@ -116,6 +118,7 @@ def test_evaluator_gives_the_success_rate_of_a_known_policy(expert, rate):
     assert Evaluator(cfg, parallel=2)(_Scripted("reach-v3", expert)) == rate
 
 
+@pytest.mark.numerics
 def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     from vlcmodel.checkpoint import build_critic, save_critic
 

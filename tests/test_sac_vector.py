@@ -21,6 +21,7 @@ def _transitions(k: int, seed: int = 0):
             rng.normal(size=(k, 5)), rng.random(k) < 0.3)
 
 
+@pytest.mark.numerics
 def test_replay_buffer_block_writes_equal_single_adds_and_wrap():
     one, block = ReplayBuffer(7, 5, 2, initial=2), ReplayBuffer(7, 5, 2, initial=2)
     for chunk in range(4):  # 12 transitions in blocks of 3 into 7 rows: the ring wraps inside a block
@@ -48,6 +49,7 @@ def _agent(seed: int, **kw) -> SACAgent:
     return SACAgent(5, 2, -np.ones(2), np.ones(2), SACConfig(hidden=32, batch_size=16, **kw))
 
 
+@pytest.mark.numerics
 def test_graph_path_without_capture_equals_eager_bit_for_bit(one_thread):
     """The CUDA-graph runner's path (static inputs, one recorded update per kind, stats of the kind replayed),
     run without CUDA: after eager warm-up and 'replays' of both kinds, every tensor equals the eager agent's."""
@@ -151,6 +153,7 @@ def test_two_envs_vlc_run_and_resume(tmp_path, one_thread):
         train_run(_cfg(critic=critic, steps=800, num_envs=4), tmp_path / "out", torch.device("cpu"))
 
 
+@pytest.mark.numerics
 def test_async_envs_step_like_in_process(tmp_path, one_thread):
     """`--async-envs` (gymnasium AsyncVectorEnv, one process per env) gives the same observations and rewards."""
     from vlcmodel.eval.sac_envs import TrainEnvs

@@ -77,6 +77,7 @@ def _write_mp4(path: Path, frames: np.ndarray) -> Path:
     return path
 
 
+@pytest.mark.numerics
 def test_resume_after_interruption_matches_an_uninterrupted_run(toy, tmp_path):
     train(_cfg(toy, tmp_path / "full"))
     train(_cfg(toy, tmp_path / "cut", stop_at=3))  # "interrupted" right after the step-3 checkpoint

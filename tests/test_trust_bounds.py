@@ -354,7 +354,9 @@ def test_an_item_past_item_seconds_is_rejected_not_a_hang(tmp_path, catch):
                      command="test", workers=0, quiet=True, limits=limits.Limits(item_seconds=0.5))
     t0 = time.monotonic()
     m = write_dataset(job)
-    assert time.monotonic() - t0 < 10
+    # not a hang: uncut, the two spinning items alone take 60 s; the bound leaves a loaded machine (load 20 on 2
+    # cores seen while the suite ran) room for the job's own start-up and writes
+    assert time.monotonic() - t0 < 40
     keys = [e["key"] for r in sorted((tmp_path / "ds" / ".vlcdata" / "done").glob("*.json"))
             for e in json.loads(r.read_text())["episodes"]]
     reason = "took longer than 0.5 s (limit item_seconds)"
