@@ -26,12 +26,12 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
 from vlcdata.core.sampling import storage_indices  # noqa: E402
 from vlcdata.sim import metaworld as sim  # noqa: E402
 from vlcdata.sources import metaworld as mw  # noqa: E402
-
-CFG = {"seed": 0, "noise": 0.7, "expert_max_steps": 500, "failure_steps": 200, "success_tail": 5, "max_draws": 50}
+from vlcdata.sources.settings import MetaWorldSettings  # noqa: E402
 
 
 def ours(tasks: list[str], per_kind: int, frames: int, size: int) -> tuple[int, float, list[dict]]:
-    cfg = {**CFG, "frames": frames}
+    cfg = MetaWorldSettings(seed=0, noise=0.7, expert_max_steps=500, failure_steps=200, success_tail=5, max_draws=50,
+                            frames=frames)
     stored, made = 0, []
     t0 = time.perf_counter()
     for task in tasks:
@@ -59,7 +59,7 @@ def naive(made: list[dict], frames: int, size: int) -> tuple[int, float, int]:
                                                    width=size, height=size)
         env = envs[task]
         env.set_task(sim.seeded_task(env, task, ep["seed"]))
-        _, rng = mw.draw_seeds(CFG["seed"], task, ep["kind"], ep["slot"], ep["attempt"])
+        _, rng = mw.draw_seeds(0, task, ep["kind"], ep["slot"], ep["attempt"])
         policy = sim.expert_policy(task)
         obs, _ = env.reset()
         video = [env.render()[::-1, ::-1]]

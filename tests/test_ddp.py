@@ -218,7 +218,7 @@ def test_rng_states_round_trip(tmp_path):
 def test_reward_scorers_import_no_gymnasium():
     code = ("import sys; sys.path.insert(0, 'benchmarks'); import vlcmodel.reward, reward_step; "
             "assert 'gymnasium' not in sys.modules, 'gymnasium imported'; "
-            "from vlcmodel.reward import VLCRewardWrapper; assert 'gymnasium' in sys.modules")
+            "from vlcmodel.reward_wrapper import VLCRewardWrapper; assert 'gymnasium' in sys.modules")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_cpu_env(), capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]

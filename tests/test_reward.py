@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from vlcmodel.checkpoint import build_critic
-from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, VLCRewardWrapper, score_video_from_scratch
+from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, score_video_from_scratch
+from vlcmodel.reward_wrapper import VLCRewardWrapper
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
-"""The critic as an RL reward: incremental episode scoring of N envs at once, reward normalisation, a gymnasium wrapper.
+"""The critic as an RL reward: incremental episode scoring of N envs at once, reward normalisation (the gymnasium
+wrapper is `vlcmodel.reward_wrapper`: this module does not import gymnasium).
 
 Why incremental: the reference implementation re-encodes all 12 sampled frames with the CLIP image
 encoder at every environment step. The image features of a frame never change, so we encode each new
@@ -270,12 +271,3 @@ class BatchedVLCReward:
         vlc = self.normalizer(shifted, terminated) if self.normalizer is not None else shifted
         sparse = np.asarray(success, dtype=np.float64)
         return self.w_vlc * vlc + self.w_sparse * sparse, scores, vlc
-
-
-def __getattr__(name: str) -> Any:
-    """`VLCRewardWrapper` lives in `vlcmodel.reward_wrapper` (it needs gymnasium; the scorers here do not)."""
-    if name == "VLCRewardWrapper":
-        from vlcmodel.reward_wrapper import VLCRewardWrapper
-
-        return VLCRewardWrapper
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

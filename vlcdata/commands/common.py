@@ -1,14 +1,18 @@
-"""What every generate/ingest command shares: option checks, and running the planned job."""
+"""What every generate/ingest command shares: the job's settings (`JobSettings`), and running the job."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import typer
 
 from vlcdata.core.errors import UserError
-from vlcdata.core.frames import ASPECTS
+from vlcdata.core.options import from_values, option
+from vlcdata.formats import FORMATS, check_format
+from vlcdata.pipeline.engines import ENGINES
 
 if TYPE_CHECKING:
     from vlcdata.pipeline.job import DatasetJob
@@ -23,9 +27,64 @@ def bound_option() -> Any:
     return typer.Option(None, "--bound", help=BOUND_HELP)
 
 
-def check_aspect(aspect: str) -> None:
-    if aspect not in ASPECTS:
-        raise UserError(f"unknown --aspect {aspect!r}; choose {' or '.join(ASPECTS)}")
+# One default for every command: a unit is one process decoding or rendering, so all CPUs; pass --workers
+# lower where a worker is large (TensorFlow for openx). Not in the fingerprint: a run resumes with any value.
+DEFAULT_WORKERS = os.cpu_count() or 1
+# One default for every command: the loosest of the old ones (0.25; vlmbench had 0.05, metaworld none), so no
+# run that passed before fails now. Not in the fingerprint either.
+DEFAULT_MAX_BAD = 0.25
+
+
+@dataclass(kw_only=True)
+class JobSettings:
+    """How any generate/ingest job writes and runs: only `format` is part of the dataset's identity."""
+
+    format: str = option("webdataset", f"Output format: {' or '.join(FORMATS)}.")  # check_format checks it
+    workers: int = option(DEFAULT_WORKERS, "Worker processes (0: run inline).", min=0, identity=False,
+                          command=False)
+    engine: str = option("local", "local (process pool) or ray (the same units on Ray; needs the ray extra).",
+                         choices=ENGINES, identity=False, command=False)
+    ray_address: str | None = option(None, "Ray cluster address with --engine ray (e.g. auto); default: a local "
+                                     "Ray.", identity=False, command=False)
+    max_bad: float = option(DEFAULT_MAX_BAD, "Fail the run when more than this fraction of items (episodes, "
+                            "generation slots) is bad or skipped.", min=0.0, max=1.0, identity=False, command=False)
+    overwrite: bool = option(False, "Replace an existing different dataset at --out (only a directory a vlcdata "
+                             "run wrote).", identity=False, command=False)
+    bound: list[str] = option(None, BOUND_HELP, identity=False, command=False)
+    quiet: bool = option(False, "No progress bar or summary.", short="-q", identity=False, command=False)
+
+    def checks(self) -> None:
+        if self.engine == "ray":
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                raise UserError("--engine ray needs Ray: pip install '.[ray]'") from None
+
+
+def job_settings(values: dict[str, Any], resolution: int) -> JobSettings:
+    """The command's JobSettings, checked (with what the format needs of --resolution)."""
+    from vlcdata.core.limits import parse_limits
+
+    job = from_values(JobSettings, values)
+    check_format(job.format, resolution)
+    parse_limits(job.bound)  # a bad --bound is refused before any work
+    return job
+
+
+def job_options(job: JobSettings) -> dict[str, Any]:
+    """DatasetJob's keywords for how the job runs."""
+    from vlcdata.core.limits import parse_limits
+
+    return {"storage": job.format, "workers": job.workers, "engine": job.engine, "ray_address": job.ray_address,
+            "max_bad": job.max_bad, "overwrite": job.overwrite, "quiet": job.quiet, "limits": parse_limits(job.bound)}
+
+
+def finish(out: Path, manifest: dict[str, Any], quiet: bool) -> None:
+    from vlcdata.dataset.summary import summary_text
+
+    if not quiet:
+        typer.echo(summary_text(manifest))
+    typer.echo(f"wrote {out}")
 
 
 def run_job(job: DatasetJob) -> dict[str, Any]:

@@ -8,24 +8,18 @@ nothing of sources, sinks or manifests: the job (`vlcdata.pipeline.job`) is one 
 from __future__ import annotations
 
 import multiprocessing as mp
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Protocol
 
 from vlcdata.core.errors import UserError
-from vlcdata.pipeline.units import UnitFailure, UnitRecord, WorkUnit
+from vlcdata.pipeline.units import UnitFailure, UnitFn, UnitRecord, WorkUnit, failure
 
-UnitFn = Callable[[WorkUnit], UnitRecord]  # a picklable `UnitTask`
 ENGINES = ("local", "ray")  # what --engine accepts; local with --workers 0 runs inline
 
 
 class Engine(Protocol):
     def run(self, todo: list[WorkUnit], task: UnitFn) -> Iterator[UnitRecord | UnitFailure]: ...
-
-
-def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
-    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
-                       exc.errno if isinstance(exc, OSError) else None)
 
 
 class InlineEngine:

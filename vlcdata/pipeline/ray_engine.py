@@ -10,8 +10,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from vlcdata.core.errors import UserError
-from vlcdata.pipeline.engines import UnitFn, failure
-from vlcdata.pipeline.units import UnitFailure, UnitRecord, WorkUnit
+from vlcdata.pipeline.units import UnitFailure, UnitFn, UnitRecord, WorkUnit, failure
 
 
 def _call(task: UnitFn, unit: WorkUnit) -> UnitRecord:

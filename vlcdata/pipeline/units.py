@@ -18,6 +18,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,9 +27,8 @@ from vlcdata.core import limits as limits_mod
 from vlcdata.core.episode import Episode
 from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import atomic_write_json
-from vlcdata.formats.base import Sink, UnitSink
+from vlcdata.formats.base import STATE_DIR, Sink, UnitSink  # noqa: F401 - STATE_DIR: OUT/.vlcdata, the run's state
 
-STATE_DIR = ".vlcdata"  # OUT/.vlcdata: the run's fingerprint and the units' completion records
 DONE_DIR = "done"
 
 UnitRecord = dict[str, Any]  # {index, uid, payload, files, episodes, rejected}: OUT/.vlcdata/done/NNNNNN.json
@@ -141,6 +141,12 @@ class UnitFailure:
         return f"{self.uid}: {self.error}"
 
 
+def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
+    """What an engine reports for a unit that raised `exc`."""
+    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
+                       exc.errno if isinstance(exc, OSError) else None)
+
+
 def done_path(out_dir: Path, index: int) -> Path:
     return Path(out_dir) / STATE_DIR / DONE_DIR / f"{index:06d}.json"
 
@@ -185,3 +191,6 @@ class UnitTask:
 
     def __call__(self, unit: WorkUnit) -> UnitRecord:
         return run_unit(unit, self.source, self.sink, self.out_dir, self.limits)
+
+
+UnitFn = Callable[[WorkUnit], UnitRecord]  # what engines run per unit: a picklable `UnitTask`

@@ -24,6 +24,7 @@ from vlcdata.core.episode import Episode, make_key
 from vlcdata.core.sampling import storage_indices
 from vlcdata.pipeline.units import UnitWriter, WorkUnit
 from vlcdata.sim import metaworld as sim
+from vlcdata.sources.settings import MetaWorldSettings
 
 KINDS = {"success": sim.SceneStream.SUCCESS, "failure": sim.SceneStream.FAILURE}
 SPLIT_STREAM = 2**31 - 1  # the id of the draw that assigns a (task, kind)'s slots to splits
@@ -137,17 +138,17 @@ def _worker_env(task: str, camera: str, size: int, full_quality: bool) -> tuple[
     return _WORKER["env"], _WORKER["renderer"]
 
 
-def generate_episode(task: str, kind: str, slot: int, split: str, cfg: dict[str, Any],
+def generate_episode(task: str, kind: str, slot: int, split: str, cfg: MetaWorldSettings,
                      env: Any, renderer: sim.FrameRenderer) -> tuple[Episode | None, str]:
     """The episode of one slot: draw seeds until the run's outcome matches `kind` (at most max_draws)."""
     policy = sim.expert_policy(task)
     success = kind == "success"
-    noise = 0.0 if success else float(cfg["noise"])
-    for attempt in range(cfg["max_draws"]):
-        seed, rng = draw_seeds(cfg["seed"], task, kind, slot, attempt)
+    noise = 0.0 if success else float(cfg.noise)
+    for attempt in range(cfg.max_draws):
+        seed, rng = draw_seeds(cfg.seed, task, kind, slot, attempt)
         roll = simulate(env, policy, task, seed, noise=noise, rng=rng,
-                        max_actions=cfg["expert_max_steps"] if success else cfg["failure_steps"],
-                        success_tail=cfg["success_tail"] if success else None, frames=cfg["frames"])
+                        max_actions=cfg.expert_max_steps if success else cfg.failure_steps,
+                        success_tail=cfg.success_tail if success else None, frames=cfg.frames)
         if roll.succeeded != success:
             continue
         frames = np.stack([renderer.render_state(s) for s in roll.states])
@@ -167,41 +168,36 @@ def generate_episode(task: str, kind: str, slot: int, split: str, cfg: dict[str,
         )
         return episode, ""
     wanted = "successful expert run" if success else f"failing run at noise {noise:g}"
-    return None, f"no {wanted} in {cfg['max_draws']} seed draws (--max-draws)"
+    return None, f"no {wanted} in {cfg.max_draws} seed draws (--max-draws)"
 
 
 @dataclass(frozen=True)
 class MetaWorldSource:
-    """Episode slots of each (task, kind), `per_unit` slots a unit; `config` (seed, noise, frames, camera, ...)
-    goes into every unit's payload, so a unit is fully described by its payload."""
+    """Episode slots of each task in `settings.task_names` and kind, `episodes_per_unit` slots a unit; the
+    generation settings (`settings.unit_config()`: seed, noise, frames, camera, ...) go into every unit's
+    payload too, so a unit is fully described by its payload."""
 
-    tasks: tuple[str, ...]
-    successes: int
-    failures: int
-    config: dict[str, Any]
-    val_fraction: float
-    split_name: str | None
-    per_unit: int
+    settings: MetaWorldSettings
     name: str = "metaworld"
 
     def plan(self) -> list[WorkUnit]:
-        units = []
-        for task in self.tasks:
-            for kind, count in (("success", self.successes), ("failure", self.failures)):
-                splits = slot_splits(self.config["seed"], task, kind, count, self.val_fraction, self.split_name)
-                for start in range(0, count, self.per_unit):
-                    slots = [[s, splits[s]] for s in range(start, min(count, start + self.per_unit))]
+        s, units = self.settings, []
+        for task in s.task_names or ():
+            for kind, count in (("success", s.successes), ("failure", s.failures)):
+                splits = slot_splits(s.seed, task, kind, count, s.val_fraction, s.split_name)
+                for start in range(0, count, s.episodes_per_unit):
+                    slots = [[i, splits[i]] for i in range(start, min(count, start + s.episodes_per_unit))]
                     uid = f"{task}/{kind}/{start:04d}-{slots[-1][0]:04d}"
                     units.append(WorkUnit(len(units), uid,
-                                          {"task": task, "kind": kind, "slots": slots, **self.config}))
+                                          {"task": task, "kind": kind, "slots": slots, **s.unit_config()}))
         return units
 
     def read_unit(self, unit: WorkUnit, writer: UnitWriter) -> None:
         """Generate the unit's episode slots of one (task, kind); a slot with no matching run is rejected."""
-        cfg = unit.payload
-        task, kind = cfg["task"], cfg["kind"]
-        env, renderer = _worker_env(task, cfg["camera"], cfg["resolution"], cfg["full_quality"])
-        for slot, split in cfg["slots"]:
+        p, cfg = unit.payload, self.settings
+        task, kind = p["task"], p["kind"]
+        env, renderer = _worker_env(task, cfg.camera, cfg.resolution, cfg.full_quality)
+        for slot, split in p["slots"]:
             episode, reason = generate_episode(task, kind, slot, split, cfg, env, renderer)
             if episode is None:
                 writer.reject(f"{task}/{kind}/slot{slot}", reason)

@@ -1,0 +1,118 @@
+"""Do two checkouts' data commands write the same bytes? Every generate/ingest command, on the test fixtures.
+
+    python benchmarks/same_outputs.py --old /path/to/main --new . --work /tmp/same
+
+Builds the test fixtures once (a VLMbench layout, the Open X RLDS builders, a GR00T-like LeRobot v2.0
+dataset; the LeRobot v3.0 input is the Meta-World command's own lerobot output), then runs each command
+line below with PYTHONPATH=OLD and again with PYTHONPATH=NEW, each time into the same --out path (moved
+aside in between, so the recorded command and paths are the same), and compares every file of the two
+outputs byte for byte (the dataset, manifest.json, the card, .vlcdata/run.json and every completion
+record), and the command's stdout. No file of a vlcdata output records a time, so nothing is left out.
+Exit 0 when everything is identical; otherwise each difference is listed and the exit status is 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import filecmp
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+TESTS = Path(__file__).resolve().parents[1] / "tests"
+SMALL = ["--frames", "4", "--resolution", "32", "--workers", "0", "--quiet"]
+
+
+def build_fixtures(work: Path) -> dict[str, Path]:
+    """The test suite's own fixture builders (tests/), into WORK/inputs."""
+    sys.path.insert(0, str(TESTS))
+    import openx_fixtures
+    import test_lerobot_wild
+    import vlmbench_fixture
+
+    inputs = work / "inputs"
+    shutil.rmtree(inputs, ignore_errors=True)
+    vlm = vlmbench_fixture.build_layout(inputs / "vlmbench", vlmbench_fixture.default_layout())
+    oxe = openx_fixtures.build_all(inputs / "openx")
+    groot = test_lerobot_wild.build_groot_like(inputs / "groot")
+    return {"vlmbench": vlm, "openx": oxe, "groot": groot, "mw_lerobot": work / "out" / "mw-lerobot"}
+
+
+def commands(inp: dict[str, Path]) -> list[tuple[str, list[str]]]:
+    """(name, argv after `vlcdata`); the order matters: mw-lerobot is the input of lerobot-ours-*."""
+    mw = ["generate", "metaworld", "--tasks", "reach-v3", "--successes", "2", "--failures", "2", *SMALL]
+    lr = ["ingest", "lerobot", *SMALL]
+    vb = ["ingest", "vlmbench", "--root", str(inp["vlmbench"]), *SMALL]
+    ox = ["ingest", "openx", "--data-dir", str(inp["openx"]), *SMALL]
+    return [
+        ("mw-wds", mw),
+        ("mw-lerobot", [*mw, "--format", "lerobot"]),
+        ("mw-test-split", [*mw, "--split-name", "test", "--noise", "0.5", "--seed", "3", "--episodes-per-unit", "1"]),
+        ("lerobot-ours-wds", [*lr, "--root", str(inp["mw_lerobot"])]),
+        ("lerobot-ours-lerobot", [*lr, "--root", str(inp["mw_lerobot"]), "--format", "lerobot"]),
+        ("lerobot-groot-wds", [*lr, "--root", str(inp["groot"]), "--val-fraction", "0.5", "--limit", "2"]),
+        ("lerobot-groot-lerobot", [*lr, "--root", str(inp["groot"]), "--format", "lerobot", "--aspect", "pad"]),
+        ("vlmbench-wds", vb),
+        ("vlmbench-lerobot", [*vb, "--format", "lerobot"]),
+        ("vlmbench-splits", [*vb, "--splits", "test,train", "--camera", "wrist"]),
+        ("openx-wds", ox),
+        ("openx-lerobot", [*ox, "--format", "lerobot", "--val-fraction", "0.3"]),
+        ("openx-bridge", [*ox, "--datasets", "bridge", "--aspect", "pad"]),
+    ]
+
+
+def run(tree: Path, argv: list[str], out: Path) -> tuple[int, str]:
+    env = {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "HF_HUB_OFFLINE": "1"}
+    res = subprocess.run([sys.executable, "-m", "vlcdata.cli", *argv, "--out", str(out)], env=env,
+                         capture_output=True, text=True)
+    return res.returncode, res.stdout + res.stderr
+
+
+def compare(a: Path, b: Path) -> list[str]:
+    """Every difference between two output trees: files only in one, files whose bytes differ."""
+    fa = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
+    fb = {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()}
+    diffs = [f"only in old: {f}" for f in sorted(fa - fb)] + [f"only in new: {f}" for f in sorted(fb - fa)]
+    diffs += [f"differs: {f}" for f in sorted(fa & fb) if not filecmp.cmp(a / f, b / f, shallow=False)]
+    return diffs
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--old", type=Path, required=True)
+    ap.add_argument("--new", type=Path, required=True)
+    ap.add_argument("--work", type=Path, required=True)
+    args = ap.parse_args()
+    work = args.work.resolve()
+    inputs = build_fixtures(work)
+    failed = 0
+    for name, argv in commands(inputs):
+        out, results = work / "out" / name, {}
+        for tag, tree in (("old", args.old.resolve()), ("new", args.new.resolve())):
+            shutil.rmtree(out, ignore_errors=True)
+            results[tag] = run(tree, argv, out)
+            shutil.rmtree(work / tag / name, ignore_errors=True)
+            (work / tag).mkdir(parents=True, exist_ok=True)
+            if out.exists():
+                shutil.copytree(out, work / tag / name)
+        if name == "mw-lerobot":  # the input of lerobot-ours-*: leave the old tree's copy in place
+            shutil.rmtree(out)
+            shutil.copytree(work / "old" / name, out)
+        diffs = compare(work / "old" / name, work / "new" / name)
+        if results["old"] != results["new"]:
+            diffs.append(f"exit status or output differs: {results['old']!r} vs {results['new']!r}")
+        files = sum(1 for p in (work / "new" / name).rglob("*") if p.is_file())
+        status = "identical" if not diffs else "DIFFERENT"
+        print(f"{name}: exit {results['new'][0]}, {files} files, {status}", flush=True)
+        for d in diffs:
+            print(f"  {d}")
+        failed += bool(diffs) or results["new"][0] != 0
+    print("all identical" if not failed else f"{failed} command(s) differ or failed")
+    return int(bool(failed))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""A data command's settings, declared once as dataclass fields: its options, their checks, its fingerprint
+and its reproduction command are all read from them.
+
+    @dataclass(kw_only=True)
+    class ToySettings:
+        source: ClassVar[str] = "toy"                 # the fingerprint's "source"
+        command: ClassVar[str] = "vlcdata ingest toy"  # what the reproduction command starts with
+        frames: int = option(48, "Stored frames per episode.", min=1)
+        split_rule: str | None = derived()            # filled in by the command; fingerprint only
+
+`data_command(ToySettings, JobSettings)` gives the Typer command one option per CLI field; `check(s)`
+refuses out-of-range values with one `error:` line naming the option; `identity(s, job)` is the
+fingerprint (every identity field, in declaration order, under its `key`); `render(s, job, out=...)` is
+the reproduction command (every command field, in `command_order` when a class declares one). A field is
+in the fingerprint unless `identity=False` (how a run is executed, or a CLI spelling whose resolved value
+a `derived` field carries), and in the command unless `command=False`.
+"""
+
+from __future__ import annotations
+
+import inspect
+import typing
+from collections.abc import Callable, Iterator
+from dataclasses import MISSING, Field, field, fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+from vlcdata.core.errors import UserError
+
+C = TypeVar("C")
+
+
+def option(default: Any = MISSING, help: str = "", *, flag: str | None = None, short: str | None = None,
+           identity: bool = True, command: bool = True, key: str | None = None, min: float | None = None,
+           max: float | None = None, below: float | None = None, choices: tuple[str, ...] | None = None,
+           cli: bool = True) -> Any:
+    """A setting: a CLI option `--field-name` (unless `flag`), checked against min/max/below/choices."""
+    metadata = {"help": help, "cli": cli, "flag": flag, "short": short, "identity": identity,
+                "command": command and cli, "key": key, "min": min, "max": max, "below": below,
+                "choices": choices}
+    return field(default=default, metadata=metadata)
+
+
+def derived(key: str | None = None) -> Any:
+    """A fingerprint entry the command resolves (a task list, a split rule): no option, not in the command."""
+    return option(None, cli=False, command=False, key=key)
+
+
+def flag_of(f: Field) -> str:
+    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
+
+
+def cli_fields(cls: type) -> list[Field]:
+    return [f for f in fields(cls) if f.metadata.get("cli")]
+
+
+def _parameters(cls: type) -> list[inspect.Parameter]:
+    import typer
+
+    hints = typing.get_type_hints(cls)
+    params = []
+    for f in cli_fields(cls):
+        decls = [flag_of(f)] + ([f.metadata["short"]] if f.metadata["short"] else [])
+        option_ = typer.Option(... if f.default is MISSING else f.default, *decls, help=f.metadata["help"])
+        params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=option_,
+                                        annotation=hints[f.name]))
+    return params
+
+
+def data_command(*classes: type) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator for `fn(own options..., **values)`: `**values` becomes the options of `classes`."""
+
+    def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
+        signature = inspect.signature(fn, eval_str=True)
+        own = [p for p in signature.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+        generated = [p for cls in classes for p in _parameters(cls)]
+        names = [p.name for p in own + generated]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise TypeError(f"{fn.__name__}: options declared twice: {twice}")
+
+        def command(**kwargs: Any) -> Any:
+            return fn(**kwargs)
+
+        for attr in ("__name__", "__qualname__", "__doc__", "__module__"):
+            setattr(command, attr, getattr(fn, attr))
+        params = own + generated
+        command.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
+        command.__annotations__ = {p.name: p.annotation for p in params}
+        command.settings_classes = classes  # type: ignore[attr-defined]
+        return command
+
+    return decorate
+
+
+def from_values(cls: type[C], values: dict[str, Any]) -> C:
+    """An instance of `cls` from the CLI's values of its fields, `check`ed, then its own `checks()` (the
+    ones that relate fields), where it has them."""
+    names = {f.name for f in cli_fields(cls)}
+    obj = cls(**{k: v for k, v in values.items() if k in names})
+    check(obj)
+    if hasattr(obj, "checks"):
+        obj.checks()
+    return obj
+
+
+def check(obj: Any) -> None:
+    """One `error:` line for the first field outside its min/max/below/choices."""
+    for f in fields(obj):
+        value, meta, flag = getattr(obj, f.name), f.metadata, flag_of(f)
+        if value is None or not meta.get("cli"):
+            continue
+        if meta["choices"] is not None and value not in meta["choices"]:
+            raise UserError(f"unknown {flag} {value!r}; choose one of {', '.join(meta['choices'])}")
+        lo, hi, below = meta["min"], meta["max"], meta["below"]
+        if lo is not None and hi is not None and not lo <= value <= hi:
+            raise UserError(f"{flag} must be in [{lo:g}, {hi:g}], got {value:g}")
+        if lo is not None and value < lo:
+            raise UserError(f"{flag} must be >= {lo:g}, got {value:g}")
+        if hi is not None and value > hi:
+            raise UserError(f"{flag} must be <= {hi:g}, got {value:g}")
+        if below is not None and value >= below:
+            raise UserError(f"{flag} must be below {below:g}, got {value:g}")
+
+
+def identity(*parts: Any) -> dict[str, Any]:
+    """The fingerprint: the first part's `source`, then every identity field of every part, in order."""
+    out: dict[str, Any] = {"source": type(parts[0]).source}
+    for obj in parts:
+        for f in fields(obj):
+            if f.metadata.get("identity"):
+                out[f.metadata["key"] or f.name] = getattr(obj, f.name)
+    return out
+
+
+def _words(flag: str, value: Any) -> Iterator[str]:
+    if value is None or value is False:
+        return
+    if value is True:
+        yield flag
+    elif isinstance(value, float):
+        yield f"{flag} {value:g}"
+    elif isinstance(value, list | tuple):
+        yield f"{flag} {','.join(map(str, value))}"
+    else:
+        yield f"{flag} {value if not isinstance(value, Path) else str(value)}"
+
+
+def render(*parts: Any, out: Path | None, skip: tuple[str, ...] = ()) -> str:
+    """The reproduction command: the first part's `command`, then each command field (and --out) in the
+    first part's `command_order` (default: declaration order, then --out); `skip` leaves fields out."""
+    flags: dict[str, tuple[str, Any]] = {}
+    for obj in parts:
+        for f in fields(obj):
+            if f.metadata.get("command") and f.name not in skip:
+                flags[f.name] = (flag_of(f), getattr(obj, f.name))
+    flags["out"] = ("--out", out)
+    order = getattr(parts[0], "command_order", None) or tuple(flags)
+    return " ".join([type(parts[0]).command, *(w for name in order for w in _words(*flags[name]))])
+
+
+def command_names(*classes: type) -> set[str]:
+    """What `render` can emit: the names a `command_order` must list."""
+    return {f.name for cls in classes for f in fields(cls) if f.metadata.get("command")} | {"out"}
