@@ -7,7 +7,8 @@ dataset; the LeRobot v3.0 input is the Meta-World command's own lerobot output),
 line below with PYTHONPATH=OLD and again with PYTHONPATH=NEW, each time into the same --out path (moved
 aside in between, so the recorded command and paths are the same), and compares every file of the two
 outputs byte for byte (the dataset, manifest.json, the card, .vlcdata/run.json and every completion
-record), and the command's stdout. No file of a vlcdata output records a time, so nothing is left out.
+record), and the command's stdout. No file of a vlcdata output records a time; the one file left out is
+`.vlcdata/lock`, which holds the writing process's id.
 Exit 0 when everything is identical; otherwise each difference is listed and the exit status is 1.
 """
 
@@ -71,10 +72,16 @@ def run(tree: Path, argv: list[str], out: Path) -> tuple[int, str]:
     return res.returncode, res.stdout + res.stderr
 
 
+RUN_SPECIFIC = {".vlcdata/lock"}  # the pid of the process that wrote the dataset
+
+
+def files_of(tree: Path) -> set[str]:
+    return {p.relative_to(tree).as_posix() for p in tree.rglob("*") if p.is_file()} - RUN_SPECIFIC
+
+
 def compare(a: Path, b: Path) -> list[str]:
     """Every difference between two output trees: files only in one, files whose bytes differ."""
-    fa = {p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file()}
-    fb = {p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file()}
+    fa, fb = files_of(a), files_of(b)
     diffs = [f"only in old: {f}" for f in sorted(fa - fb)] + [f"only in new: {f}" for f in sorted(fb - fa)]
     diffs += [f"differs: {f}" for f in sorted(fa & fb) if not filecmp.cmp(a / f, b / f, shallow=False)]
     return diffs
@@ -104,7 +111,7 @@ def main() -> int:
         diffs = compare(work / "old" / name, work / "new" / name)
         if results["old"] != results["new"]:
             diffs.append(f"exit status or output differs: {results['old']!r} vs {results['new']!r}")
-        files = sum(1 for p in (work / "new" / name).rglob("*") if p.is_file())
+        files = len(files_of(work / "new" / name))
         status = "identical" if not diffs else "DIFFERENT"
         print(f"{name}: exit {results['new'][0]}, {files} files, {status}", flush=True)
         for d in diffs:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -141,12 +140,6 @@ class UnitFailure:
         return f"{self.uid}: {self.error}"
 
 
-def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
-    """What an engine reports for a unit that raised `exc`."""
-    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
-                       exc.errno if isinstance(exc, OSError) else None)
-
-
 def done_path(out_dir: Path, index: int) -> Path:
     return Path(out_dir) / STATE_DIR / DONE_DIR / f"{index:06d}.json"
 
@@ -193,4 +186,13 @@ class UnitTask:
         return run_unit(unit, self.source, self.sink, self.out_dir, self.limits)
 
 
-UnitFn = Callable[[WorkUnit], UnitRecord]  # what engines run per unit: a picklable `UnitTask`
+class UnitFn(Protocol):
+    """What every engine runs for each unit (a `UnitTask`)."""
+
+    def __call__(self, unit: WorkUnit) -> UnitRecord: ...
+
+
+def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
+    """What an engine reports for a unit that raised `exc`."""
+    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
+                       exc.errno if isinstance(exc, OSError) else None)
