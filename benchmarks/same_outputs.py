@@ -34,11 +34,16 @@ def build_fixtures(work: Path) -> dict[str, Path]:
     import vlmbench_fixture
 
     inputs = work / "inputs"
+    paths = {"vlmbench": inputs / "vlmbench", "openx": inputs / "openx", "groot": inputs / "groot",
+             "mw_lerobot": work / "out" / "mw-lerobot"}
+    if (inputs / "complete").is_file():  # built by an earlier call with the same --work
+        return paths
     shutil.rmtree(inputs, ignore_errors=True)
-    vlm = vlmbench_fixture.build_layout(inputs / "vlmbench", vlmbench_fixture.default_layout())
-    oxe = openx_fixtures.build_all(inputs / "openx")
-    groot = test_lerobot_wild.build_groot_like(inputs / "groot")
-    return {"vlmbench": vlm, "openx": oxe, "groot": groot, "mw_lerobot": work / "out" / "mw-lerobot"}
+    vlmbench_fixture.build_layout(paths["vlmbench"], vlmbench_fixture.default_layout())
+    openx_fixtures.build_all(paths["openx"])
+    test_lerobot_wild.build_groot_like(paths["groot"])
+    (inputs / "complete").write_text("")
+    return paths
 
 
 def commands(inp: dict[str, Path]) -> list[tuple[str, list[str]]]:
@@ -68,7 +73,9 @@ def run(tree: Path, argv: list[str], out: Path) -> tuple[int, str]:
     env = {**os.environ, "PYTHONPATH": str(tree), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
            "HF_HUB_OFFLINE": "1"}
     res = subprocess.run([sys.executable, "-m", "vlcdata.cli", *argv, "--out", str(out)], env=env,
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, cwd=tree)  # cwd: `-m` puts it first on sys.path
+    if res.returncode != 0:
+        print(f"  {tree}: exit {res.returncode}: {res.stderr.strip().splitlines()[-1:]}", flush=True)
     return res.returncode, res.stdout + res.stderr
 
 
@@ -94,6 +101,10 @@ def main() -> int:
     ap.add_argument("--work", type=Path, required=True)
     args = ap.parse_args()
     work = args.work.resolve()
+    for tree in (args.old.resolve(), args.new.resolve()):  # each run must import its own tree's vlcdata
+        where = subprocess.run([sys.executable, "-c", "import vlcdata; print(vlcdata.__file__)"], cwd=tree,
+                               env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
+        assert Path(where.stdout.strip()).is_relative_to(tree), (tree, where.stdout, where.stderr)
     inputs = build_fixtures(work)
     failed = 0
     for name, argv in commands(inputs):

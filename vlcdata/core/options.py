@@ -124,12 +124,14 @@ def check(obj: Any) -> None:
 
 
 def identity(*parts: Any) -> dict[str, Any]:
-    """The fingerprint: the first part's `source`, then every identity field of every part, in order."""
+    """The fingerprint: the first part's `source`, then every identity field of every part, in order (a path
+    as its string: the fingerprint is JSON)."""
     out: dict[str, Any] = {"source": type(parts[0]).source}
     for obj in parts:
         for f in fields(obj):
             if f.metadata.get("identity"):
-                out[f.metadata["key"] or f.name] = getattr(obj, f.name)
+                value = getattr(obj, f.name)
+                out[f.metadata["key"] or f.name] = str(value) if isinstance(value, Path) else value
     return out
 
 

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -46,6 +46,7 @@ from vlcdata.core.episode import VECTOR_FIELDS, Episode
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import atomic_path, atomic_write_json, checked_path, sha256_file
 from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot.parquet_meta import hf_metadata, tasks_table
 from vlcdata.formats.lerobot.stats import array_stats, frame_histogram, histogram_stats
 from vlcdata.formats.lerobot.video import CODEC, GOP, PIX_FMT, VideoEncoder
 
@@ -53,6 +54,28 @@ SPLIT_ORDER = ("train", "val", "validation", "test")
 ROWS_PER_DATA_FILE = 1_000_000  # ~20k episodes of 48 frames; an episode never spans two files
 EPISODES_PER_META_FILE = 20_000
 CODEC_NAMES = {"libx264": "h264", "libx265": "hevc", "libsvtav1": "av1"}
+
+
+class Stored(NamedTuple):
+    """One episode to write: its unit's staging record, and the episode's entry in it."""
+
+    unit: dict[str, Any]
+    episode: dict[str, Any]
+
+
+class FileRows(NamedTuple):
+    """The global frame rows [start, stop) of one data file."""
+
+    start: int
+    stop: int
+
+
+class EpisodeRows(NamedTuple):
+    """The global frame rows [start, stop) of one episode, and the data file that holds them."""
+
+    start: int
+    stop: int
+    data_file: int
 
 
 def staging_rel_path(unit_index: int) -> str:
@@ -134,36 +157,6 @@ def _write_parquet(path: Path, table: pa.Table) -> None:
         pq.write_table(table, tmp, compression="snappy")
 
 
-def tasks_table(tasks: list[str]) -> pa.Table:
-    """meta/tasks.parquet as pandas writes it: the task string is the (unnamed) index."""
-    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()),
-                      "__index_level_0__": pa.array(tasks, pa.string())})
-    pandas_meta = {
-        "index_columns": ["__index_level_0__"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
-                            "metadata": {"encoding": "UTF-8"}}],
-        "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
-             "metadata": None},
-            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object",
-             "metadata": None},
-        ],
-        "creator": {"library": "pyarrow", "version": pa.__version__},
-        "pandas_version": "2.2.3",
-    }
-    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
-
-
-def _hf_metadata(features: dict[str, dict[str, Any]], columns: list[str]) -> bytes:
-    """The `huggingface` schema metadata (datasets.Features) LeRobot's own writer puts on data files."""
-    hf: dict[str, Any] = {}
-    for name in columns:
-        value = {"dtype": features[name]["dtype"], "_type": "Value"}
-        width = int(np.prod(features[name]["shape"]))
-        hf[name] = {"feature": value, "length": width, "_type": "List"} if width > 1 else value
-    return json.dumps({"info": {"features": hf}}).encode()
-
-
 def _cleanup_stale(out_dir: Path, pattern_dir: str, keep: set[str]) -> None:
     base = out_dir / pattern_dir
     if not base.is_dir():
@@ -195,8 +188,8 @@ class LeRobotSink:
     def finalize(self, out_dir: Path, records: list[dict[str, Any]]) -> None:
         out_dir = Path(out_dir)
         units = load_unit_records(out_dir, records)
-        eps = [(u, e) for u in units for e in u["episodes"]]
-        eps.sort(key=lambda ue: _split_rank(ue[1]["meta"]["split"]))  # stable: unit order kept within a split
+        eps = [Stored(u, e) for u in units for e in u["episodes"]]
+        eps.sort(key=lambda ue: _split_rank(ue.episode["meta"]["split"]))  # stable: unit order kept within a split
         if not eps:
             raise UserError("no episodes to write (all were rejected or none were found): "
                             "a LeRobot dataset needs at least one")
@@ -230,7 +223,7 @@ class LeRobotSink:
             rel = fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)
             table = pa.table({k: _column(v[start:stop]) for k, v in frame_cols.items()})
             table = table.cast(pa.schema([(k, _arrow_type(features[k])) for k in frame_cols]))
-            table = table.replace_schema_metadata({b"huggingface": _hf_metadata(features, list(frame_cols))})
+            table = table.replace_schema_metadata({b"huggingface": hf_metadata(features, list(frame_cols))})
             _write_parquet(checked_path(out_dir, rel), table)
             keep_data.add(rel)
         _cleanup_stale(out_dir, "data", keep_data)
@@ -264,19 +257,21 @@ class LeRobotSink:
                    for f, d in dims.items()}
         return {video_key: video, **vectors, **fmt.VLC_FRAME_FEATURES, **fmt.REQUIRED_FEATURES}
 
-    def _data(self, eps: list, task_index: dict[str, int], fps: int, dims: dict[str, int]):
+    def _data(self, eps: list[Stored], task_index: dict[str, int], fps: int,
+              dims: dict[str, int]) -> tuple[list[FileRows], list[EpisodeRows], dict[str, np.ndarray]]:
         """Per-frame columns in global order, each episode's row range, and the data-file row ranges.
         `action` / `observation.state`: one row per stored frame, zero-padded to the dataset's widest."""
         cols: dict[str, list[np.ndarray]] = {k: [] for k in ("timestamp", "frame_index", "episode_index", "index",
                                                              "task_index", "frame_step", "success", "negative")}
         for f in dims:
             cols[fmt.VECTOR_FEATURES[f]] = []
-        ep_rows, files = [], []
+        ep_rows: list[EpisodeRows] = []
+        files: list[FileRows] = []
         row, file_start = 0, 0
         for g, (_, e) in enumerate(eps):
             n = e["length"]
             if row - file_start + n > ROWS_PER_DATA_FILE and row > file_start:
-                files.append((file_start, row))
+                files.append(FileRows(file_start, row))
                 file_start = row
             meta = e["meta"]
             fi = np.arange(n, dtype=np.int64)
@@ -294,23 +289,22 @@ class LeRobotSink:
                     values = np.asarray(meta[f], np.float32).reshape(n, -1)
                     rows[:, :values.shape[1]] = values
                 cols[fmt.VECTOR_FEATURES[f]].append(rows)
-            ep_rows.append((row, row + n, len(files)))
+            ep_rows.append(EpisodeRows(row, row + n, len(files)))
             row += n
-        files.append((file_start, row))
+        files.append(FileRows(file_start, row))
         return files, ep_rows, {k: np.concatenate(v) for k, v in cols.items()}
 
     @staticmethod
-    def _episode_stats(unit, e, row, frame_cols, video_key) -> dict[str, dict[str, Any]]:
-        start, stop, _ = row
-        stats = {k: array_stats(v[start:stop]) for k, v in frame_cols.items()}
+    def _episode_stats(unit, e, row: EpisodeRows, frame_cols, video_key) -> dict[str, dict[str, Any]]:
+        stats = {k: array_stats(v[row.start:row.stop]) for k, v in frame_cols.items()}
         stats[video_key] = e["image_stats"]
         return stats
 
-    def _episode_row(self, ue, g, row, stats, video_key, fps, meta_file, dims) -> dict[str, Any]:
+    def _episode_row(self, ue: Stored, g: int, row: EpisodeRows, stats, video_key, fps, meta_file,
+                     dims) -> dict[str, Any]:
         unit, e = ue
         meta = e["meta"]
-        start, stop, data_file = row
-        d_chunk, d_file = fmt.chunk_file(data_file)
+        d_chunk, d_file = fmt.chunk_file(row.data_file)
         v_chunk, v_file = fmt.chunk_file(unit["unit"])
         out: dict[str, Any] = {
             "episode_index": g,
@@ -318,8 +312,8 @@ class LeRobotSink:
             "length": e["length"],
             "data/chunk_index": d_chunk,
             "data/file_index": d_file,
-            "dataset_from_index": start,
-            "dataset_to_index": stop,
+            "dataset_from_index": row.start,
+            "dataset_to_index": row.stop,
             f"videos/{video_key}/chunk_index": v_chunk,
             f"videos/{video_key}/file_index": v_file,
             f"videos/{video_key}/from_timestamp": e["from_frame"] / fps,
