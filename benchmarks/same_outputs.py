@@ -121,7 +121,7 @@ def main() -> int:
             shutil.copytree(work / "old" / name, out)
         diffs = compare(work / "old" / name, work / "new" / name)
         if results["old"] != results["new"]:
-            diffs.append(f"exit status or output differs: {results['old']!r} vs {results['new']!r}")
+            diffs.append(f"exit status or output differs: {results['old']!r:.2000} vs {results['new']!r:.2000}")
         files = len(files_of(work / "new" / name))
         status = "identical" if not diffs else "DIFFERENT"
         print(f"{name}: exit {results['new'][0]}, {files} files, {status}", flush=True)

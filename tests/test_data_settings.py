@@ -181,3 +181,11 @@ def test_metaworld_cameras_are_the_simulators() -> None:
     from vlcdata.sources import settings
 
     assert settings.CAMERAS == sim.CAMERAS and settings.MW_EPISODE_LIMIT == 500
+
+
+def test_a_skipped_field_leaves_the_command_and_the_rest_keeps_its_order() -> None:
+    """`generate metaworld` names --split-name or --val-fraction, never both (as it always has)."""
+    s = dataclasses.replace(_example(MetaWorldSettings), split=None)
+    line = render(s, JobSettings(), out=Path("/o"), skip=("val_fraction",))
+    assert "--split-name test" in line and "--val-fraction" not in line
+    assert line.endswith(f"--episodes-per-unit {s.episodes_per_unit} --format webdataset --out /o")

@@ -158,7 +158,7 @@ def render(*parts: Any, out: Path | None, skip: tuple[str, ...] = ()) -> str:
                 flags[f.name] = (flag_of(f), getattr(obj, f.name))
     flags["out"] = ("--out", out)
     order = getattr(parts[0], "command_order", None) or tuple(flags)
-    return " ".join([type(parts[0]).command, *(w for name in order for w in _words(*flags[name]))])
+    return " ".join([type(parts[0]).command, *(w for name in order if name in flags for w in _words(*flags[name]))])
 
 
 def command_names(*classes: type) -> set[str]:
