@@ -9,6 +9,8 @@ aside in between, so the recorded command and paths are the same), and compares 
 outputs byte for byte (the dataset, manifest.json, the card, .vlcdata/run.json and every completion
 record), and the command's stdout. No file of a vlcdata output records a time; the one file left out is
 `.vlcdata/lock`, which holds the writing process's id.
+Then the new code reruns each command into a copy of the old output: the fingerprint must match (a
+dataset written before resumes, nothing is refused or redone) and the files must stay the same.
 Exit 0 when everything is identical; otherwise each difference is listed and the exit status is 1.
 """
 
@@ -94,40 +96,51 @@ def compare(a: Path, b: Path) -> list[str]:
     return diffs
 
 
+def check(name: str, argv: list[str], work: Path, old: Path, new: Path) -> list[str]:
+    """Run one command with each tree into the same --out, then resume the old output with the new tree."""
+    out, results = work / "out" / name, {}
+    for tag, tree in (("old", old), ("new", new)):
+        shutil.rmtree(out, ignore_errors=True)
+        results[tag] = run(tree, argv, out)
+        shutil.rmtree(work / tag / name, ignore_errors=True)
+        (work / tag).mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            shutil.copytree(out, work / tag / name)
+    diffs = compare(work / "old" / name, work / "new" / name)
+    if results["old"][0] != 0:  # every command line here is a valid run
+        diffs.append(f"the old tree failed: {results['old'][1][-2000:]}")
+    if results["old"] != results["new"]:
+        diffs.append(f"exit status or output differs: {results['old']!r:.2000} vs {results['new']!r:.2000}")
+    shutil.rmtree(out, ignore_errors=True)  # resume: the new tree on the old tree's output
+    shutil.copytree(work / "old" / name, out)
+    resumed = run(new, argv, out)
+    diffs += [f"resumed: {d}" for d in compare(work / "old" / name, out)]
+    if resumed[0] != results["old"][0]:
+        diffs.append(f"resumed: exit {resumed[0]}: {resumed[1][-2000:]}")
+    shutil.rmtree(out)  # mw-lerobot is the input of lerobot-ours-*: the old tree's output
+    shutil.copytree(work / "old" / name, out)
+    return diffs
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", type=Path, required=True)
     ap.add_argument("--new", type=Path, required=True)
     ap.add_argument("--work", type=Path, required=True)
     args = ap.parse_args()
-    work = args.work.resolve()
-    for tree in (args.old.resolve(), args.new.resolve()):  # each run must import its own tree's vlcdata
+    work, old, new = args.work.resolve(), args.old.resolve(), args.new.resolve()
+    for tree in (old, new):  # each run must import its own tree's vlcdata
         where = subprocess.run([sys.executable, "-c", "import vlcdata; print(vlcdata.__file__)"], cwd=tree,
                                env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True, text=True)
         assert Path(where.stdout.strip()).is_relative_to(tree), (tree, where.stdout, where.stderr)
-    inputs = build_fixtures(work)
     failed = 0
-    for name, argv in commands(inputs):
-        out, results = work / "out" / name, {}
-        for tag, tree in (("old", args.old.resolve()), ("new", args.new.resolve())):
-            shutil.rmtree(out, ignore_errors=True)
-            results[tag] = run(tree, argv, out)
-            shutil.rmtree(work / tag / name, ignore_errors=True)
-            (work / tag).mkdir(parents=True, exist_ok=True)
-            if out.exists():
-                shutil.copytree(out, work / tag / name)
-        if name == "mw-lerobot":  # the input of lerobot-ours-*: leave the old tree's copy in place
-            shutil.rmtree(out)
-            shutil.copytree(work / "old" / name, out)
-        diffs = compare(work / "old" / name, work / "new" / name)
-        if results["old"] != results["new"]:
-            diffs.append(f"exit status or output differs: {results['old']!r:.2000} vs {results['new']!r:.2000}")
+    for name, argv in commands(build_fixtures(work)):
+        diffs = check(name, argv, work, old, new)
         files = len(files_of(work / "new" / name))
-        status = "identical" if not diffs else "DIFFERENT"
-        print(f"{name}: exit {results['new'][0]}, {files} files, {status}", flush=True)
+        print(f"{name}: {files} files, {'identical' if not diffs else 'DIFFERENT'}", flush=True)
         for d in diffs:
             print(f"  {d}")
-        failed += bool(diffs) or results["new"][0] != 0
+        failed += bool(diffs)
     print("all identical" if not failed else f"{failed} command(s) differ or failed")
     return int(bool(failed))
 
