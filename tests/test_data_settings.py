@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from vlcdata.cli import app
 from vlcdata.commands.common import DEFAULT_MAX_BAD, DEFAULT_WORKERS, JobSettings
+from vlcdata.core.errors import UserError
 from vlcdata.core.options import cli_fields, command_names, flag_of, from_values, identity, render
 from vlcdata.sources.settings import LeRobotSettings, MetaWorldSettings, OpenXSettings, VLMbenchSettings
 
@@ -38,6 +39,16 @@ OTHER = {int: 3, float: 0.5, bool: True, str: "other", Path: Path("/elsewhere")}
 def _click(group: str, name: str) -> click.Command:
     root = typer.main.get_command(app)
     return root.commands[group].commands[name]  # type: ignore[attr-defined]
+
+
+def test_every_generate_and_ingest_command_is_declared_by_dataclasses() -> None:
+    """A new data command (or one written with hand-made options) fails here until it is derived too."""
+    found = {}
+    for group in app.registered_groups:
+        if group.name in ("generate", "ingest"):
+            for cmd in group.typer_instance.registered_commands:
+                found[(group.name, cmd.name)] = getattr(cmd.callback, "settings_classes", None)
+    assert found == {path: (cls, JobSettings) for path, cls in COMMANDS.items()}
 
 
 def _hint(cls: type, f: dataclasses.Field) -> type:
@@ -170,9 +181,9 @@ def test_every_bound_is_checked_in_one_line(tmp_path: Path, path: tuple[str, str
 
 
 def test_from_values_refuses_what_the_cli_would() -> None:
-    with pytest.raises(Exception, match="nothing to generate"):
+    with pytest.raises(UserError, match="nothing to generate"):
         from_values(MetaWorldSettings, {"successes": 0, "failures": 0})
-    with pytest.raises(Exception, match="exactly one of --root"):
+    with pytest.raises(UserError, match="exactly one of --root"):
         from_values(LeRobotSettings, {})
 
 
