@@ -181,7 +181,7 @@ def test_bad_episodes_are_rejected_and_counted(tmp_path):
            "test/pick_cube_size/variation1/episodes/episode1": "refused global posix.system",
            "valid/pick_cube_color/variation0/fail_cases/episode0": "refused global posix.system"}
 
-    res = ingest(root, tmp_path / "strict")  # 4 of 11 bad > --max-bad 0.05
+    res = ingest(root, tmp_path / "strict")  # 4 of 11 bad > --max-bad 0.25 (the default)
     assert res.exit_code == 1 and "4 of 11 items were bad" in res.output, res.output
     assert not (tmp_path / "strict" / "manifest.json").exists()
 
