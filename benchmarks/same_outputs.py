@@ -58,6 +58,7 @@ def commands(inp: dict[str, Path]) -> list[tuple[str, list[str]]]:
         ("mw-wds", mw),
         ("mw-lerobot", [*mw, "--format", "lerobot"]),
         ("mw-test-split", [*mw, "--split-name", "test", "--noise", "0.5", "--seed", "3", "--episodes-per-unit", "1"]),
+        ("mw-shortfall", [*mw, "--noise", "0", "--max-draws", "2"]),  # unfillable failure slots: warned, not failed
         ("lerobot-ours-wds", [*lr, "--root", str(inp["mw_lerobot"])]),
         ("lerobot-ours-lerobot", [*lr, "--root", str(inp["mw_lerobot"]), "--format", "lerobot"]),
         ("lerobot-groot-wds", [*lr, "--root", str(inp["groot"]), "--val-fraction", "0.5", "--limit", "2"]),

@@ -11,13 +11,14 @@ import typer
 from typer.testing import CliRunner
 
 from vlcdata.cli import app
-from vlcdata.commands.common import DEFAULT_MAX_BAD, DEFAULT_WORKERS, JobSettings
+from vlcdata.commands.common import DEFAULT_MAX_BAD, DEFAULT_WORKERS, GenerationJobSettings, JobSettings
 from vlcdata.core.errors import UserError
 from vlcdata.core.options import cli_fields, command_names, flag_of, from_values, identity, render
 from vlcdata.sources.settings import LeRobotSettings, MetaWorldSettings, OpenXSettings, VLMbenchSettings
 
 COMMANDS = {("generate", "metaworld"): MetaWorldSettings, ("ingest", "lerobot"): LeRobotSettings,
             ("ingest", "openx"): OpenXSettings, ("ingest", "vlmbench"): VLMbenchSettings}
+JOBS = {("generate", "metaworld"): GenerationJobSettings}  # the others: JobSettings
 OWN = {"out", "help"}  # each command's own parameters: the output directory, and Typer's --help
 # CLI fields that are not in the fingerprint, and why: reviewed here, so a new option cannot slip out of the
 # fingerprint (and resume into a mixed dataset) without someone saying why it may.
@@ -32,6 +33,7 @@ NOT_IDENTITY = {
     JobSettings: {name: "how the job runs, not what it writes"
                   for name in ("workers", "engine", "ray_address", "max_bad", "overwrite", "bound", "quiet")},
 }
+NOT_IDENTITY[GenerationJobSettings] = NOT_IDENTITY[JobSettings]
 # A value other than the default for every CLI field, to see each one reach the fingerprint and the command.
 OTHER = {int: 3, float: 0.5, bool: True, str: "other", Path: Path("/elsewhere")}
 
@@ -48,7 +50,7 @@ def test_every_generate_and_ingest_command_is_declared_by_dataclasses() -> None:
         if group.name in ("generate", "ingest"):
             for cmd in group.typer_instance.registered_commands:
                 found[(group.name, cmd.name)] = getattr(cmd.callback, "settings_classes", None)
-    assert found == {path: (cls, JobSettings) for path, cls in COMMANDS.items()}
+    assert found == {path: (cls, JOBS.get(path, JobSettings)) for path, cls in COMMANDS.items()}
 
 
 def _hint(cls: type, f: dataclasses.Field) -> type:
@@ -61,28 +63,29 @@ def _hint(cls: type, f: dataclasses.Field) -> type:
 
 @pytest.mark.parametrize("path", COMMANDS)
 def test_options_are_exactly_the_dataclass_fields(path: tuple[str, str]) -> None:
-    cls = COMMANDS[path]
+    cls, job = COMMANDS[path], JOBS.get(path, JobSettings)
     cmd = _click(*path)
     options = {p.name: p for p in cmd.params}
-    declared = {f.name: f for c in (cls, JobSettings) for f in cli_fields(c)}
+    declared = {f.name: f for c in (cls, job) for f in cli_fields(c)}
     assert set(options) - OWN == set(declared), "an option declared outside its dataclass, or a field without one"
     for name, f in declared.items():
         opt = options[name]
         assert flag_of(f) in opt.opts and opt.help == f.metadata["help"]
         if f.default is not dataclasses.MISSING:
             assert opt.default == f.default, name
-    assert options["workers"].default == DEFAULT_WORKERS and options["max_bad"].default == DEFAULT_MAX_BAD
+    assert options["workers"].default == DEFAULT_WORKERS  # one default everywhere
+    assert options["max_bad"].default == (1.0 if path[0] == "generate" else DEFAULT_MAX_BAD)
 
 
-@pytest.mark.parametrize("cls", [*COMMANDS.values(), JobSettings])
+@pytest.mark.parametrize("cls", [*COMMANDS.values(), JobSettings, GenerationJobSettings])
 def test_every_setting_is_in_the_fingerprint_or_said_why_not(cls: type) -> None:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     left_out = {n for n, f in fields.items() if f.metadata.get("cli") and not f.metadata["identity"]}
     assert left_out == set(NOT_IDENTITY.get(cls, {})), "a setting outside the fingerprint that nobody reviewed"
     base = _example(cls)
-    job = _example(JobSettings) if cls is not JobSettings else None
+    job = _example(JobSettings) if not issubclass(cls, JobSettings) else None
     parts = (base, job) if job is not None else (base,)
-    if cls is JobSettings:
+    if issubclass(cls, JobSettings):
         return  # no `source`: its identity is checked with each source below
     before = identity(*parts)
     assert before["source"] == cls.source and before["format"] == job.format
@@ -160,7 +163,7 @@ def _other(cls: type, f: dataclasses.Field, value):
 def test_every_bound_is_checked_in_one_line(tmp_path: Path, path: tuple[str, str], args: list[str]) -> None:
     """Below `min`, above `max`, off `choices`: one `error:` line naming the option, exit 2, nothing written."""
     cases = []
-    for cls in (COMMANDS[path], JobSettings):
+    for cls in (COMMANDS[path], JOBS.get(path, JobSettings)):
         for f in cli_fields(cls):
             m = f.metadata
             if m["min"] is not None:

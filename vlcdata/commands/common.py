@@ -30,8 +30,8 @@ def bound_option() -> Any:
 # One default for every command: a unit is one process decoding or rendering, so all CPUs; pass --workers
 # lower where a worker is large (TensorFlow for openx). Not in the fingerprint: a run resumes with any value.
 DEFAULT_WORKERS = os.cpu_count() or 1
-# One default for every command: the loosest of the old ones (0.25; vlmbench had 0.05, metaworld none), so no
-# run that passed before fails now. Not in the fingerprint either.
+# One default for every ingest command: the loosest of the old ones (0.25; vlmbench had 0.05), so no run that
+# passed before fails now. Not in the fingerprint either. Generation keeps 1 (GenerationJobSettings).
 DEFAULT_MAX_BAD = 0.25
 
 
@@ -61,11 +61,21 @@ class JobSettings:
                 raise UserError("--engine ray needs Ray: pip install '.[ray]'") from None
 
 
-def job_settings(values: dict[str, Any], resolution: int) -> JobSettings:
+@dataclass(kw_only=True)
+class GenerationJobSettings(JobSettings):
+    """A generator's job: a slot it could not fill (no run with the wanted outcome in --max-draws seeds) is
+    not bad input but a shortfall, warned about per task; by default it never fails the run, as before."""
+
+    max_bad: float = option(1.0, "Fail the run when more than this fraction of episode slots could not be "
+                            "generated (default 1: never; each shortfall is warned about).", min=0.0, max=1.0,
+                            identity=False, command=False)
+
+
+def job_settings(values: dict[str, Any], resolution: int, cls: type[JobSettings] = JobSettings) -> JobSettings:
     """The command's JobSettings, checked (with what the format needs of --resolution)."""
     from vlcdata.core.limits import parse_limits
 
-    job = from_values(JobSettings, values)
+    job = from_values(cls, values)
     check_format(job.format, resolution)
     parse_limits(job.bound)  # a bad --bound is refused before any work
     return job

@@ -9,14 +9,14 @@ from typing import Any
 
 import typer
 
-from vlcdata.commands.common import JobSettings
+from vlcdata.commands.common import GenerationJobSettings
 from vlcdata.core.errors import cli_errors
 from vlcdata.core.options import data_command, from_values
 from vlcdata.sources.settings import MetaWorldSettings
 
 
 @cli_errors
-@data_command(MetaWorldSettings, JobSettings)
+@data_command(MetaWorldSettings, GenerationJobSettings)
 def generate(out: Path = typer.Option(..., "--out", help="Output dataset directory."), **values: Any) -> None:
     """Generate Meta-World videos: expert successes (captioned) and noisy-expert failures (no caption).
 
@@ -42,7 +42,7 @@ def generate(out: Path = typer.Option(..., "--out", help="Output dataset directo
 
     names = sim.resolve_tasks(values["tasks"], values["split"])
     s = from_values(MetaWorldSettings, values)
-    job = job_settings(values, s.resolution)
+    job = job_settings(values, s.resolution, GenerationJobSettings)
     s = replace(s, tasks=",".join(names), split=None, task_names=names,
                 split_rule=seeded_slots_rule(s.val_fraction, s.split_name))
     source = MetaWorldSource(s)
