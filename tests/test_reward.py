@@ -9,7 +9,8 @@ import torch
 from numerics import assert_fp32_close, critic_reductions
 
 from vlcmodel.checkpoint import build_critic
-from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, VLCRewardWrapper, score_video_from_scratch
+from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, score_video_from_scratch
+from vlcmodel.reward_wrapper import VLCRewardWrapper
 
 
 @pytest.fixture(scope="module")
