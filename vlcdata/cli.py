@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from vlcdata.commands import dataset_tools, lerobot, metaworld, openx, view, vlmbench
+from vlcdata.commands import combine, dataset_tools, lerobot, metaworld, openx, view, vlmbench
 
 app = typer.Typer(
     name="vlcdata",
@@ -24,6 +24,7 @@ app.add_typer(ingest_app, name="ingest")
 
 dataset_tools.register(app)
 app.command("view")(view.view)
+combine.register(app)
 # Command modules import their heavy dependencies (MuJoCo, TensorFlow, PyAV) inside the command, so --help is fast.
 generate_app.command("metaworld")(metaworld.generate)
 ingest_app.command("openx")(openx.ingest_openx)

@@ -64,8 +64,9 @@ class _SplitTar:
         self.extra_types = merge_types(self.extra_types, json_type(metadata["extra"]))
         meta = json.dumps(metadata, sort_keys=True).encode()
         _add_member(self.tar, f"{episode.key}.json", meta)
-        for i, frame in enumerate(episode.frames):
-            _add_member(self.tar, frame_member(episode.key, i), encode_jpeg(frame, quality))
+        encoded = getattr(episode, "encoded_frames", None)  # a stored episode copied as is (merge, split)
+        for i, jpeg in enumerate(encoded if encoded is not None else (encode_jpeg(f, quality) for f in episode.frames)):
+            _add_member(self.tar, frame_member(episode.key, i), jpeg)
         self.episodes += 1
 
     def close(self) -> dict[str, Any]:
