@@ -4,6 +4,7 @@ dataset and grouped; a resumed stream gives the same batches; the YAML and short
 from __future__ import annotations
 
 import itertools
+import json
 from collections import Counter
 from pathlib import Path
 
@@ -95,7 +96,7 @@ def test_resume_gives_the_same_batches(parts: Path) -> None:
 def test_short_form_and_errors(parts: Path) -> None:
     entries = parse_mixture(f"{parts}/big/train-*.tar@2,lerobot:{parts}/lr@1")
     assert [(e.kind, e.weight) for e in entries] == [("shards", 2.0), ("lerobot", 1.0)]
-    assert [e.name for e in entries] == ["train", "lr"]
+    assert [e.name for e in entries] == ["big", "lr"]  # a shard pattern is named after its directory
     with pytest.raises(UserError, match="not SPEC@WEIGHT"):
         parse_mixture("data/x.tar")
     with pytest.raises(UserError, match="weight must be a number above 0"):
@@ -104,6 +105,34 @@ def test_short_form_and_errors(parts: Path) -> None:
     bad.write_text("datasets:\n  - shards: a.tar\n    lerobot: b\n")
     with pytest.raises(UserError, match="exactly one of"):
         parse_mixture(str(bad))
-    bad.write_text("datasets:\n  - shards: a.tar\n  - shards: b/a.tar\n")
+    bad.write_text("datasets:\n  - shards: x/a.tar\n  - shards: x/b-*.tar\n")
     with pytest.raises(UserError, match="two entries are named"):
         parse_mixture(str(bad))
+
+
+def test_a_mixture_run_trains_resumes_exactly_and_records_its_proportions(parts: Path, tmp_path: Path) -> None:
+    from safetensors.torch import load_file
+
+    from vlcmodel.rundir import checkpoint_dirs
+    from vlcmodel.train import TrainConfig, train
+
+    def cfg(out: Path, **kw) -> TrainConfig:  # equal weights: big, small, lr, big (smooth round-robin)
+        mix = f"{parts}/big/train-*.tar@1,{parts}/small/train-*.tar@1,lerobot:{parts}/lr@1"
+        return TrainConfig(out=str(out), mixture=mix, clip="tiny", image_size=32, batch_size=8, steps=4, warmup=2,
+                           lr=1e-3, workers=0, shuffle_buffer=16, save_every=2, val_every=1000, log_every=1,
+                           quiet=True, seed=0, **kw)
+
+    train(cfg(tmp_path / "full"))
+    train(cfg(tmp_path / "cut", stop_at=2))
+    train(cfg(tmp_path / "cut", resume=True))
+    a = load_file(str(checkpoint_dirs(tmp_path / "full")[-1] / "critic" / "model.safetensors"))
+    b = load_file(str(checkpoint_dirs(tmp_path / "cut")[-1] / "critic" / "model.safetensors"))
+    for k in a:  # the same batches in the same order: equal up to float summation order on one machine
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    states = [json.loads((checkpoint_dirs(tmp_path / r)[-1] / "trainer_state.json").read_text())
+              for r in ("full", "cut")]
+    assert states[0]["mixture"] == states[1]["mixture"]
+    assert states[1]["mixture"]["samples"] == {"big": 16, "small": 8, "lr": 8}
+    assert [e["name"] for e in states[1]["mixture"]["datasets"]] == ["big", "small", "lr"]
+    config = json.loads((checkpoint_dirs(tmp_path / "cut")[-1] / "critic" / "config.json").read_text())
+    assert config["mixture"]["samples"] == {"big": 16, "small": 8, "lr": 8}

@@ -64,7 +64,9 @@ def _entry(raw: Any, i: int, where: str) -> MixtureEntry:
                                                  for k, v in captions.items()):
         raise UserError(f"{where}: entry {i}: captions must map original captions to new ones")
     path = str(raw[kinds[0]])
-    name = str(raw.get("name") or Path(path.split("::")[0].split("*")[0].rstrip("/-")).name or f"dataset{i}")
+    first = Path(path.split("::")[0])  # a shard pattern is named after its directory
+    named = first.parent if any(c in first.name for c in "*?[{") or first.name.endswith(".tar") else first
+    name = str(raw.get("name") or named.name or f"dataset{i}")
     return MixtureEntry(name, kinds[0], path, float(weight), tuple(tasks), dict(captions), raw.get("camera"))
 
 

@@ -95,7 +95,8 @@ def save_checkpoint(out: Path, critic: VideoLanguageCritic, opt: torch.optim.Opt
     final = out / CKPT_DIR / f"step-{state['step']:07d}"
     with writing(final), staged_dir(final) as tmp:
         (tmp / "critic").mkdir()
-        write_critic_files(critic, tmp / "critic", {"step": state["step"], "objective": state["config"]["objective"]})
+        write_critic_files(critic, tmp / "critic", {"step": state["step"], "objective": state["config"]["objective"],
+                                                    **({"mixture": state["mixture"]} if "mixture" in state else {})})
         tensors, opt_meta = optimizer_tensors(opt)
         tensors["rng.torch"] = torch.get_rng_state()
         if torch.cuda.is_available():

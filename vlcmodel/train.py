@@ -73,6 +73,11 @@ def _shard_urls(option: str, spec: str) -> list[str]:
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
     batching = batch_settings(cfg)
+    if cfg.mixture:  # weighted datasets (vlcmodel.mixture): every batch from one of them
+        from vlcmodel.mixture import MixtureStream, parse_mixture
+
+        return MixtureStream(parse_mixture(cfg.mixture), settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer,
+                             start_batches=start_batches, batching=batching)
     if cfg.features:  # stored frame features (vlcmodel embed): same order, positions and batches as the shards'
         stream = FeatureStream(cfg.features, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer,
                                start_batches=start_batches, batching=batching)
@@ -233,6 +238,15 @@ def _restore_rng(tensors: dict[str, Any], d: Dist) -> None:
         torch.cuda.set_rng_state_all(cuda)
 
 
+def _mixture_counts(cfg: TrainConfig, state: dict[str, Any]) -> Any:
+    """The samples taken from each mixture entry so far (continued from the checkpoint), or None."""
+    if not cfg.mixture:
+        return None
+    from vlcmodel.mixture import MixtureCounts, parse_mixture
+
+    return MixtureCounts(parse_mixture(cfg.mixture), state.get("mixture", {}).get("samples"))
+
+
 def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, Any]:
     d.barrier()
     state, critic, tensors = _resume_point(cfg, out)
@@ -278,10 +292,13 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     if start:
         _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
+    mixture = _mixture_counts(cfg, state)
     to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
     while step < stop:
         batch = next_batch(it)
         bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
+        if mixture is not None:  # every rank takes the same dataset at a step (the round-robin is seed-free)
+            mixture.add(batch, d.world)
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
         factor = lr_factor(step, cfg.warmup, cfg.steps)
@@ -331,7 +348,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
             if d.main:
                 state.update(step=step, config=asdict(cfg), bad_samples=bad.state(),
                              train_seconds=trained_before + time.perf_counter() - t0,
-                             data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime)
+                             data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime,
+                             **({"mixture": mixture.state()} if mixture is not None else {}))
                 save_checkpoint(out, critic, opt, state, cfg.keep, rng)
             d.barrier()
     bar.close()

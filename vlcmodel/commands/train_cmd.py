@@ -38,8 +38,8 @@ def train(quiet: bool = QUIET, **settings: Any) -> None:
     """
     from vlcmodel.train import train as run
 
-    if sum(bool(settings[k]) for k in ("shards", "lerobot", "features")) != 1:
-        raise UserError("give exactly one of --shards, --lerobot and --features")
+    if sum(bool(settings[k]) for k in ("shards", "lerobot", "features", "mixture")) != 1:
+        raise UserError("give exactly one of --shards, --lerobot, --features and --mixture")
     last = run(from_settings(TrainConfig, settings, quiet=quiet))
     if last and not quiet:
         import os
