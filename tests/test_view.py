@@ -188,3 +188,15 @@ def test_the_report_renders_in_headless_chromium(critic_report: Path, tmp_path: 
         dom, console, shot = browse(critic_report / other, tmp_path / other)
         assert console == [] and shot.std() > 20, console
     assert "<h2>Failures that outscore" in dom and "Successes whose score drops" in dom
+
+
+def test_report_of_a_foreign_lerobot_v2_dataset(tmp_path: Path) -> None:
+    from test_lerobot_wild import INSTRUCTIONS, build_groot_like
+
+    root = build_groot_like(tmp_path / "groot")  # GR00T's v2.0 quirks: a declared camera not on disk, "valid"
+    result = run("view", root, "--out", tmp_path / "r")
+    assert result.exit_code == 0, result.output
+    html = (tmp_path / "r/index.html").read_text()
+    assert html.count('class="ep"') == 3 and "not written by vlcdata" in html
+    assert all(text in html for text in INSTRUCTIONS)  # the instruction, not the "valid" annotation
+    assert len(list((tmp_path / "r/frames").glob("e00000_*.jpg"))) == 12
