@@ -200,3 +200,25 @@ def test_report_of_a_foreign_lerobot_v2_dataset(tmp_path: Path) -> None:
     assert html.count('class="ep"') == 3 and "not written by vlcdata" in html
     assert all(text in html for text in INSTRUCTIONS)  # the instruction, not the "valid" annotation
     assert len(list((tmp_path / "r/frames").glob("e00000_*.jpg"))) == 12
+
+
+def _has_tfds() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("tensorflow", "tensorflow_datasets"))
+
+
+@pytest.mark.skipif(not _has_tfds(), reason="needs the openx extra: pip install '.[openx]'")
+def test_report_of_an_open_x_ingest(tmp_path: Path) -> None:
+    import openx_fixtures
+
+    fixture = openx_fixtures.BY_NAME["bridge"]
+    openx_fixtures.build(fixture, tmp_path / "rlds")
+    result = run("ingest", "openx", "--data-dir", tmp_path / "rlds", "--datasets", "bridge", "--frames", "8",
+                 "--resolution", "32", "--workers", "0", "--quiet", "--out", tmp_path / "data")
+    assert result.exit_code == 0, result.output
+    result = run("view", tmp_path / "data", "--out", tmp_path / "r")
+    assert result.exit_code == 0, result.output
+    html = (tmp_path / "r/index.html").read_text()
+    assert html.count('class="ep"') == 5 and "bridge" in html and "vlcdata ingest openx" in html
+    assert all(openx_fixtures.caption(fixture, e) in html for e in range(5))

@@ -7,7 +7,7 @@ import json
 from html import escape
 from typing import Any
 
-THUMB = 64  # px: one strip frame
+THUMB = 52  # px: one strip frame (two cards a row on a 1280 px window)
 CURVE_H = 56
 
 STYLE = """
@@ -20,7 +20,8 @@ object-fit:cover;display:block} .badge{padding:0 6px;border-radius:3px;color:#ff
 .s{background:#2a7d2a} .f{background:#b03030} .cap{max-width:CAPWpx;font-style:italic}
 .src{color:#666;font-size:12px;max-width:CAPWpx;overflow-wrap:anywhere} svg.curve{display:block;
 background:#f3f3f3} .filters select{margin-right:10px} .pair{display:flex;gap:12px;flex-wrap:wrap;
-margin-bottom:12px} pre{background:#eee;padding:6px;overflow-x:auto;max-width:100%}
+margin-bottom:12px} table.left td{text-align:left} details{margin:6px 0}
+pre{background:#eee;padding:6px;overflow-x:auto;max-width:100%}
 """.replace("THUMB", str(THUMB)).replace("CAPW", str(THUMB * 12))
 
 FILTER_JS = """
@@ -82,23 +83,29 @@ def summary(facts: dict[str, Any], shown: int, seen: int, scored: int | None, un
         rows = "".join(f"<tr><td>{escape(str(r.get('item', '')))}</td><td>{escape(str(r.get('reason', '')))}</td></tr>"
                        for r in rejected[:200])
         more = f"<p>... and {len(rejected) - 200} more (manifest.json lists all)</p>" if len(rejected) > 200 else ""
-        out.append(f"<table><tr><th>item</th><th>reason</th></tr>{rows}</table>{more}")
+        out.append(f'<table class="left"><tr><th>item</th><th>reason</th></tr>{rows}</table>{more}')
     if facts.get("command"):
         out.append(f"<h3>How it was made</h3><pre>{escape(str(facts['command']))}</pre>")
-    for name, info in (facts.get("sources") or {}).items():
-        lines = "".join(f"<li>{escape(str(k))}: {escape(str(v))}</li>" for k, v in info.items() if k != "citation")
-        out.append(f"<h4>Source: {escape(str(name))}</h4><ul>{lines}</ul>")
+    sources = facts.get("sources") or {}
+    if sources:
+        out.append(f"<details><summary>Sources ({len(sources)})</summary>")
+        for name, info in sources.items():
+            lines = "".join(f"<li>{escape(str(k))}: {escape(str(v))}</li>" for k, v in info.items() if k != "citation")
+            out.append(f"<h4>{escape(str(name))}</h4><ul>{lines}</ul>")
+        out.append("</details>")
     return "".join(out)
 
 
 def curve(scores: list[float], lo: float, hi: float, n_slots: int) -> str:
-    """Inline SVG of the prefix scores, one point under each strip frame, on the report's common scale."""
+    """Inline SVG of the prefix scores on the report's common scale: one point under each strip frame (the
+    critic scores the strip's positions; a critic with another frame count spreads its points evenly)."""
     w = THUMB * n_slots
+    step = w / max(len(scores), 1)
     span = (hi - lo) or 1.0
-    pts = " ".join(f"{THUMB * (i + 0.5):.1f},{CURVE_H - 4 - (CURVE_H - 8) * (v - lo) / span:.1f}"
-                   for i, v in enumerate(scores))
-    dots = "".join(f'<circle cx="{THUMB * (i + 0.5):.1f}" cy="{CURVE_H - 4 - (CURVE_H - 8) * (v - lo) / span:.1f}" '
-                   f'r="2.5"><title>t{i}: {v:.3f}</title></circle>' for i, v in enumerate(scores))
+    xy = [(step * (i + 0.5), CURVE_H - 4 - (CURVE_H - 8) * (v - lo) / span) for i, v in enumerate(scores)]
+    pts = " ".join(f"{x:.1f},{y:.1f}" for x, y in xy)
+    dots = "".join(f'<circle cx="{x:.1f}" cy="{y:.1f}" r="2.5"><title>t{i}: {v:.3f}</title></circle>'
+                   for i, ((x, y), v) in enumerate(zip(xy, scores, strict=True)))
     return (f'<svg class="curve" width="{w}" height="{CURVE_H}" viewBox="0 0 {w} {CURVE_H}">'
             f'<polyline fill="none" stroke="#1f5fbf" stroke-width="2" points="{pts}"/>{dots}'
             f'<text x="2" y="10" font-size="9">{hi:.2f}</text><text x="2" y="{CURVE_H - 2}" font-size="9">'

@@ -39,7 +39,8 @@ def write_report(view: DatasetView, out: Path, scores: dict[str, dict[str, Any]]
     success = {m["key"]: bool(m.get("success")) for m in metas}
     values = [v for s in (scores or {}).values() for v in s["scores"]]
     lo, hi = (min(values), max(values)) if values else (0.0, 1.0)
-    title = f"{view.facts['name']}: {view.directory.name}"
+    name = str(view.facts["name"])
+    title = name if name == view.directory.name else f"{name} ({view.directory.name})"
     with staged_dir(Path(out)) as tmp:
         (tmp / MARK).write_text("written by vlcdata view\n")
         (tmp / "frames").mkdir()
