@@ -7,7 +7,7 @@ import json
 from html import escape
 from typing import Any
 
-THUMB = 52  # px: one strip frame (two cards a row on a 1280 px window)
+THUMB = 48  # px: one strip frame (two cards a row in a 1280 px window)
 CURVE_H = 56
 
 STYLE = """
