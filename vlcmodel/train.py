@@ -268,6 +268,7 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
             print(f"warning: resumed with {d.world} processes instead of {state['data']['world']}: "
                   "the data stream restarts its position approximately")
     workers = _workers_for(cfg, d.world)
+    mixture = _mixture_counts(cfg, state)
     if start and state.get("data", {}).get("workers") not in (None, workers) and d.main:
         print(f"warning: resumed with {workers} data workers instead of {state['data']['workers']}: batches are "
               "composed per worker, so the data stream continues only approximately where it stopped",
@@ -292,15 +293,14 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     if start:
         _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
-    mixture = _mixture_counts(cfg, state)
     to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
     while step < stop:
         batch = next_batch(it)
         bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
-        if mixture is not None:  # every rank takes the same dataset at a step (the round-robin is seed-free)
-            mixture.add(batch, d.world)
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
+        if mixture is not None:  # every rank takes the same dataset at a step (the round-robin is seed-free)
+            mixture.add(batch, d.world)
         factor = lr_factor(step, cfg.warmup, cfg.steps)
         objective.alpha = cfg.alpha * (min(1.0, step / cfg.alpha_warmup) if cfg.alpha_warmup > 0 else 1.0)
         for g in opt.param_groups:

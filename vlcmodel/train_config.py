@@ -30,11 +30,11 @@ class TrainConfig:
     val_shards: str | None = setting(None, "Validation shards (video->text CE, AUROC).")
     lerobot: str | None = setting(None, "A LeRobot v3.0 dataset directory instead of --shards.")
     lerobot_camera: str | None = setting(None, "Camera key of the LeRobot dataset.")
-    features: str | None = setting(None, "A `vlcmodel embed` directory: train the temporal and text sides on its "
-                                   "frame features (the image tower stays frozen), sampled like --shards.")
     mixture: str | None = setting(None, "A weighted mixture of datasets instead of --shards: a YAML file "
                                   "(vlcmodel/mixture.py) or SPEC@WEIGHT,... (SPEC: shards, lerobot:DIR, "
                                   "features:DIR); batches are drawn by weight, each from one dataset.")
+    features: str | None = setting(None, "A `vlcmodel embed` directory: train the temporal and text sides on its "
+                                   "frame features (the image tower stays frozen), sampled like --shards.")
     clip: str = setting("tiny", "A named architecture trained from random weights (tiny, conv, vit-b32-random) "
                         "or a CLIP hub id / local dir (pretrained).")
     text_tower: str | None = setting(None, "'minilm' or a HF text-encoder dir.")
