@@ -170,6 +170,8 @@ def test_user_errors_are_one_line(toy: Path, tmp_path: Path) -> None:
     assert (tmp_path / "keep/notes.txt").read_text() == "mine"
     result = run("view", tmp_path / "nothing", "--out", tmp_path / "r")
     assert result.exit_code == 2 and "no such dataset directory" in result.output
+    result = run("view", toy, "--critic", tmp_path / "no-run", "--out", tmp_path / "r")
+    assert result.exit_code == 2 and "no such checkpoint directory" in result.output
     assert not (toy / "report").exists()
 
 

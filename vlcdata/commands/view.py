@@ -33,6 +33,8 @@ def view(
     from vlcdata.view.source import read_dataset
 
     check_out(out, directory)  # before reading a large dataset
+    if critic is not None and not critic.is_dir():
+        raise UserError(f"--critic {critic}: no such checkpoint directory")
     dataset = read_dataset(directory, limit, camera)
     if not dataset.episodes:
         raise UserError(f"{directory}: no episode to show")
