@@ -73,6 +73,11 @@ def _shard_urls(option: str, spec: str) -> list[str]:
 def _make_train_stream(cfg: TrainConfig, image_size: int, start_batches: int, world: int) -> Any:
     settings = StreamSettings(image_size=image_size, train=True, augment=cfg.augment, seed=cfg.seed)
     batching = batch_settings(cfg)
+    if cfg.mixture:  # weighted datasets (vlcmodel.mixture): every batch from one of them
+        from vlcmodel.mixture import MixtureStream, parse_mixture
+
+        return MixtureStream(parse_mixture(cfg.mixture), settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer,
+                             start_batches=start_batches, batching=batching)
     if cfg.features:  # stored frame features (vlcmodel embed): same order, positions and batches as the shards'
         stream = FeatureStream(cfg.features, settings, cfg.batch_size, shuffle_buffer=cfg.shuffle_buffer,
                                start_batches=start_batches, batching=batching)
@@ -233,6 +238,15 @@ def _restore_rng(tensors: dict[str, Any], d: Dist) -> None:
         torch.cuda.set_rng_state_all(cuda)
 
 
+def _mixture_counts(cfg: TrainConfig, state: dict[str, Any]) -> Any:
+    """The samples taken from each mixture entry so far (continued from the checkpoint), or None."""
+    if not cfg.mixture:
+        return None
+    from vlcmodel.mixture import MixtureCounts, parse_mixture
+
+    return MixtureCounts(parse_mixture(cfg.mixture), state.get("mixture", {}).get("samples"))
+
+
 def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, Any]:
     d.barrier()
     state, critic, tensors = _resume_point(cfg, out)
@@ -254,6 +268,7 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
             print(f"warning: resumed with {d.world} processes instead of {state['data']['world']}: "
                   "the data stream restarts its position approximately")
     workers = _workers_for(cfg, d.world)
+    mixture = _mixture_counts(cfg, state)
     if start and state.get("data", {}).get("workers") not in (None, workers) and d.main:
         print(f"warning: resumed with {workers} data workers instead of {state['data']['workers']}: batches are "
               "composed per worker, so the data stream continues only approximately where it stopped",
@@ -284,6 +299,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
+        if mixture is not None:  # every rank takes the same dataset at a step (the round-robin is seed-free)
+            mixture.add(batch, d.world)
         factor = lr_factor(step, cfg.warmup, cfg.steps)
         objective.alpha = cfg.alpha * (min(1.0, step / cfg.alpha_warmup) if cfg.alpha_warmup > 0 else 1.0)
         for g in opt.param_groups:
@@ -331,7 +348,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
             if d.main:
                 state.update(step=step, config=asdict(cfg), bad_samples=bad.state(),
                              train_seconds=trained_before + time.perf_counter() - t0,
-                             data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime)
+                             data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime,
+                             **({"mixture": mixture.state()} if mixture is not None else {}))
                 save_checkpoint(out, critic, opt, state, cfg.keep, rng)
             d.barrier()
     bar.close()
