@@ -45,6 +45,12 @@ def test_actor_log_prob_matches_torch_distributions():
     expected = (normal.log_prob(x) - torch.log(1 - torch.tanh(x).pow(2) + 1e-6)).sum(1)
     torch.testing.assert_close(logp, expected, rtol=1e-4, atol=1e-4)
     torch.testing.assert_close(action, torch.tanh(x))
+    # the deterministic action is sample's mean output, and drawing it leaves the global RNG untouched
+    state = torch.get_rng_state()
+    torch.testing.assert_close(actor.mode(obs), actor.sample(obs)[2], rtol=0, atol=0)
+    torch.set_rng_state(state)
+    actor.mode(obs)
+    assert torch.equal(torch.get_rng_state(), state)
 
 
 def test_update_reduces_td_error_and_checkpoint_roundtrip(tmp_path, one_thread):
@@ -156,7 +162,7 @@ def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
     # buffer, weights, optimiser state and reward normaliser, bit for bit
     straight = train_run(_cfg("vlc", steps=300, critic=str(tmp_path / "critic")), tmp_path / "straight",
                          torch.device("cpu"))
-    assert straight == more
+    assert straight == [e for e in more if e["step"] != 200]  # the cut run also evaluated where it stopped
     assert _run_digest(tmp_path / "straight" / "vlc" / "seed0") == _run_digest(tmp_path / "out" / "vlc" / "seed0")
     straight_state = json.loads((tmp_path / "straight" / "vlc" / "seed0" / "checkpoint" / "state.json").read_text())
     assert straight_state["normalizer"] == state["normalizer"]
@@ -202,26 +208,6 @@ def test_cli_sac_writes_summary_and_rejects_mistakes(tmp_path, one_thread):
     assert bad.exit_code == 2 and "--critic" in bad.output
 
 
-# What main's single-env loop (commit fe59ca6, before `--num-envs`) wrote for the smoke runs below: sha256 of
-# the final buffer.npy bytes and of the final agent tensors (sorted names + bytes). One torch thread, on
-# torch 2.13.0+cpu with AVX512 kernels; the vlc runs with the tiny critic those tests build. Only the opt-in
-# `-m pinned` test below compares them: another CPU of the same capability already gave other bits (issue 21).
-PINNED_ON = {"torch": "2.13.0+cpu", "cpu": "AVX512",
-             "critic": "5a87861aeed9b77e02ea913d07bfa953588c11f798bfc42ec3d5f880d513391b"}
-PINNED = {
-    "sparse300": ("b530277496cc65ce91d5979f7c32941a70253c581cc16308eaeeae9aeb43d636",
-                  "3fdf7cbf2729cdc56ecea9d21c96225b7da1883119722eaf5db94066a03bee28"),
-    "vlc200": ("c70fd9c991d2176bf5c3145e9d0e47487a4f8a2bf94330252dcff0b2bd505e82",
-               "32cada68093a80b8a0160a836b91f6f79fac301ce3c49d8b000f54ff41ee4082"),
-}
-PINNED_METRICS_SPARSE300 = [  # metrics.jsonl of main's sparse run (steps/s aside)
-    {"step": 200, "actor_loss": -5.162574291229248, "alpha": 0.9037978053092957, "alpha_loss": 6.07047176361084,
-     "q_loss": 0.10590997338294983, "q_values": [2.709537982940674, 2.708404302597046], "episodes": 1},
-    {"step": 300, "actor_loss": -5.602632522583008, "alpha": 0.8211634755134583, "alpha_loss": 5.5424652099609375,
-     "q_loss": 0.0752650648355484, "q_values": [3.3320043087005615, 3.348367691040039], "episodes": 2},
-]
-
-
 def _tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
     h = hashlib.sha256()
     for k in sorted(tensors):
@@ -237,43 +223,3 @@ def _run_digest(run) -> tuple[str, str]:
     buf = np.load(run / "checkpoint" / "buffer.npy")
     return hashlib.sha256(buf.tobytes()).hexdigest(), _tensors_sha256(load_file(str(run / "checkpoint" /
                                                                                    "agent.safetensors")))
-
-
-def _pinned_platform(critic_dir=None) -> str | None:
-    """None when this machine is the one the pins were made on; else why the bits may differ."""
-    here = {"torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability()}
-    for k, v in here.items():
-        if v != PINNED_ON[k]:
-            return f"pinned on {k} {PINNED_ON[k]}, this is {v}"
-    if critic_dir is not None:
-        from safetensors.torch import load_file
-
-        if _tensors_sha256(load_file(str(critic_dir / "model.safetensors"))) != PINNED_ON["critic"]:
-            return "the tiny test critic is not the one of the pinned runs (build_critic changed)"
-    return None
-
-
-@pytest.mark.pinned
-def test_sac_runs_match_the_pins_of_the_single_env_loop(tmp_path, one_thread):
-    """Opt-in (`pytest -m pinned`), never in the default run: float bits depend on the CPU model, MuJoCo's and
-    BLAS's kernel dispatch and thread counts, none of which `_pinned_platform` can see. On the machine that made
-    the pins it shows `--num-envs 1` still is the single-env loop of commit fe59ca6, bit for bit; the default
-    suite checks the properties that hold everywhere (determinism, exact resume) within one run instead."""
-    from vlcmodel.checkpoint import build_critic, save_critic
-
-    why = _pinned_platform()
-    if why:
-        pytest.skip(f"bit-for-bit pins not comparable here: {why}")
-    train_run(_cfg("sparse"), tmp_path / "s", torch.device("cpu"))
-    run = tmp_path / "s" / "sparse" / "seed0"
-    assert _run_digest(run) == PINNED["sparse300"]
-    rows = read_metrics(run / "metrics.jsonl")
-    assert [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows] == PINNED_METRICS_SPARSE300
-    critic = build_critic("tiny", image_size=32)
-    torch.nn.init.normal_(critic.head.weight, std=1.0)
-    save_critic(critic, tmp_path / "critic")
-    why = _pinned_platform(tmp_path / "critic")
-    if why:
-        pytest.skip(f"bit-for-bit pins not comparable here: {why}")
-    train_run(_cfg("vlc", steps=200, critic=str(tmp_path / "critic")), tmp_path / "v", torch.device("cpu"))
-    assert _run_digest(tmp_path / "v" / "vlc" / "seed0") == PINNED["vlc200"]

@@ -101,6 +101,11 @@ class Actor(nn.Module):
         log_prob = log_prob - torch.log(self.action_scale * (1 - y.pow(2)) + 1e-6)
         return action, log_prob.sum(-1), torch.tanh(mean) * self.action_scale + self.action_bias
 
+    def mode(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic (mean) action, `sample`'s third output, without drawing noise."""
+        mean, _ = self(obs)
+        return torch.tanh(mean) * self.action_scale + self.action_bias
+
 
 def _adam(params: Any, lr: float, capturable: bool = False) -> torch.optim.Adam:
     """Adam with the fused kernel (one kernel for all tensors) where this torch has it for the device;
@@ -216,8 +221,12 @@ class SACAgent:
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         single = x.ndim == 1
-        action, _, mean = self.actor.sample(x[None] if single else x)
-        out = (mean if deterministic else action).cpu().numpy()
+        x = x[None] if single else x
+        if deterministic:  # the mean action draws no noise: an evaluation leaves the training RNG where it was,
+            out = self.actor.mode(x)  # so a run cut where it evaluated resumes exactly as it would have gone on
+        else:
+            out = self.actor.sample(x)[0]
+        out = out.cpu().numpy()
         return out[0] if single else out
 
     # -- checkpointing: flat tensor dicts (safetensors) --
