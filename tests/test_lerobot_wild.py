@@ -64,7 +64,7 @@ def build_groot_like(root: Path) -> Path:
     }
     (root / "meta/info.json").write_text(json.dumps(info, indent=4))
     (root / "meta/tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n" for i, t in
-                                                   enumerate(["pick the squash", "valid", "pick the bar"])))
+                                                   enumerate([*INSTRUCTIONS, "valid"])))
     (root / "meta/episodes.jsonl").write_text("".join(
         json.dumps({"episode_index": e, "tasks": [INSTRUCTIONS[e], "valid"] if e != 1 else ["valid", INSTRUCTIONS[e]],
                     "length": n}) + "\n" for e, n in enumerate(LENGTHS)))
@@ -77,7 +77,7 @@ def build_groot_like(root: Path) -> Path:
             "action": pa.array([action(e, t) for t in range(n)], pa.list_(pa.float64())),
             "timestamp": pa.array(np.arange(n) / 20.0, pa.float64()),
             "annotation.human.validity": pa.array([1] * n, pa.int64()),
-            "task_index": pa.array([0] * n, pa.int64()), "episode_index": pa.array([e] * n, pa.int64()),
+            "task_index": pa.array([e] * n, pa.int64()), "episode_index": pa.array([e] * n, pa.int64()),
             "index": pa.array(range(index, index + n), pa.int64()),
         }), path)
         index += n

@@ -80,6 +80,8 @@ def ingest_lerobot(
         root = src.download(repo_id, revision, cache_dir, camera)
         name, origin = repo_id.split("/")[-1], f"https://huggingface.co/datasets/{repo_id}"
     eps = LeRobotEpisodes(root, camera=camera, name=name)
+    for line in src.warning_lines(eps):
+        typer.echo(line, err=True)
     total = len(eps) if limit is None else min(limit, len(eps))
     if total == 0:
         raise UserError(f"{origin} holds no episodes")

@@ -15,6 +15,8 @@ def summary_text(manifest: dict[str, Any], max_tasks: int = 60) -> str:
     ]
     if t.get("rejected"):
         lines.append(f"{t['rejected']} items rejected (see manifest.json 'rejected')")
+    for name, info in (manifest.get("sources") or {}).items():
+        lines.extend(f"note: {name}: {n}" for n in (info.get("notes") or []) if isinstance(n, str))
     for split, c in manifest["by_split"].items():
         lines.append(f"  split {split:<6} {c['episodes']:>7} episodes  {c['successes']:>7} ok  {c['failures']:>7} fail")
     tasks = manifest["by_task"]

@@ -162,5 +162,18 @@ class LeRobotSource:
 
 
 def source_info(eps: LeRobotEpisodes, origin: str) -> dict[str, Any]:
-    return {**SOURCE_INFO_BASE, "origin": origin, "codebase_version": eps.version,
+    """The manifest's (and card's) entry for the source: where it came from, and what the reader decided
+    about its labels (`notes`; captions that disagree with the episode tables, the first few listed)."""
+    info = {**SOURCE_INFO_BASE, "origin": origin, "codebase_version": eps.version,
             "license": eps.info.get("license", "see the source dataset"), "robot_type": eps.info.get("robot_type")}
+    if eps.notes:
+        info["notes"] = list(eps.notes)
+    if eps.disagreements:
+        info["caption_disagreements"] = {"episodes": len(eps.disagreements), "caption_from": "per-frame task_index",
+                                         "first": eps.disagreements[:5]}
+    return info
+
+
+def warning_lines(eps: LeRobotEpisodes) -> list[str]:
+    """What the user is told before the run: one `warning:` line per note."""
+    return [f"warning: {eps.name}: {note}" for note in eps.notes]

@@ -23,6 +23,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vlcdata.core import lfs
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import layout as fmt
 
@@ -35,6 +36,9 @@ TEMPLATE_FIELDS = {
     ("data_path", 2): (("episode_chunk", "episode_index"), ("episode_index",)),
     ("video_path", 2): (("episode_chunk", "video_key", "episode_index"), ("video_key", "episode_index")),
 }
+# other names projects write for a placeholder (e.g. `{chunk_index}` in a v2.1 template, where LeRobot
+# names it `{episode_chunk}`): unambiguous, so read as the name they stand for
+ALIASES = {2: {"chunk_index": "episode_chunk"}, 3: {"episode_chunk": "chunk_index"}}
 DEFAULT_TEMPLATES = {("data_path", 3): fmt.DATA_PATH, ("video_path", 3): fmt.VIDEO_PATH,
                      ("data_path", 2): V2_DATA_PATH, ("video_path", 2): V2_VIDEO_PATH}
 _INT_SPEC = re.compile(r"(0?[1-9][0-9]?)?d?")  # '', 'd', '3d', '03d', '06d'
@@ -53,6 +57,7 @@ def read_json(path: Path) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
+        _raise_if_pointer(path)
         raise UserError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
 
 
@@ -69,6 +74,7 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
         try:
             row = json.loads(line)
         except json.JSONDecodeError as exc:
+            _raise_if_pointer(path)
             raise UserError(f"{path} line {n}: not valid JSON ({exc.msg})") from None
         if not isinstance(row, dict):
             raise UserError(f"{path} line {n}: not a JSON object")
@@ -76,6 +82,13 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
     if not rows:
         raise UserError(f"{path}: empty file (no JSON lines)")
     return rows
+
+
+def _raise_if_pointer(path: Path) -> None:
+    """A dataset-wide file that is a Git LFS pointer: say so (the JSON/parquet error would mislead)."""
+    hint = lfs.pointer_hint(path)
+    if hint:
+        raise UserError(hint)
 
 
 def _is_int(v: Any) -> bool:
@@ -114,6 +127,7 @@ class PathTemplate:
 
     template: str
     names: tuple[str, ...]
+    aliases: tuple[tuple[str, str], ...] = ()  # (name in the template, the value it renders)
 
     @classmethod
     def parse(cls, info: dict[str, Any], key: str, major: int, where: str) -> PathTemplate:
@@ -130,6 +144,8 @@ class PathTemplate:
         for _, name, spec, conversion in parts:
             if name is None:
                 continue
+            if name in ALIASES[major] and ALIASES[major][name] in allowed:
+                name = ALIASES[major][name]
             if name not in allowed:
                 raise UserError(f"{label}: placeholder {{{name}}} is not one of "
                                 + ", ".join(f"{{{a}}}" for a in allowed))
@@ -141,7 +157,9 @@ class PathTemplate:
             raise UserError(f"{label}: lacks {', '.join(f'{{{m}}}' for m in missing)}")
         if not _inside(re.sub(r"\{[^}]*\}", "x", template)):
             raise UserError(f"{label}: must be a relative path under the dataset root")
-        return cls(template, tuple(names))
+        used = {n for _, n, _, _ in parts if n is not None}
+        aliases = tuple((a, v) for a, v in ALIASES[major].items() if a in used and v in allowed)
+        return cls(template, tuple(names), aliases)
 
     def render(self, **values: Any) -> str:
         """The relative path for these values (DataError for a value that is not a plain index/name)."""
@@ -151,7 +169,8 @@ class PathTemplate:
                 raise DataError(f"video key {v!r} is not a string")
             if name != "video_key" and (not _is_int(v) or v < 0):
                 raise DataError(f"{name} {v!r} is not a non-negative integer")
-        rel = self.template.format(**{n: values[n] for n in self.names})
+        rel = self.template.format(**{n: values[n] for n in self.names},
+                                   **{a: values[v] for a, v in self.aliases})
         if not _inside(rel):
             raise DataError(f"path {rel!r} is not under the dataset root")
         return rel
@@ -211,6 +230,7 @@ def load_episodes_v3(root: Path) -> list[dict[str, Any]]:
             cols = [c for c in schema.names if not c.startswith("stats/")]
             rows.extend(pq.read_table(p, columns=cols).to_pylist())
         except (pa.ArrowException, OSError) as exc:
+            _raise_if_pointer(p)
             raise UserError(f"{p}: unreadable parquet ({type(exc).__name__})") from None
     for i, r in enumerate(rows):
         if r.get("episode_index", i) != i:

@@ -32,17 +32,19 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
-from vlcdata.core import limits
+from vlcdata.core import lfs, limits
 from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot import metadata as meta_io
+from vlcdata.formats.lerobot.frames_meta import FrameScan
+from vlcdata.formats.lerobot.frames_meta import scan as scan_frames
 from vlcdata.formats.lerobot.video import VideoCache
 
 NUMERIC_DTYPES = ("float32", "float64", "float16", "int64", "int32", "int16", "int8", "uint8", "bool")
 
 SUCCESS_EPISODE_FIELDS = ("success", "is_success", "episode_success")
-SUCCESS_FRAME_FIELDS = ("next.success", "success", "is_success")
+EPISODES_TABLE = "meta/episodes/*.parquet"
 CAMERA_DTYPES = ("video", "image")
 LABEL_TASKS = {"valid", "invalid", "success", "failure", "successful", "unsuccessful"}  # annotations, not tasks
 
@@ -62,6 +64,8 @@ def choose_camera(info: dict[str, Any], camera: str | None, where: str,
     if not cams:
         raise UserError(f"{where}: the dataset has no video or image feature")
     if camera is not None and camera not in cams:
+        camera = _unique_suffix(camera, cams) or camera
+    if camera is not None and camera not in cams:
         present = [c for c in cams if has_files is None or has_files(c)]
         hint = f" (with files on disk: {', '.join(present) or 'none'})" if has_files is not None else ""
         raise UserError(f"{where}: no camera {camera!r}; choose one of {', '.join(cams)}{hint}")
@@ -70,6 +74,12 @@ def choose_camera(info: dict[str, Any], camera: str | None, where: str,
     if not isinstance(shape, list) or len(shape) < 2 or not all(isinstance(v, int) and v > 0 for v in shape[:2]):
         raise UserError(f"{where}: camera {chosen!r} declares no [height, width, ...] shape (got {shape!r})")
     return chosen
+
+
+def _unique_suffix(camera: str, cams: list[str]) -> str | None:
+    """The one declared camera whose dotted name ends in `camera` (`cam1` -> `observation.images.cam1`)."""
+    matches = [c for c in cams if c.endswith("." + camera.lstrip("."))]
+    return matches[0] if len(matches) == 1 else None
 
 
 def instruction_of(tasks: list[str]) -> str:
@@ -87,7 +97,7 @@ class LeRobotEpisodes:
     def __init__(self, root: Path, camera: str | None = None, name: str | None = None) -> None:
         self.root = Path(root)
         if not (self.root / fmt.INFO).is_file():
-            raise UserError(f"{self.root} is not a LeRobot dataset (no {fmt.INFO})")
+            raise UserError(f"{self.root} is not a LeRobot dataset (no {fmt.INFO}){_one_level_down(self.root)}")
         self.info = meta_io.read_info(self.root)
         self.version = str(self.info.get("codebase_version", "v?"))
         major = fmt.version_tuple(self.version)[:1]
@@ -104,14 +114,84 @@ class LeRobotEpisodes:
         self._episodes = meta_io.load_episodes_v3(self.root) if self.v3 else meta_io.load_episodes_v2(self.root)
         self._splits = fmt.parse_splits(self.info.get("splits") or {}, len(self._episodes), where)
         self.ours = bool(self._episodes) and "vlc/key" in self._episodes[0]
-        self._frame_success = next((f for f in SUCCESS_FRAME_FIELDS if f in features), None)
-        self._frame_success_cache: dict[int, bool] = {}
         self._table_cache: tuple[Any, Any] = (None, None)
         self._videos = VideoCache()
+        self._check_files_present()
         self.camera = choose_camera(self.info, camera, str(self.root), self._camera_has_files)
         self.camera_is_video = features[self.camera]["dtype"] == "video"
+        self._check_not_pointers()
+        self._scan = FrameScan() if self.ours else scan_frames(self.root, self.info, len(self), self.data_file,
+                                                                self.v3)
+        self.notes: list[str] = []  # one line each, for the user and the manifest: what was decided and why
+        self.disagreements = self._caption_disagreements()
+        self._success_notes()
         self.vector_columns = {f: c for f, c in fmt.VECTOR_FEATURES.items()
                                if features.get(c, {}).get("dtype") in NUMERIC_DTYPES}
+
+    def _check_files_present(self) -> None:
+        """A copy with the metadata but not the data files (`meta/` only): one line naming what is missing."""
+        try:
+            rel = self.data_file(0).relative_to(self.root) if len(self) else None
+        except DataError:
+            return
+        if rel is not None and not (self.root / rel.parts[0]).exists():
+            raise UserError(f"{self.root}: no {rel.parts[0]}/ directory, only the metadata: the episodes' data "
+                            f"files (e.g. {rel}) are missing; download data/ and videos/ too (e.g. `hf download "
+                            f"REPO --repo-type dataset --local-dir {self.root}`)")
+
+    def _check_not_pointers(self) -> None:
+        """The first episode's data and video files as Git LFS pointers: the whole clone lacks its LFS files."""
+        if not len(self):
+            return
+        try:
+            paths = [self.data_file(0)] + ([self._video_file(0, self.camera)[0]] if self.camera_is_video else [])
+        except DataError:
+            return
+        for path in paths:
+            if lfs.is_pointer(path):
+                raise UserError(lfs.pointer_message(path.relative_to(self.root), self.root))
+
+    def _caption_disagreements(self) -> list[dict[str, Any]]:
+        """Episodes whose episode tables name another instruction than their frames' task_index (which the
+        caption follows), with one note saying how many."""
+        sources = [(EPISODES_TABLE if self.v3 else "meta/episodes.jsonl", {i: self.tasks(i) for i in
+                                                                            range(len(self))})]
+        if self.v3 and (self.root / "meta/episodes.jsonl").is_file():
+            try:
+                rows = meta_io.load_episodes_v2(self.root)
+                sources.append(("meta/episodes.jsonl", {r["episode_index"]: r["tasks"] for r in rows}))
+            except UserError:
+                pass
+        found = []
+        for i in range(len(self)):
+            chosen = instruction_of(self._scan.tasks.get(i) or self.tasks(i))
+            differ = {where: instruction_of(tasks[i]) for where, tasks in sources if i in tasks}
+            differ = {w: t for w, t in differ.items() if t and t != chosen}
+            if differ and i in self._scan.tasks:
+                found.append({"episode": i, "caption": chosen, **differ})
+        if found:
+            wheres = sorted({w for d in found for w in d if w.startswith("meta/")})
+            e = found[0]
+            self.notes.append(
+                f"{len(found)} of {len(self)} episodes name another task in {' and '.join(wheres)} than their "
+                f"frames' task_index (e.g. episode {e['episode']}: {e['caption']!r} by task_index, "
+                f"{next(e[w] for w in wheres if w in e)!r} in {next(w for w in wheres if w in e)}); captions "
+                "follow task_index, as LeRobot's reader does")
+        return found
+
+    def _success_notes(self) -> None:
+        sc = self._scan
+        if sc.success_column is None or sc.success_declared:
+            return
+        if sc.success_used:
+            failed = sum(1 for v in sc.success.values() if not v)
+            self.notes.append(f"per-frame {sc.success_column} is in the data files but not declared in {fmt.INFO}; "
+                              f"it is used: {failed} of {len(self)} episodes never reach {sc.success_column}=True "
+                              "and are stored as failures (caption-less negatives)")
+        else:
+            self.notes.append(f"per-frame {sc.success_column} is in the data files but not declared in {fmt.INFO}, "
+                              "and is False on every frame of every episode: read as a placeholder, so every "
+                              "episode counts as a success (declare it in info.json's features to use it)")
 
     def _camera_has_files(self, camera: str) -> bool:
         """Whether the first, middle or last episode has this camera's file (an image camera: its column)."""
@@ -153,12 +233,12 @@ class LeRobotEpisodes:
         for f in SUCCESS_EPISODE_FIELDS:
             if row.get(f) is not None:
                 return bool(row[f])
-        if self._frame_success is None:
+        sc = self._scan
+        if not sc.success_used or sc.success_column is None:
             return True
-        if i not in self._frame_success_cache:
-            values = self.column(i, self._frame_success)
-            self._frame_success_cache[i] = bool(np.any(np.asarray(values, dtype=bool)))
-        return self._frame_success_cache[i]
+        if i not in sc.success:  # not read at open time (file missing or unreadable): read it, or reject
+            sc.success[i] = bool(np.any(np.asarray(self.column(i, sc.success_column), dtype=bool)))
+        return sc.success[i]
 
     def meta(self, i: int) -> dict[str, Any]:
         """The episode's metadata with the fields of `Episode.metadata()` (caption None for a negative;
@@ -176,7 +256,7 @@ class LeRobotEpisodes:
                 "height": int(h), "width": int(w),
             }
         tasks = self.tasks(i)
-        task = instruction_of(tasks)
+        task = instruction_of(self._scan.tasks.get(i, [])) or instruction_of(tasks)  # frames' task_index first
         success = self._success(i)
         split = self._splits[i]
         n = self.length(i)
@@ -241,7 +321,8 @@ class LeRobotEpisodes:
             else:
                 table = pq.read_table(path, columns=[*dict.fromkeys([*columns, *order])])
         except (pa.ArrowException, OSError) as exc:
-            raise DataError(f"{path.name}: unreadable parquet ({type(exc).__name__})") from None
+            raise DataError(lfs.pointer_hint(path) or f"{path.name}: unreadable parquet ({type(exc).__name__})") \
+                from None
         if order:
             table = table.take(pa.array(np.argsort(np.asarray(table.column(order[0])), kind="stable")))
         if table.num_rows != self.length(i):
@@ -288,6 +369,18 @@ class LeRobotEpisodes:
 
     def close(self) -> None:
         self._videos.clear()
+
+
+def _one_level_down(root: Path) -> str:
+    """'; ...: --root X' for the datasets one directory below `root` (a --root one level too high)."""
+    try:
+        found = sorted(p.parent.parent for p in root.glob(f"*/{fmt.INFO}"))
+    except OSError:
+        return ""
+    if not found:
+        return ""
+    shown = ", ".join(f"--root {p}" for p in found[:3]) + (f" ({len(found)} in all)" if len(found) > 3 else "")
+    return f"; one level down {'is a dataset' if len(found) == 1 else 'are datasets'}: {shown}"
 
 
 def _decode_image(value: Any) -> np.ndarray:

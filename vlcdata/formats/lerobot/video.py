@@ -19,6 +19,7 @@ from pathlib import Path
 import av
 import numpy as np
 
+from vlcdata.core import lfs
 from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import commit_file, tmp_path_for
 
@@ -127,7 +128,7 @@ class VideoFile:
             self.container = av.open(str(self.path))
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError, OSError) as exc:
-            raise DataError(f"{self.path.name}: unreadable video ({exc})") from None
+            raise DataError(lfs.pointer_hint(self.path) or f"{self.path.name}: unreadable video ({exc})") from None
         self.stream.thread_type = "SLICE"
         self.stream.codec_context.thread_count = 1
         self.time_base = float(self.stream.time_base)
