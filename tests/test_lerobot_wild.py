@@ -262,3 +262,172 @@ def test_v3_defects(tmp_path: Path) -> None:
     shutil.copytree(toy, empty)
     shutil.rmtree(empty / "meta/episodes")
     one_line_error(ingest("--root", str(empty), "--out", str(tmp_path / "o3")), "no meta/episodes/chunk-*/file-*")
+
+
+# ---- round 2: datasets as people publish them (issue 25) -------------------------------------------------------
+
+RED, YELLOW = "pick up the red box", "pick up the yellow box"
+LFS_POINTER = ("version https://git-lfs.github.com/spec/v1\n"
+               "oid sha256:4d7a214614ab2935c943f9e0ff69d22eadbb8f32b1258daaa5e2ca24d17e2393\nsize 912345\n")
+
+
+def _ingest_ok(root: Path, out: Path, *extra: str):
+    res = ingest("--root", str(root), "--out", str(out), "--frames", "4", "--resolution", "16", "--workers", "0",
+                 *extra)
+    assert res.exit_code == 0, res.output
+    return res, read_manifest(out)
+
+
+def _captions(out: Path) -> dict[int, str | None]:
+    m = read_manifest(out)
+    return {json.loads(json.dumps(ep.meta))["extra"]["lerobot_episode_index"]: ep.meta["caption"]
+            for s in m["shards"] if s["file"].endswith(".tar") for ep in iter_stored(out / s["file"])}
+
+
+def test_per_frame_task_index_decides_the_caption(tmp_path: Path) -> None:
+    """A v3.0 set carrying both meta/episodes.jsonl and meta/episodes/*.parquet whose parquet names the wrong
+    task for 3 of 6 episodes: captions follow the frames' task_index (as LeRobot's reader does); one warning
+    line with the count; the manifest (and so the card) records it."""
+    from lerobot_fixtures import build_v3
+
+    eps = [{"length": 6, "task": RED, **({"meta_task": YELLOW} if e in (1, 3, 4) else {})} for e in range(6)]
+    root = build_v3(tmp_path / "boxes", eps, episodes_jsonl=True)
+    res, m = _ingest_ok(root, tmp_path / "out")
+    line = ("warning: boxes: 3 of 6 episodes name another task in meta/episodes/*.parquet than their frames' "
+            f"task_index (e.g. episode 1: {RED!r} by task_index, {YELLOW!r} in meta/episodes/*.parquet); "
+            "captions follow task_index, as LeRobot's reader does")
+    assert line in res.output.splitlines(), res.output
+    assert _captions(tmp_path / "out") == dict.fromkeys(range(6), RED)
+    check = m["sources"]["lerobot/boxes"]["caption_disagreements"]
+    assert check["episodes"] == 3 and check["caption_from"] == "per-frame task_index"
+    assert [d["episode"] for d in check["first"]] == [1, 3, 4]
+    assert check["first"][0] == {"episode": 1, "caption": RED, "meta/episodes/*.parquet": YELLOW}
+    assert "caption_disagreements" in (tmp_path / "out/README.md").read_text()
+
+
+def test_an_all_black_camera_episode_is_rejected_naming_the_cameras_with_content(tmp_path: Path) -> None:
+    """Two cameras; the default one is all black in episode 0: that episode is rejected at ingest (validate
+    would fail the dataset), the reason names the camera that has content; the rest validates."""
+    from lerobot_fixtures import build_v3
+
+    cams = ("observation.images.cam_high", "observation.images.cam_wrist")
+    root = build_v3(tmp_path / "two", [{"length": 6, "task": RED, **({"black": (0,)} if e == 0 else {})}
+                                       for e in range(4)], cameras=cams)
+    out = tmp_path / "out"
+    _, m = _ingest_ok(root, out, "--format", "lerobot", "--resolution", "64", "--quiet")
+    reason = ("camera observation.images.cam_high is all black in the 4 frames read (validate rejects all-black "
+              "episodes); cameras with content in this episode: observation.images.cam_wrist (choose one with "
+              "--camera)")
+    assert m["rejected"] == [{"unit": "episodes-000000-000004", "item": "episode 0", "reason": reason}]
+    assert m["totals"]["episodes"] == 3
+    res = CliRunner().invoke(app, ["validate", str(out)])
+    assert res.exit_code == 0, res.output
+
+
+def test_a_rerun_retries_episodes_whose_files_came_back(tmp_path: Path) -> None:
+    """Videos missing -> nothing stored, and the error says how a rerun treats it; after the files are
+    restored, the identical command stores them (the cached rejection is stale: its files changed)."""
+    from lerobot_fixtures import build_v2
+
+    root = build_v2(tmp_path / "ds", [{"length": 5, "task": RED}, {"length": 7, "task": YELLOW}])
+    videos = sorted(root.glob("videos/*/*/*.mp4"))
+    aside = tmp_path / "aside"
+    aside.mkdir()
+    for v in videos:
+        v.rename(aside / v.name)
+    args = ("--root", str(root), "--out", str(tmp_path / "out"), "--frames", "3", "--resolution", "16",
+            "--workers", "0", "--quiet")
+    first = ingest(*args)
+    one_line_error(first, f"no episode was stored (2 items rejected; first: episode 0: {videos[0]}: video file "
+                          "missing); after fixing the source, rerun the same command: rejected items are retried "
+                          "when their files change (--overwrite retries everything)", code=1)
+    again = ingest(*args)  # nothing changed: the same answer
+    assert again.exit_code == 1 and again.output == first.output
+    for v in videos:
+        (aside / v.name).rename(v)
+    res = ingest(*args)
+    assert res.exit_code == 0, res.output
+    m = read_manifest(tmp_path / "out")
+    assert m["totals"]["episodes"] == 2 and m["rejected"] == []
+
+
+def test_git_lfs_pointers_are_named(groot: Path, tmp_path: Path) -> None:
+    """A clone without git-lfs: pointer files in place of info.json, the videos or one video."""
+    root = _broken(groot, tmp_path, "meta/info.json", LFS_POINTER)
+    one_line_error(ingest("--root", str(root), "--out", str(tmp_path / "o1")),
+                   f"{root}/meta/info.json: this is a Git LFS pointer, not the file: run `git lfs pull`")
+    shutil.rmtree(root)
+    rel = f"videos/chunk-000/{PRESENT}/episode_000000.mp4"
+    root = _broken(groot, tmp_path, rel, LFS_POINTER)
+    one_line_error(ingest("--root", str(root), "--out", str(tmp_path / "o2"), "--camera", PRESENT),
+                   f"{rel}: this is a Git LFS pointer, not the file: run `git lfs pull` in {root}")
+    (root / rel).unlink()
+    shutil.copy(groot / rel, root / rel)
+    (root / f"videos/chunk-000/{PRESENT}/episode_000002.mp4").write_text(LFS_POINTER)
+    (root / "data/chunk-000/episode_000001.parquet").write_text(LFS_POINTER)
+    _, m = _ingest_ok(root, tmp_path / "o3", "--quiet", "--max-bad", "1")
+    assert [r["reason"] for r in m["rejected"]] == [
+        f"{root}/data/chunk-000/episode_000001.parquet: this is a Git LFS pointer, not the file: run `git lfs pull`",
+        f"{root}/videos/chunk-000/{PRESENT}/episode_000002.mp4: this is a Git LFS pointer, not the file: "
+        "run `git lfs pull`"]
+
+
+def test_chunk_index_in_a_v21_template_is_read_as_episode_chunk(tmp_path: Path) -> None:
+    from lerobot_fixtures import build_v2
+
+    root = build_v2(tmp_path / "alias", [{"length": 5, "task": RED}, {"length": 6, "task": YELLOW}],
+                    data_path="data/chunk-{chunk_index:03d}/episode_{episode_index:06d}.parquet",
+                    video_path="videos/chunk-{chunk_index:03d}/{video_key}/episode_{episode_index:06d}.mp4")
+    assert (root / "data/chunk-000/episode_000001.parquet").is_file()
+    _, m = _ingest_ok(root, tmp_path / "out", "--quiet")
+    assert m["totals"]["episodes"] == 2 and _captions(tmp_path / "out") == {0: RED, 1: YELLOW}
+
+
+def test_root_one_level_too_high_suggests_the_dataset(groot: Path, tmp_path: Path) -> None:
+    one_line_error(ingest("--root", str(groot.parent), "--out", str(tmp_path / "o")),
+                   f"{groot.parent} is not a LeRobot dataset (no meta/info.json); one level down is a dataset: "
+                   f"--root {groot}")
+
+
+def test_a_camera_suffix_that_matches_one_key_is_accepted(groot: Path, tmp_path: Path) -> None:
+    _, m = _ingest_ok(groot, tmp_path / "out", "--camera", "ego_view", "--quiet")
+    assert m["config"]["camera"] == PRESENT and m["totals"]["episodes"] == 3
+    assert LeRobotEpisodes(groot, camera="images.ego_view").camera == PRESENT
+
+
+def test_a_metadata_only_copy_names_the_missing_data(tmp_path: Path) -> None:
+    from lerobot_fixtures import build_v3
+
+    full = build_v3(tmp_path / "full", [{"length": 4, "task": RED}] * 2)
+    root = tmp_path / "meta_only"
+    shutil.copytree(full / "meta", root / "meta")
+    one_line_error(ingest("--root", str(root), "--out", str(tmp_path / "o")),
+                   f"{root}: no data/ directory, only the metadata: the episodes' data files (e.g. "
+                   "data/chunk-000/file-000.parquet) are missing; download data/ and videos/ too")
+
+
+@pytest.mark.parametrize("any_true", [False, True])
+def test_undeclared_next_success(tmp_path: Path, any_true: bool) -> None:
+    """next.success in the data but not in info.json: all False everywhere -> a placeholder, ignored (every
+    episode a success); True somewhere -> used (never True in an episode: a failure). Said before the run,
+    in the summary and in the card."""
+    from lerobot_fixtures import build_v2
+
+    def flags(e: int, n: int) -> list[bool]:
+        return [any_true and e != 1 and t == n - 1 for t in range(n)]
+
+    root = build_v2(tmp_path / "ds", [{"length": 5, "task": RED}] * 3, extra_columns={"next.success": flags})
+    res, m = _ingest_ok(root, tmp_path / "out")
+    if any_true:
+        note = ("per-frame next.success is in the data files but not declared in meta/info.json; it is used: 1 of 3 "
+                "episodes never reach next.success=True and are stored as failures (caption-less negatives)")
+        assert (m["totals"]["successes"], m["totals"]["failures"]) == (2, 1)
+    else:
+        note = ("per-frame next.success is in the data files but not declared in meta/info.json, and is False on "
+                "every frame of every episode: read as a placeholder, so every episode counts as a success "
+                "(declare it in info.json's features to use it)")
+        assert (m["totals"]["successes"], m["totals"]["failures"]) == (3, 0)
+    lines = res.output.splitlines()
+    assert f"warning: ds: {note}" in lines and f"note: lerobot/ds: {note}" in lines, res.output
+    assert m["sources"]["lerobot/ds"]["notes"] == [note]
+    assert note in (tmp_path / "out/README.md").read_text()

@@ -119,7 +119,8 @@ def test_a_run_that_stores_no_episode_fails(tmp_path):
     units = [WorkUnit(0, "u0", {})]
     j = job(tmp_path / "ds", units=units, max_bad=1.0)
     j.source = NoneStored(units)
-    with pytest.raises(RunFailed, match=r"^no episode was stored \(1 items rejected; first: item 0: unreadable\)$"):
+    with pytest.raises(RunFailed, match=r"^no episode was stored \(1 items rejected; first: item 0: unreadable\); "
+                                        r"rejected items are kept as rejected by a rerun: --overwrite retries them$"):
         write_dataset(j)
     assert not (tmp_path / "ds" / "manifest.json").exists()
 

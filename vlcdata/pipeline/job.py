@@ -1,9 +1,11 @@
 """A dataset job: check OUT, run the units not yet done on an engine, finalize the format, post-steps, manifest.
 
-A rerun skips units whose completion record is intact and whose files still have the recorded size and
-checksum, so an interrupted run resumes without redoing or duplicating work; the manifest is written
-last, so a dataset being (re)written never looks complete. What OUT may hold, the lock and `--overwrite`
-are `vlcdata.pipeline.outdir`'s. A run that stores no episode fails: an empty dataset is never "done".
+A rerun skips units whose completion record is intact, whose files still have the recorded size and
+checksum, and whose rejected items' source files (`watch`: size and mtime) are unchanged, so an
+interrupted run resumes without redoing or duplicating work, and a source fixed after a rejection is read
+again; the manifest is written last, so a dataset being (re)written never looks complete. What OUT may
+hold, the lock and `--overwrite` are `vlcdata.pipeline.outdir`'s. A run that stores no episode fails: an
+empty dataset is never "done".
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from vlcdata.dataset.manifest import MANIFEST, build_manifest
 from vlcdata.formats import make_sink
 from vlcdata.pipeline.engines import Engine, make_engine
 from vlcdata.pipeline.outdir import RUN_FILE, prepare_out_dir  # noqa: F401 - RUN_FILE: the job's public names
-from vlcdata.pipeline.units import Source, UnitFailure, UnitRecord, UnitTask, WorkUnit, done_path
+from vlcdata.pipeline.units import Source, UnitFailure, UnitRecord, UnitTask, WorkUnit, done_path, file_signature
 
 PostStep = Callable[[Path, dict[str, Any]], Any]  # (out_dir, manifest): runs after finalize, before the manifest
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
@@ -80,6 +82,9 @@ def _record_intact(out_dir: Path, record: Any, unit: WorkUnit) -> bool:
     if not all(isinstance(e, dict) and all(isinstance(e.get(k), t) for k, t in _SUMMARY_FIELDS.items())
                for e in episodes) or not all(isinstance(r, dict) for r in rejected):
         return False
+    watch = record.get("watch", {})
+    if not isinstance(watch, dict) or any(file_signature(p) != sig for p, sig in watch.items()):
+        return False  # a source file of a rejected item changed (restored, re-downloaded): retry the unit
     for f in files:
         if not isinstance(f, dict) or not isinstance(f.get("file"), str) or not isinstance(f.get("bytes"), int):
             return False
@@ -161,6 +166,14 @@ def write_dataset(job: DatasetJob) -> dict[str, Any]:
             raise RunFailed(f"cannot write {where} ({exc.strerror or exc}); {hint} to resume") from None
 
 
+def _retry_hint(records: list[UnitRecord]) -> str:
+    """How a rerun treats the rejected items: retried once their source files change, or with --overwrite."""
+    if any(r.get("watch") for r in records):
+        return ("; after fixing the source, rerun the same command: rejected items are retried when their files "
+                "change (--overwrite retries everything)")
+    return "; rejected items are kept as rejected by a rerun: --overwrite retries them"
+
+
 def _write_locked(job: DatasetJob, out_dir: Path, engine: Engine) -> dict[str, Any]:
     (out_dir / MANIFEST).unlink(missing_ok=True)  # a dataset being (re)written must not look complete
     sink = make_sink(job.storage, **job.sink_options)
@@ -173,10 +186,11 @@ def _write_locked(job: DatasetJob, out_dir: Path, engine: Engine) -> dict[str, A
     seen = totals["episodes"] + totals["rejected"]
     first = (f"; first: {manifest['rejected'][0]['item']}: {manifest['rejected'][0]['reason']}"
              if manifest["rejected"] else "")
+    retry = _retry_hint(records)
     if totals["episodes"] == 0:
-        raise RunFailed(f"no episode was stored ({totals['rejected']} items rejected{first})")
+        raise RunFailed(f"no episode was stored ({totals['rejected']} items rejected{first}){retry}")
     if seen and totals["rejected"] / seen > job.max_bad:
-        raise RunFailed(f"{totals['rejected']} of {seen} items were bad (> --max-bad {job.max_bad:g}){first}")
+        raise RunFailed(f"{totals['rejected']} of {seen} items were bad (> --max-bad {job.max_bad:g}){first}{retry}")
     sink.finalize(out_dir, records)
     for step in job.post_steps:
         step(out_dir, manifest)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -31,7 +32,7 @@ from vlcdata.formats.base import Sink, UnitSink
 STATE_DIR = ".vlcdata"  # OUT/.vlcdata: the run's fingerprint and the units' completion records
 DONE_DIR = "done"
 
-UnitRecord = dict[str, Any]  # {index, uid, payload, files, episodes, rejected}: OUT/.vlcdata/done/NNNNNN.json
+UnitRecord = dict[str, Any]  # {index, uid, payload, files, episodes, rejected[, watch]}: .vlcdata/done/NNNNNN.json
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,7 @@ class UnitWriter:
         self._timer = timer or _ItemTimer(0)
         self.episodes: list[dict[str, Any]] = []
         self.rejected: list[dict[str, Any]] = []
+        self.watch: dict[str, list[int] | None] = {}  # source path -> file_signature, for rejected items
 
     def add(self, episode: Episode) -> None:
         self._timer.stop()  # never interrupt the sink mid-write
@@ -108,10 +110,14 @@ class UnitWriter:
             self.episodes.append(episode.summary())
         self._timer.restart()
 
-    def reject(self, item: str, reason: str, **tags: Any) -> None:
-        """A bad item, skipped; `tags` (e.g. dataset=...) go into the manifest's entry for it."""
+    def reject(self, item: str, reason: str, watch: Sequence[Path | str] = (), **tags: Any) -> None:
+        """A bad item, skipped; `tags` (e.g. dataset=...) go into the manifest's entry for it. `watch`: the
+        source files the item was read from; a rerun runs the unit again once one of them changes (a video
+        restored by `git lfs pull`), instead of repeating the cached rejection."""
         self._timer.stop()
         self.rejected.append({"unit": self.unit.uid, "item": item, "reason": reason, **tags})
+        for path in watch:
+            self.watch[str(path)] = file_signature(path)
         self._timer.restart()
 
 
@@ -139,6 +145,15 @@ class UnitFailure:
 
     def __str__(self) -> str:
         return f"{self.uid}: {self.error}"
+
+
+def file_signature(path: Path | str) -> list[int] | None:
+    """[size, mtime_ns] of a source file (None: missing), what a rerun compares to retry a rejected item."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return None
+    return [st.st_size, st.st_mtime_ns]
 
 
 def done_path(out_dir: Path, index: int) -> Path:
@@ -169,6 +184,7 @@ def run_unit(unit: WorkUnit, source: Source, sink: Sink, out_dir: Path,
         "files": files,
         "episodes": writer.episodes,
         "rejected": writer.rejected,
+        **({"watch": writer.watch} if writer.watch else {}),
     }
     atomic_write_json(done_path(out_dir, unit.index), record)
     return record

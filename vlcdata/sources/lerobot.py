@@ -110,6 +110,12 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
     positions = storage_indices(n, p["frames"])
     unique, inverse = np.unique(positions, return_inverse=True)
     frames = eps.frames(i, unique)[inverse]  # short episodes repeat steps: decode each once
+    if not frames.any():  # `vlcdata validate` fails a dataset holding an all-black episode: never store one
+        others = eps.cameras_with_content(i, unique)
+        raise DataError(f"camera {eps.camera} is all black in the {len(unique)} frames read (validate rejects "
+                        "all-black episodes); " + (f"cameras with content in this episode: {', '.join(others)} "
+                                                   "(choose one with --camera)" if others else
+                                                   "no other camera of this episode has content"))
     frames = resize(frames, p["resolution"], p["aspect"])
     steps = [meta["frame_steps"][int(j)] for j in positions]
     vectors = eps.vectors(i, positions)  # action / state at the stored steps, where the dataset has them
@@ -152,8 +158,8 @@ class LeRobotSource:
         for i in range(p["start"], p["stop"]):
             try:
                 episode = episode_at(eps, i, p)
-            except (DataError, ValueError) as exc:
-                writer.reject(f"episode {i}", str(exc))
+            except (DataError, ValueError) as exc:  # a rerun retries it once one of its files changes
+                writer.reject(f"episode {i}", str(exc), watch=eps.episode_files(i))
                 continue
             except (KeyError, TypeError, IndexError) as exc:  # a malformed metadata row: a rerun would repeat it
                 writer.reject(f"episode {i}", f"malformed episode metadata ({type(exc).__name__}: {exc})")

@@ -47,7 +47,10 @@ def read_tasks_table(root: Path) -> dict[int, str]:
             rows = []
         out = {}
         for r in rows:
-            name = r.get("task", r.get("__index_level_0__"))
+            texts = {k: v for k, v in r.items() if k != "task_index" and isinstance(v, str)}
+            name = texts.get("task", texts.get("__index_level_0__"))
+            if name is None and len(texts) == 1:  # hand-made tables: one text column of another name
+                name = next(iter(texts.values()))
             if isinstance(r.get("task_index"), int) and isinstance(name, str):
                 out[r["task_index"]] = name
         if out:

@@ -355,17 +355,44 @@ class LeRobotEpisodes:
             out[field] = values
         return out
 
-    def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
-        """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None); decodes only those."""
+    def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None,
+               camera: str | None = None) -> np.ndarray:
+        """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None) of `camera` (the
+        chosen one by default); decodes only those."""
+        camera = camera or self.camera
         n = self.length(i)
         pos = np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64).reshape(-1)
         if len(pos) and (pos.min() < 0 or pos.max() >= n):
             raise IndexError(f"episode {i} has {n} frames; asked for positions {pos.min()}..{pos.max()}")
-        if not self.camera_is_video:
-            images = self.column(i, self.camera)
+        if self.info["features"][camera]["dtype"] != "video":
+            images = self.column(i, camera)
             return np.stack([_decode_image(images[int(p)]) for p in pos])
-        path, start = self._video_file(i, self.camera)
+        path, start = self._video_file(i, camera)
         return self._videos.get(path).frames_at([start + int(p) / self.fps for p in pos])
+
+    def cameras_with_content(self, i: int, positions: Sequence[int] | np.ndarray) -> list[str]:
+        """The other declared cameras whose frames at these positions of episode i are not all black."""
+        found = []
+        for cam in declared_cameras(self.info):
+            if cam == self.camera:
+                continue
+            try:
+                if self.frames(i, positions, camera=cam).max() > 0:
+                    found.append(cam)
+            except (DataError, KeyError, OSError, ValueError):
+                continue
+        return found
+
+    def episode_files(self, i: int) -> list[Path]:
+        """The files episode i is read from (data, and the chosen camera's video): what a rerun watches to
+        retry an episode rejected for a file that was missing or broken."""
+        out = []
+        for get in (lambda: self.data_file(i), lambda: self._video_file(i, self.camera)[0]):
+            try:
+                out.append(get())
+            except (DataError, KeyError, TypeError, IndexError):
+                continue
+        return out if self.camera_is_video else out[:1]
 
     def close(self) -> None:
         self._videos.clear()
