@@ -431,3 +431,28 @@ def test_lerobot_format_passes_through(oxe_dir, tmp_path):
         got = eps.vectors(i, range(FRAMES))  # the action taken at each stored step, the state observed there
         assert got["action"].tolist() == [fx.action_row(f, n, t) for t in meta["frame_steps"]]
         assert got["state"].tolist() == [fx.state_row(f, n, t) for t in meta["frame_steps"]]
+
+
+def test_missing_tfrecord_files_are_named_at_once(oxe_dir, tmp_path):
+    """A builder whose dataset_info.json lists TFRecord files that are not there (a partial download):
+    `--list` says it cannot be read and names them; ingest refuses before reading anything."""
+    data = tmp_path / "data"
+    shutil.copytree(oxe_dir / "bridge", data / "bridge")
+    shards = sorted((data / "bridge").glob("*/*.tfrecord*"))
+    assert len(shards) == 2
+    for s in shards:
+        s.unlink()
+    builder_dir = shards[0].parent
+    res = run("--data-dir", str(data), "--list", "--datasets", "bridge")
+    assert res.exit_code == 0, res.output
+    line = res.output.splitlines()[1]
+    assert line.startswith("  bridge 0.1.0: 2 file(s), 5 episode(s) [test=2, train=3] - cannot read: 2 of 2 "
+                           "TFRecord file(s) listed in dataset_info.json are missing ("), line
+    assert line.endswith(f"); download them into {builder_dir}, or leave bridge out of --datasets"), line
+    assert all(s.name in line for s in shards) and res.output.splitlines()[2].startswith("would read 0 dataset(s)")
+    t0 = time.perf_counter()
+    res = run("--data-dir", str(data), "--datasets", "bridge", "--out", str(tmp_path / "o"), "--workers", "0")
+    assert res.exit_code == 2 and res.output.count("\n") == 1, res.output
+    assert res.output.startswith("error: bridge: 2 of 2 TFRecord file(s) listed in dataset_info.json are missing (")
+    assert all(s.name in res.output for s in shards) and time.perf_counter() - t0 < 10
+    assert not (tmp_path / "o").exists()

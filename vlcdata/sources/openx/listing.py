@@ -5,6 +5,7 @@ from __future__ import annotations
 from vlcdata.core.errors import UserError
 from vlcdata.sources.openx.builders import open_builder, scan_data_dir
 from vlcdata.sources.openx.catalog import DatasetSpec, chosen_names, resolve_spec
+from vlcdata.sources.openx.source import missing_files, missing_text
 
 
 def _keys(spec: DatasetSpec) -> str:
@@ -31,6 +32,10 @@ def describe(data_dir: str, catalog: dict[str, DatasetSpec], requested: str | No
         split_txt = ", ".join(f"{k}={int(s.num_examples)}" for k, s in splits.items())
         head = f"  {name} {f.version}: {files} file(s), {eps} episode(s) [{split_txt}]"
         picked = name in chosen
+        missing, _ = missing_files(f)
+        if missing:
+            lines.append(f"{head} - cannot read: " + missing_text(name, f, missing, files).removeprefix(name + ": "))
+            continue
         try:
             spec = resolve_spec(name, f, catalog, camera if picked else None, instruction_key if picked else None)
         except UserError as exc:

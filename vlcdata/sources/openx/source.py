@@ -37,6 +37,22 @@ def _inside(path: str, root: str) -> bool:
     return Path(path).resolve().is_relative_to(Path(root).resolve())
 
 
+def missing_files(found: FoundDataset) -> tuple[list[str], int]:
+    """(names of the TFRecord files dataset_info.json lists that are not on disk, how many it lists). Only
+    local builders are checked (a `gs://` listing would cost a request per file)."""
+    builder = open_builder(found.builder_dir)
+    paths = [str(p) for split in builder.info.splits.keys() for p in builder.info.splits[split].filepaths]
+    if "://" in found.builder_dir:
+        return [], len(paths)
+    return [p.rsplit("/", 1)[-1] for p in paths if not Path(p).is_file()], len(paths)
+
+
+def missing_text(name: str, found: FoundDataset, missing: list[str], total: int) -> str:
+    shown = ", ".join(missing[:4]) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
+    return (f"{name}: {len(missing)} of {total} TFRecord file(s) listed in dataset_info.json are missing ({shown}); "
+            f"download them into {found.builder_dir}, or leave {name} out of --datasets")
+
+
 def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
     """One entry per TFRecord file of every split, in split then shard order (from dataset_info.json).
 
@@ -52,6 +68,9 @@ def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
                 raise UserError(f"{spec.name}: dataset_info.json names file {path}, outside its builder directory "
                                 f"{found.builder_dir}")
             plans.append(FilePlan(spec.name, found.version, split, str(path), int(n or 0)))
+    missing, total = missing_files(found)
+    if missing:  # refuse before any work (reading would call each one a corrupt record, after the others)
+        raise UserError(missing_text(spec.name, found, missing, total))
     return plans
 
 
@@ -118,7 +137,8 @@ class OpenXSource:
                 break
             except tf.errors.OpError as exc:  # truncated or corrupt record: the rest of the file is unreadable
                 writer.reject(f"{p['dataset']}/{stem}#{i}+",
-                              f"corrupt record ({type(exc).__name__}); rest of file skipped", dataset=p["dataset"])
+                              f"corrupt record ({type(exc).__name__}); rest of file skipped", dataset=p["dataset"],
+                              watch=[] if "://" in p["file"] else [p["file"]])  # re-downloaded: read again
                 break
             item = f"{p['dataset']}/{stem}#{i}"
             try:
