@@ -25,6 +25,7 @@ from vlcmodel.bad_samples import BadSamples, next_batch
 from vlcmodel.batching import BatchSettings
 from vlcmodel.checkpoint import build_critic
 from vlcmodel.data import DeviceInputs, LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
+from vlcmodel.data_check import ContrastCheck
 from vlcmodel.distributed import Dist, gather_objects, replica_difference, setup_distributed
 from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features, read_manifest
 from vlcmodel.objective import Objective
@@ -279,9 +280,13 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
     to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
+    contrast = ContrastCheck()
     while step < stop:
         batch = next_batch(it)
         bad.add(batch["bad"], batch["read"], final=step + 1 == stop)
+        warning = contrast.update(batch, last=step + 1 == stop)
+        if warning and d.main:
+            tqdm.write(warning, file=sys.stderr)
         if keys_file:
             keys_file.write("\n".join(batch["key"]) + "\n")
         factor = lr_factor(step, cfg.warmup, cfg.steps)

@@ -5,6 +5,18 @@ from __future__ import annotations
 from typing import Any
 
 
+def nothing_to_contrast(captions: set[str], failures: int, what: str = "caption") -> str | None:
+    """The warning for data with one caption and no failures (None otherwise): the video-language
+    contrastive term compares each video with the batch's other captions and the failures, so with neither
+    every loss term reaches 0 within a few steps and the critic learns nothing."""
+    if len(captions) > 1 or failures:
+        return None
+    which = f" ({next(iter(captions))!r})" if captions else ""
+    return (f"warning: one {what}{which} and no failures: the contrastive loss has nothing to contrast, so loss, "
+            "CE and rank fall to 0 within a few steps and the critic learns nothing. What would help: episodes of "
+            "more tasks or captions, failed episodes (kept as negatives), or mixing in another dataset")
+
+
 def summary_text(manifest: dict[str, Any], max_tasks: int = 60) -> str:
     t = manifest["totals"]
     fr = manifest.get("frames", {})
@@ -27,4 +39,7 @@ def summary_text(manifest: dict[str, Any], max_tasks: int = 60) -> str:
             lines.append(f"  ... and {len(tasks) - max_tasks} more tasks")
             break
         lines.append(f"  {task:<{width}}  {c['successes']:>9}  {c['failures']:>8}")
+    if t["episodes"]:
+        warning = nothing_to_contrast({k for k, c in tasks.items() if c["successes"]}, t["failures"], "task")
+        lines.extend([warning] if warning else [])
     return "\n".join(lines)
