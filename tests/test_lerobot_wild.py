@@ -431,3 +431,38 @@ def test_undeclared_next_success(tmp_path: Path, any_true: bool) -> None:
     assert f"warning: ds: {note}" in lines and f"note: lerobot/ds: {note}" in lines, res.output
     assert m["sources"]["lerobot/ds"]["notes"] == [note]
     assert note in (tmp_path / "out/README.md").read_text()
+
+
+def test_a_long_gop_h264_video_is_decoded_once_for_sparse_frames(tmp_path: Path) -> None:
+    """H.264 as ffmpeg writes it has one keyframe per 250 frames. Reading every 3rd frame used to seek (to
+    the keyframe already passed) for every frame: 10,590 frames decoded for these 100; now each frame of
+    the file is decoded once (item 8: 0.5 episodes/s for an H.264 set against 2.3 for an AV1 one)."""
+    from vlcdata.formats.lerobot.video import VideoFile
+
+    class Counting(VideoFile):
+        decoded = 0
+
+        def _next(self):
+            frame = super()._next()
+            Counting.decoded += frame is not None
+            return frame
+
+    import av
+
+    path = tmp_path / "long_gop.mp4"
+    with av.open(str(path), "w", format="mp4") as out:  # ffmpeg's libx264 defaults: g=250, B-frames
+        stream = out.add_stream("libx264", rate=30)
+        stream.width = stream.height = 32
+        stream.pix_fmt, stream.options = "yuv420p", {"g": "250", "sc_threshold": "0", "preset": "fast"}
+        for t in range(300):
+            frame = av.VideoFrame.from_ndarray(np.full((32, 32, 3), 20 + t // 2, np.uint8), format="rgb24")
+            frame.pts = t
+            out.mux(stream.encode(frame))
+        out.mux(stream.encode())
+    with av.open(str(path)) as c:
+        assert [i for i, pk in enumerate(c.demux(c.streams.video[0])) if pk.is_keyframe][:2] == [0, 250]
+    vf = Counting(path)
+    positions = list(range(0, 300, 3))
+    frames = vf.frames_at([p / 30 for p in positions])
+    assert np.abs(frames.reshape(len(positions), -1).mean(1) - [20 + p // 2 for p in positions]).max() < 4
+    assert Counting.decoded <= 300, Counting.decoded  # was 1000+: a re-decode from frame 0 at every seek

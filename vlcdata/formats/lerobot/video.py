@@ -166,7 +166,12 @@ class VideoFile:
         j = bisect.bisect_right(self._keys, self._frame)
         if j < len(self._keys) and self._keys[j] <= target:
             return True  # a known keyframe after us, at or before the target
-        return target - self._frame > self._spacing
+        # No keyframe known between here and the target. The frames decoded since the last keyframe had none
+        # either, so the GOP is at least that long: a seek to a target closer than that would land on the
+        # keyframe already passed and decode the same frames again (H.264 as ffmpeg writes it: one keyframe
+        # per 250 frames; seeking every few frames decoded each frame ~7 times over).
+        open_gap = self._frame - self._keys[j - 1] + 1 if j else 0
+        return target - self._frame > max(self._spacing, open_gap)
 
     def frames_at(self, seconds: Sequence[float]) -> np.ndarray:
         """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame)."""
