@@ -35,6 +35,16 @@ def frames_of(e: int, n: int, cam: int = 0, black: bool = False) -> np.ndarray:
     return f
 
 
+def png(frame: np.ndarray) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def _video_feature(fps: float, codec: str) -> dict[str, Any]:
     return {"dtype": "video", "shape": [H, W, 3], "names": ["height", "width", "channels"],
             "info": {"video.fps": fps, "video.codec": codec, "video.pix_fmt": "yuv420p"}}
@@ -126,21 +136,26 @@ def build_v2(root: Path, episodes: list[dict[str, Any]], *, version: str = "v2.1
              camera: str = "observation.images.top", fps: int = 10, codec: str = "libx264", gop: int = 10,
              data_path: str = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
              video_path: str = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-             extra_features: dict[str, Any] | None = None, extra_columns: dict[str, Any] | None = None) -> Path:
-    """A v2.0 / v2.1 dataset (episodes: {"length", "task", optional "columns"})."""
+             extra_features: dict[str, Any] | None = None, extra_columns: dict[str, Any] | None = None,
+             camera_dtype: str = "video", episode_tasks: bool = True) -> Path:
+    """A v2.0 / v2.1 dataset (episodes: {"length", "task"}). camera_dtype "image": PNG bytes in the parquet
+    (as LeRobot stores image features) instead of MP4s; episode_tasks False: episodes.jsonl lists no tasks
+    (the frames' task_index alone names them)."""
     (root / "meta").mkdir(parents=True)
     tasks = list(dict.fromkeys(e["task"] for e in episodes))
     info = {"codebase_version": version, "robot_type": "toyarm", "total_episodes": len(episodes),
             "total_frames": sum(e["length"] for e in episodes), "total_tasks": len(tasks),
             "total_videos": len(episodes), "total_chunks": 1, "chunks_size": 1000, "fps": fps,
             "splits": {"train": f"0:{len(episodes)}"}, "data_path": data_path, "video_path": video_path,
-            "features": {camera: _video_feature(fps, "h264"), **_base_features(extra_features or {})}}
+            "features": {camera: _video_feature(fps, "h264") if camera_dtype == "video" else
+                         {"dtype": "image", "shape": [H, W, 3], "names": ["height", "width", "channel"]},
+                         **_base_features(extra_features or {})}}
     (root / "meta/info.json").write_text(json.dumps(info, indent=4))
     (root / "meta/tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n"
                                                    for i, t in enumerate(tasks)))
     (root / "meta/episodes.jsonl").write_text("".join(
-        json.dumps({"episode_index": e, "tasks": [ep["task"]], "length": ep["length"]}) + "\n"
-        for e, ep in enumerate(episodes)))
+        json.dumps({"episode_index": e, "tasks": [ep["task"]] if episode_tasks else [], "length": ep["length"]})
+        + "\n" for e, ep in enumerate(episodes)))
     if version == "v2.1":
         (root / "meta/episodes_stats.jsonl").write_text("".join(
             json.dumps({"episode_index": e, "stats": {}}) + "\n" for e in range(len(episodes))))
@@ -156,8 +171,13 @@ def build_v2(root: Path, episodes: list[dict[str, Any]], *, version: str = "v2.1
                  "task_index": pa.array([tasks.index(ep["task"])] * n, pa.int64())}
         for k, v in (extra_columns or {}).items():
             table[k] = pa.array(v(e, n) if callable(v) else [v] * n)
+        if camera_dtype == "image":
+            table[camera] = pa.array([{"bytes": png(f), "path": None} for f in frames_of(e, n)],
+                                     pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
         pq.write_table(pa.table(table), root / rel)
         index += n
+        if camera_dtype == "image":
+            continue
         enc = VideoEncoder(root / video_path.format(episode_chunk=0, chunk_index=0, video_key=camera, episode_index=e),
                            fps, codec=codec, gop=gop)
         enc.add(frames_of(e, n))

@@ -96,13 +96,18 @@ class LeRobotEpisodes:
 
     def __init__(self, root: Path, camera: str | None = None, name: str | None = None) -> None:
         self.root = Path(root)
+        if (self.root / "meta_data/info.json").is_file() and not (self.root / fmt.INFO).is_file():
+            raise UserError(f"{self.root} is a LeRobot v1.x dataset (meta_data/), not supported: convert it with "
+                            f"LeRobot's convert_dataset_v1_to_v2.py (then v2.0 -> v2.1) and ingest the result")
         if not (self.root / fmt.INFO).is_file():
             raise UserError(f"{self.root} is not a LeRobot dataset (no {fmt.INFO}){_one_level_down(self.root)}")
         self.info = meta_io.read_info(self.root)
         self.version = str(self.info.get("codebase_version", "v?"))
         major = fmt.version_tuple(self.version)[:1]
         if major not in ((2,), (3,)):
-            raise UserError(f"{self.root}: LeRobot codebase {self.version} is not supported (v2.x or v3.0)")
+            raise UserError(f"{self.root}: LeRobot codebase {self.version} is not supported (v2.x or v3.0); "
+                            "convert it with LeRobot's conversion scripts, or set codebase_version in meta/info.json "
+                            "if the layout is v2.x or v3.0")
         self.v3 = major == (3,)
         self.fps = float(self.info["fps"])
         self.name = name or self.root.name
