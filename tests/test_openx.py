@@ -456,3 +456,15 @@ def test_missing_tfrecord_files_are_named_at_once(oxe_dir, tmp_path):
     assert res.output.startswith("error: bridge: 2 of 2 TFRecord file(s) listed in dataset_info.json are missing (")
     assert all(s.name in res.output for s in shards) and time.perf_counter() - t0 < 10
     assert not (tmp_path / "o").exists()
+
+
+def test_tfrecord_files_that_are_git_lfs_pointers_are_named(oxe_dir, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(oxe_dir / "bridge", data / "bridge")
+    shards = sorted((data / "bridge").glob("*/*.tfrecord*"))
+    for s in shards:
+        s.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:" + "0" * 64 + "\nsize 4242\n")
+    res = run("--data-dir", str(data), "--datasets", "bridge", "--out", str(tmp_path / "o"), "--workers", "0")
+    assert res.exit_code == 2 and res.output.count("\n") == 1, res.output
+    assert res.output.startswith("error: bridge: 2 of 2 TFRecord file(s) are Git LFS pointers, not the files (first: ")
+    assert res.output.rstrip().endswith(f"run `git lfs pull` in {shards[0].parent}"), res.output

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from vlcdata.core import lfs
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.pipeline.units import UnitWriter, WorkUnit
 from vlcdata.sources.openx.builders import FoundDataset, import_tf, open_builder
@@ -71,6 +72,10 @@ def plan_files(spec: DatasetSpec, found: FoundDataset) -> list[FilePlan]:
     missing, total = missing_files(found)
     if missing:  # refuse before any work (reading would call each one a corrupt record, after the others)
         raise UserError(missing_text(spec.name, found, missing, total))
+    pointers = [p.path for p in plans if "://" not in p.path and lfs.is_pointer(Path(p.path))]
+    if pointers:  # cloned without git-lfs: TFRecord reads would fail as corrupt records
+        raise UserError(f"{spec.name}: {len(pointers)} of {total} TFRecord file(s) are Git LFS pointers, not the "
+                        f"files (first: {pointers[0].rsplit('/', 1)[-1]}): run `git lfs pull` in {found.builder_dir}")
     return plans
 
 
