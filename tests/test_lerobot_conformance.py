@@ -81,6 +81,16 @@ def lerobot_v30_task_column(root: Path) -> Path:
     return root
 
 
+def lerobot_v30_no_episode_tasks(root: Path) -> Path:
+    """An episodes parquet without the `tasks` column (hand-written v3.0 metadata): the frames name them."""
+    import pyarrow.parquet as pq
+
+    build_v3(root, EPISODES)
+    path = root / "meta/episodes/chunk-000/file-000.parquet"
+    pq.write_table(pq.read_table(path).drop_columns(["tasks"]), path)
+    return root
+
+
 def any4lerobot_two_cameras(root: Path) -> Path:
     build_v3(root, EPISODES, cameras=("observation.images.image", "observation.images.wrist_image"))
     info = json.loads((root / "meta/info.json").read_text())
@@ -122,6 +132,8 @@ INGESTED: dict[str, tuple[Callable[[Path], Path], str, list[str | None]]] = {
     "lerobot-v3.0-leftover-episodes.jsonl": (lerobot_v30_with_leftover_jsonl, "observation.images.top",
                                              [e["task"] for e in EPISODES]),
     "lerobot-v3.0-tasks-column": (lerobot_v30_task_column, "observation.images.top", [e["task"] for e in EPISODES]),
+    "lerobot-v3.0-no-episode-tasks": (lerobot_v30_no_episode_tasks, "observation.images.top",
+                                      [e["task"] for e in EPISODES]),
     "any4lerobot-two-cameras": (any4lerobot_two_cameras, "observation.images.image", [e["task"] for e in EPISODES]),
     "any4lerobot-chunk_index": (any4lerobot_chunk_index, "observation.images.top", [e["task"] for e in EPISODES]),
     "any4lerobot-no-episode-tasks": (any4lerobot_no_episode_tasks, "observation.images.top",
