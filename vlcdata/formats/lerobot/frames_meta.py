@@ -66,15 +66,14 @@ def read_tasks_table(root: Path) -> dict[int, str]:
 
 @dataclass
 class FrameScan:
-    """Per episode: task strings of its frames (most frequent first) and per-frame success (None: unknown)."""
+    """Per episode: task strings of its frames (most frequent first) and whether a frame succeeds (absent:
+    not read; the episode's own read decides or rejects it)."""
 
     tasks: dict[int, list[str]] = field(default_factory=dict)
     success: dict[int, bool] = field(default_factory=dict)
     success_column: str | None = None
     success_declared: bool = False
     success_used: bool = False
-    disagreements: list[tuple[int, str, str, str]] = field(default_factory=list)  # (episode, frames, meta, where)
-    notes: list[str] = field(default_factory=list)
 
 
 def _per_episode(table: pa.Table, column: str, episodes: list[int], v3: bool,
@@ -85,11 +84,13 @@ def _per_episode(table: pa.Table, column: str, episodes: list[int], v3: bool,
     if not v3:
         return {episodes[0]: reduce(values)} if len(values) else {}
     ep = np.asarray(table.column("episode_index").to_numpy(zero_copy_only=False))
+    order = np.argsort(ep, kind="stable")  # group rows by episode once (frame order kept within each)
+    ep, values = ep[order], values[order]
     out = {}
     for e in episodes:
-        sel = values[ep == e]
-        if len(sel):
-            out[e] = reduce(sel)
+        lo, hi = np.searchsorted(ep, e, side="left"), np.searchsorted(ep, e, side="right")
+        if hi > lo:
+            out[e] = reduce(values[lo:hi])
     return out
 
 
