@@ -408,9 +408,9 @@ def test_a_metadata_only_copy_names_the_missing_data(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("any_true", [False, True])
 def test_undeclared_next_success(tmp_path: Path, any_true: bool) -> None:
-    """next.success in the data but not in info.json: all False everywhere -> a placeholder, ignored (every
-    episode a success); True somewhere -> used (never True in an episode: a failure). Said before the run,
-    in the summary and in the card."""
+    """next.success in the data but not in info.json's features: not part of the dataset's schema, so ignored
+    (every episode a success), whether it is all False (a recorder's placeholder) or true somewhere. Said
+    before the run, in the summary and in the card, with how many episodes it would have made failures."""
     from lerobot_fixtures import build_v2
 
     def flags(e: int, n: int) -> list[bool]:
@@ -418,19 +418,21 @@ def test_undeclared_next_success(tmp_path: Path, any_true: bool) -> None:
 
     root = build_v2(tmp_path / "ds", [{"length": 5, "task": RED}] * 3, extra_columns={"next.success": flags})
     res, m = _ingest_ok(root, tmp_path / "out")
-    if any_true:
-        note = ("per-frame next.success is in the data files but not declared in meta/info.json; it is used: 1 of 3 "
-                "episodes never reach next.success=True and are stored as failures (caption-less negatives)")
-        assert (m["totals"]["successes"], m["totals"]["failures"]) == (2, 1)
-    else:
-        note = ("per-frame next.success is in the data files but not declared in meta/info.json, and is False on "
-                "every frame of every episode: read as a placeholder, so every episode counts as a success "
-                "(declare it in info.json's features to use it)")
-        assert (m["totals"]["successes"], m["totals"]["failures"]) == (3, 0)
+    never = 1 if any_true else 3
+    note = ("per-frame next.success is in the data files but not declared in meta/info.json: ignored, so every "
+            f"episode counts as a success ({never} of 3 episodes never reach next.success=True; declare it in "
+            "info.json's features to use it as failure labels)")
+    assert (m["totals"]["successes"], m["totals"]["failures"]) == (3, 0)
     lines = res.output.splitlines()
     assert f"warning: ds: {note}" in lines and f"note: lerobot/ds: {note}" in lines, res.output
     assert m["sources"]["lerobot/ds"]["notes"] == [note]
     assert note in (tmp_path / "out/README.md").read_text()
+    # declared, the same column decides: the episode that never reaches True is a failure
+    _edit = json.loads((root / "meta/info.json").read_text())
+    _edit["features"]["next.success"] = {"dtype": "bool", "shape": [1], "names": None}
+    (root / "meta/info.json").write_text(json.dumps(_edit))
+    _, m = _ingest_ok(root, tmp_path / "declared", "--quiet")
+    assert (m["totals"]["successes"], m["totals"]["failures"]) == ((2, 1) if any_true else (0, 3))
 
 
 def test_a_long_gop_h264_video_is_decoded_once_for_sparse_frames(tmp_path: Path) -> None:

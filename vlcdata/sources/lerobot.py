@@ -26,7 +26,7 @@ from vlcdata.core.splits import hash_split
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot.metadata import read_info
 from vlcdata.formats.lerobot.reader import LeRobotEpisodes, choose_camera
-from vlcdata.pipeline.units import UnitWriter, WorkUnit
+from vlcdata.pipeline.units import UnitWriter, WorkUnit, file_signature
 
 SOURCE_INFO_BASE = {
     "citation": """@misc{cadene2024lerobot,
@@ -92,14 +92,16 @@ def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:
     return np.stack([to_square(Image.fromarray(f), res, aspect) for f in frames])
 
 
-_OPEN: dict[tuple[str, str | None, str], LeRobotEpisodes] = {}
+_OPEN: dict[tuple[str, str | None, str, str], LeRobotEpisodes] = {}
 
 
 def _episodes(p: dict[str, Any]) -> LeRobotEpisodes:
-    key = (p["root"], p["camera"], p["name"])
+    info = Path(p["root"]) / fmt.INFO
+    key = (p["root"], p["camera"], p["name"], str(file_signature(info)))  # a changed dataset is opened afresh
     if key not in _OPEN:
         _OPEN.clear()
-        _OPEN[key] = LeRobotEpisodes(Path(p["root"]), camera=p["camera"], name=p["name"])
+        # a unit's worker needs no dataset-wide label check (the command ran it): episodes are read lazily
+        _OPEN[key] = LeRobotEpisodes(Path(p["root"]), camera=p["camera"], name=p["name"], check=False)
     return _OPEN[key]
 
 

@@ -3,25 +3,23 @@
 LeRobot's own reader takes each frame's task from its `task_index` (into meta/tasks.*), not from the
 episode tables, so a caption follows the frames: the most frequent task among an episode's frames first.
 Where the episode tables (meta/episodes/*.parquet, meta/episodes.jsonl) name another instruction, the
-frames win and the disagreement is counted (`FrameScan.disagreements`), because datasets converted by
-hand carry both and they drift apart.
+frames win and the reader counts the disagreement, because datasets converted by hand carry both and they
+drift apart.
 
-Per-frame success (`next.success`, `success`, `is_success`): declared in info.json features, it decides as
-before (never true in an episode: a failure). Present in the data files but not declared, it is used only
-when it is true somewhere in the dataset; a column that is False on every frame of every episode is a
-placeholder (recorders write it before any success detector exists) and is ignored: the episodes count as
-successes. Either way the choice is one note for the summary and the card.
+Per-frame success (`next.success`, `success`, `is_success`) decides only where info.json's features declare
+it (never true in an episode: a failure). A column the data files carry without declaring it is not part
+of the dataset's schema and is ignored: the episodes count as successes (recorders write an all-False
+`next.success` before any success detector exists). It is reported, with how many episodes it would have
+made failures, so the user can declare it.
 
-One pass over the data files' small columns at open time (v3.0: a few files holding all episodes; v2.x:
-one small file per episode); an episode whose file is missing or unreadable has no scan entry, and its
-own read rejects it later with the reason.
+Read a data file at a time, on first use (v3.0: a few files holding all episodes; v2.x: one small file per
+episode), or all up front (`FrameFacts.scan_all`) for the dataset-wide checks before a run.
 """
 
 from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -64,16 +62,91 @@ def read_tasks_table(root: Path) -> dict[int, str]:
     return {}
 
 
-@dataclass
-class FrameScan:
-    """Per episode: task strings of its frames (most frequent first) and whether a frame succeeds (absent:
-    not read; the episode's own read decides or rejects it)."""
+class FrameFacts:
+    """Per episode, read a data file at a time and kept: the task strings of its frames (most frequent
+    first), whether a frame succeeds by the declared per-frame success column, and the same for a success
+    column the data files carry but info.json does not declare (`undeclared`, reported, never used).
 
-    tasks: dict[int, list[str]] = field(default_factory=dict)
-    success: dict[int, bool] = field(default_factory=dict)
-    success_column: str | None = None
-    success_declared: bool = False
-    success_used: bool = False
+    `episode_tasks(i)` / `episode_success(i)` read episode i's data file on first use (a v3.0 file: all the
+    episodes it holds); `scan_all()` reads every file, for the dataset-wide checks before a run. An episode
+    whose file is missing or unreadable has no entry: its own read rejects it with the reason."""
+
+    def __init__(self, root: Path, info: dict[str, Any], n: int, data_file: Callable[[int], Path], v3: bool) -> None:
+        self.root, self.n, self.v3, self._data_file = Path(root), n, v3, data_file
+        self.declared = next((f for f in SUCCESS_FRAME_FIELDS if f in info.get("features", {})), None)
+        self.tasks: dict[int, list[str]] = {}
+        self.success: dict[int, bool] = {}
+        self.undeclared: dict[int, bool] = {}
+        self.undeclared_column: str | None = None
+        self._names: dict[int, str] | None = None
+        self._files: dict[Path, list[int]] | None = None
+        self._read_files: set[Path] = set()
+
+    def _path(self, i: int) -> Path | None:
+        try:
+            return self._data_file(i)
+        except (DataError, KeyError, TypeError, IndexError):
+            return None
+
+    def _episodes_of(self, path: Path, i: int) -> list[int]:
+        if not self.v3:
+            return [i]
+        if self._files is None:  # v3.0: which episodes each data file holds (rendering names only)
+            self._files = {}
+            for j in range(self.n):
+                p = self._path(j)
+                if p is not None:
+                    self._files.setdefault(p, []).append(j)
+        return self._files.get(path, [i])
+
+    def _read(self, i: int) -> None:
+        path = self._path(i)
+        if path is None or path in self._read_files:
+            return
+        self._read_files.add(path)
+        episodes = self._episodes_of(path, i)
+        try:
+            pf = pq.ParquetFile(path)
+            names = pf.schema_arrow.names
+            extra = self.declared if self.declared in names else None if self.declared else \
+                next((f for f in SUCCESS_FRAME_FIELDS if f in names), None)
+            wanted = [c for c in ("episode_index", "task_index", extra) if c and c in names]
+            if self.v3 and "episode_index" not in wanted:
+                return
+            table = pf.read(columns=wanted)
+            if "task_index" in wanted:
+                if self._names is None:
+                    self._names = read_tasks_table(self.root)
+                for e, counts in _per_episode(table, "task_index", episodes, self.v3,
+                                              lambda v: Counter(v.tolist())).items():
+                    ordered = [self._names[t] for t, _ in sorted(counts.items(), key=lambda kv: -kv[1])
+                               if t in self._names]
+                    if ordered:
+                        self.tasks[e] = ordered
+            if extra:
+                flags = _per_episode(table, extra, episodes, self.v3, lambda v: bool(np.any(v.astype(bool))))
+                if self.declared:
+                    self.success.update(flags)
+                else:
+                    self.undeclared_column = extra
+                    self.undeclared.update(flags)
+        except (pa.ArrowException, OSError, ValueError, TypeError):  # unreadable, nulls: read (and rejected) later
+            return
+
+    def episode_tasks(self, i: int) -> list[str]:
+        self._read(i)
+        return self.tasks.get(i, [])
+
+    def episode_success(self, i: int) -> bool | None:
+        """By the declared per-frame column (None: no such column, or episode i's file could not be read)."""
+        if self.declared is None:
+            return None
+        self._read(i)
+        return self.success.get(i)
+
+    def scan_all(self) -> None:
+        for i in range(self.n):
+            self._read(i)
 
 
 def _per_episode(table: pa.Table, column: str, episodes: list[int], v3: bool,
@@ -92,44 +165,3 @@ def _per_episode(table: pa.Table, column: str, episodes: list[int], v3: bool,
         if hi > lo:
             out[e] = reduce(values[lo:hi])
     return out
-
-
-def scan(root: Path, info: dict[str, Any], n: int, data_file: Callable[[int], Path], v3: bool) -> FrameScan:
-    """Read `task_index` and the per-frame success column of every episode's data (see the module doc)."""
-    declared = next((f for f in SUCCESS_FRAME_FIELDS if f in info.get("features", {})), None)
-    by_file: dict[Path, list[int]] = {}
-    for i in range(n):
-        try:
-            path = data_file(i)
-        except (DataError, KeyError, TypeError):
-            continue
-        if path.is_file():
-            by_file.setdefault(path, []).append(i)
-    task_counts: dict[int, Counter] = {}
-    success: dict[int, bool] = {}
-    column = declared
-    for path, episodes in by_file.items():
-        try:
-            names = pq.read_schema(path).names
-            col = declared if declared in names else None if declared else \
-                next((f for f in SUCCESS_FRAME_FIELDS if f in names), None)
-            column = column or col
-            wanted = [c for c in ("episode_index", "task_index", col) if c and c in names]
-            if v3 and "episode_index" not in wanted:
-                continue
-            table = pq.read_table(path, columns=wanted)
-            if "task_index" in wanted:
-                task_counts.update(_per_episode(table, "task_index", episodes, v3, lambda v: Counter(v.tolist())))
-            if col:
-                success.update(_per_episode(table, col, episodes, v3, lambda v: bool(np.any(v.astype(bool)))))
-        except (pa.ArrowException, OSError, ValueError, TypeError):  # unreadable, nulls: no entry, read later
-            continue
-    names_of = read_tasks_table(root)
-    result = FrameScan(success_column=column, success_declared=declared is not None)
-    for i, counts in task_counts.items():
-        ordered = [names_of[t] for t, _ in sorted(counts.items(), key=lambda kv: -kv[1]) if t in names_of]
-        if ordered:
-            result.tasks[i] = ordered
-    if column is not None and (declared is not None or any(success.values())):
-        result.success, result.success_used = success, True
-    return result

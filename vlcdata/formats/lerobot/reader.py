@@ -2,8 +2,10 @@
 
 `LeRobotEpisodes(root)` reads this project's LeRobot output (its `vlc/*` per-episode columns restore
 every Episode field) and real LeRobot datasets (the task string becomes the caption; episodes are failures
-only where the dataset says so: a per-episode `success`/`is_success` field, or per-frame
-`next.success`/`success`/`is_success` never true in the episode).
+only where the dataset says so: a per-episode `success`/`is_success` field, or a per-frame
+`next.success`/`success`/`is_success` declared in info.json and never true in the episode). The caption
+is the task of the frames' `task_index`, as LeRobot's reader has it (`frames_meta`); the command's open
+(`check=True`) compares it with the episode tables and fills `notes` / `disagreements`.
 
 Layouts (from LeRobot's own code):
 - v3.0: `meta/episodes/chunk-*/file-*.parquet` (one row per episode, rows in episode order), episodes
@@ -37,14 +39,14 @@ from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot import metadata as meta_io
-from vlcdata.formats.lerobot.frames_meta import FrameScan
-from vlcdata.formats.lerobot.frames_meta import scan as scan_frames
+from vlcdata.formats.lerobot.frames_meta import FrameFacts
 from vlcdata.formats.lerobot.video import VideoCache
 
 NUMERIC_DTYPES = ("float32", "float64", "float16", "int64", "int32", "int16", "int8", "uint8", "bool")
 
 SUCCESS_EPISODE_FIELDS = ("success", "is_success", "episode_success")
 EPISODES_TABLE = "meta/episodes/*.parquet"
+UPFRONT_V2_EPISODES = 5000  # v2.x: one data file per episode; above this the up-front label check is skipped
 CAMERA_DTYPES = ("video", "image")
 LABEL_TASKS = {"valid", "invalid", "success", "failure", "successful", "unsuccessful"}  # annotations, not tasks
 
@@ -94,7 +96,7 @@ def instruction_of(tasks: list[str]) -> str:
 class LeRobotEpisodes:
     """Episodes of one LeRobot dataset; `meta(i)` is like a WebDataset sample's KEY.json."""
 
-    def __init__(self, root: Path, camera: str | None = None, name: str | None = None) -> None:
+    def __init__(self, root: Path, camera: str | None = None, name: str | None = None, check: bool = True) -> None:
         self.root = Path(root)
         if (self.root / "meta_data/info.json").is_file() and not (self.root / fmt.INFO).is_file():
             raise UserError(f"{self.root} is a LeRobot v1.x dataset (meta_data/), not supported: convert it with "
@@ -125,11 +127,13 @@ class LeRobotEpisodes:
         self.camera = choose_camera(self.info, camera, str(self.root), self._camera_has_files)
         self.camera_is_video = features[self.camera]["dtype"] == "video"
         self._check_not_pointers()
-        self._scan = FrameScan() if self.ours else scan_frames(self.root, self.info, len(self), self.data_file,
-                                                                self.v3)
+        self._facts = FrameFacts(self.root, self.info, len(self._episodes), self.data_file, self.v3)
         self.notes: list[str] = []  # one line each, for the user and the manifest: what was decided and why
-        self.disagreements = self._caption_disagreements()
-        self._success_notes()
+        self.disagreements: list[dict[str, Any]] = []
+        if check and not self.ours and (self.v3 or len(self) <= UPFRONT_V2_EPISODES):
+            self._facts.scan_all()
+            self.disagreements = self._caption_disagreements()
+            self._success_notes()
         self.vector_columns = {f: c for f, c in fmt.VECTOR_FEATURES.items()
                                if features.get(c, {}).get("dtype") in NUMERIC_DTYPES}
 
@@ -169,10 +173,10 @@ class LeRobotEpisodes:
                 pass
         found = []
         for i in range(len(self)):
-            chosen = instruction_of(self._scan.tasks.get(i) or self.tasks(i))
+            chosen = instruction_of(self._facts.tasks.get(i) or self.tasks(i))
             differ = {where: instruction_of(tasks[i]) for where, tasks in sources if i in tasks}
             differ = {w: t for w, t in differ.items() if t and t != chosen}
-            if differ and i in self._scan.tasks:
+            if differ and i in self._facts.tasks:
                 found.append({"episode": i, "caption": chosen, **differ})
         if found:
             wheres = sorted({w for d in found for w in d if w.startswith("meta/")})
@@ -185,18 +189,15 @@ class LeRobotEpisodes:
         return found
 
     def _success_notes(self) -> None:
-        sc = self._scan
-        if sc.success_column is None or sc.success_declared:
+        """A per-frame success column in the data that info.json does not declare: ignored (see
+        `frames_meta`), and said, with how many episodes it would have made failures."""
+        col = self._facts.undeclared_column
+        if col is None or any(self._episodes[0].get(f) is not None for f in SUCCESS_EPISODE_FIELDS):
             return
-        if sc.success_used:
-            failed = sum(1 for v in sc.success.values() if not v)
-            self.notes.append(f"per-frame {sc.success_column} is in the data files but not declared in {fmt.INFO}; "
-                              f"it is used: {failed} of {len(self)} episodes never reach {sc.success_column}=True "
-                              "and are stored as failures (caption-less negatives)")
-        else:
-            self.notes.append(f"per-frame {sc.success_column} is in the data files but not declared in {fmt.INFO}, "
-                              "and is False on every frame of every episode: read as a placeholder, so every "
-                              "episode counts as a success (declare it in info.json's features to use it)")
+        never = sum(1 for v in self._facts.undeclared.values() if not v)
+        self.notes.append(f"per-frame {col} is in the data files but not declared in {fmt.INFO}: ignored, so every "
+                          f"episode counts as a success ({never} of {len(self)} episodes never reach {col}=True; "
+                          "declare it in info.json's features to use it as failure labels)")
 
     def _camera_has_files(self, camera: str) -> bool:
         """Whether the first, middle or last episode has this camera's file (an image camera: its column)."""
@@ -238,12 +239,13 @@ class LeRobotEpisodes:
         for f in SUCCESS_EPISODE_FIELDS:
             if row.get(f) is not None:
                 return bool(row[f])
-        sc = self._scan
-        if not sc.success_used or sc.success_column is None:
+        column = self._facts.declared
+        if column is None:
             return True
-        if i not in sc.success:  # not read at open time (file missing or unreadable): read it, or reject
-            sc.success[i] = bool(np.any(np.asarray(self.column(i, sc.success_column), dtype=bool)))
-        return sc.success[i]
+        success = self._facts.episode_success(i)
+        if success is None:  # its file could not be scanned: read it (the reason rejects the episode)
+            success = self._facts.success[i] = bool(np.any(np.asarray(self.column(i, column), dtype=bool)))
+        return success
 
     def meta(self, i: int) -> dict[str, Any]:
         """The episode's metadata with the fields of `Episode.metadata()` (caption None for a negative;
@@ -261,7 +263,7 @@ class LeRobotEpisodes:
                 "height": int(h), "width": int(w),
             }
         tasks = self.tasks(i)
-        task = instruction_of(self._scan.tasks.get(i, [])) or instruction_of(tasks)  # frames' task_index first
+        task = instruction_of(self._facts.episode_tasks(i)) or instruction_of(tasks)  # frames' task_index first
         success = self._success(i)
         split = self._splits[i]
         n = self.length(i)
