@@ -35,8 +35,9 @@ SUCCESS_FRAME_FIELDS = ("next.success", "success", "is_success")
 
 
 def read_tasks_table(root: Path) -> dict[int, str]:
-    """task_index -> task string from meta/tasks.parquet (v3.0: the string is the pandas index or a `task`
-    column) or meta/tasks.jsonl (v2.x); empty when neither is readable."""
+    """task_index -> task string from meta/tasks.parquet (v3.0: the string is the pandas index, or a `task`
+    column; LeRobot's reader takes row `task_index` by position, `tasks.iloc[task_index]`, so do we) or
+    meta/tasks.jsonl (v2.x: by its `task_index` field); empty when neither is readable."""
     path = Path(root) / fmt.TASKS
     if path.is_file():
         try:
@@ -44,13 +45,13 @@ def read_tasks_table(root: Path) -> dict[int, str]:
         except (pa.ArrowException, OSError):
             rows = []
         out = {}
-        for r in rows:
+        for position, r in enumerate(rows):
             texts = {k: v for k, v in r.items() if k != "task_index" and isinstance(v, str)}
             name = texts.get("task", texts.get("__index_level_0__"))
             if name is None and len(texts) == 1:  # hand-made tables: one text column of another name
                 name = next(iter(texts.values()))
-            if isinstance(r.get("task_index"), int) and isinstance(name, str):
-                out[r["task_index"]] = name
+            if isinstance(name, str):
+                out[position] = name
         if out:
             return out
     if (Path(root) / "meta/tasks.jsonl").is_file():
