@@ -54,3 +54,20 @@ def test_real_reader_and_our_ingest_give_the_same_captions(tmp_path: Path, per_f
     assert {int(e): t for e, t in real["tasks"].items()} == {e: [c] for e, c in ours.items()}
     assert ours == {e: ep["task"] for e, ep in enumerate(eps)}
     assert m["sources"]["lerobot/ds"]["caption_disagreements"]["episodes"] == 2
+
+
+@pytest.mark.parametrize("name", ["lerobot-v3.0", "lerobot-v3.0-leftover-episodes.jsonl", "lerobot-v3.0-tasks-column",
+                                  "any4lerobot-two-cameras"])
+def test_corpus_v3_layouts_read_alike(tmp_path: Path, name: str) -> None:
+    """The corpus's v3.0 layouts are real LeRobot datasets: its reader loads them, with the tasks we caption."""
+    from test_lerobot_conformance import INGESTED
+
+    build, _, captions = INGESTED[name]
+    root = build(tmp_path / name)
+    script = tmp_path / "read.py"
+    script.write_text(READ)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real.json")],
+                         capture_output=True, text=True, env=_env(), timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    real = json.loads((tmp_path / "real.json").read_text())
+    assert {int(e): t for e, t in real["tasks"].items()} == {e: [c] for e, c in enumerate(captions)}
