@@ -27,9 +27,8 @@ from vlcdata.core import limits as limits_mod
 from vlcdata.core.episode import Episode
 from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import atomic_write_json
-from vlcdata.formats.base import Sink, UnitSink
+from vlcdata.formats.base import STATE_DIR, Sink, UnitSink  # noqa: F401 - STATE_DIR: OUT/.vlcdata, the run's state
 
-STATE_DIR = ".vlcdata"  # OUT/.vlcdata: the run's fingerprint and the units' completion records
 DONE_DIR = "done"
 
 UnitRecord = dict[str, Any]  # {index, uid, payload, files, episodes, rejected[, watch]}: .vlcdata/done/NNNNNN.json
@@ -201,3 +200,15 @@ class UnitTask:
 
     def __call__(self, unit: WorkUnit) -> UnitRecord:
         return run_unit(unit, self.source, self.sink, self.out_dir, self.limits)
+
+
+class UnitFn(Protocol):
+    """What every engine runs for each unit (a `UnitTask`)."""
+
+    def __call__(self, unit: WorkUnit) -> UnitRecord: ...
+
+
+def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
+    """What an engine reports for a unit that raised `exc`."""
+    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
+                       exc.errno if isinstance(exc, OSError) else None)
