@@ -53,6 +53,8 @@ def ingest_lerobot(out: Path = typer.Option(..., "--out", help="Output dataset d
         root = src.download(s.repo_id, s.revision, s.cache_dir, s.camera)
         name, origin = s.repo_id.split("/")[-1], f"https://huggingface.co/datasets/{s.repo_id}"
     eps = LeRobotEpisodes(root, camera=s.camera, name=name)
+    for line in src.warning_lines(eps):
+        typer.echo(line, err=True)
     total = len(eps) if s.limit is None else min(s.limit, len(eps))
     if total == 0:
         raise UserError(f"{origin} holds no episodes")

@@ -26,7 +26,7 @@ from vlcdata.core.splits import hash_split
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot.metadata import read_info
 from vlcdata.formats.lerobot.reader import LeRobotEpisodes, choose_camera
-from vlcdata.pipeline.units import UnitWriter, WorkUnit
+from vlcdata.pipeline.units import UnitWriter, WorkUnit, file_signature
 
 SOURCE_INFO_BASE = {
     "citation": """@misc{cadene2024lerobot,
@@ -92,14 +92,16 @@ def resize(frames: np.ndarray, res: int, aspect: str) -> np.ndarray:
     return np.stack([to_square(Image.fromarray(f), res, aspect) for f in frames])
 
 
-_OPEN: dict[tuple[str, str | None, str], LeRobotEpisodes] = {}
+_OPEN: dict[tuple[str, str | None, str, str], LeRobotEpisodes] = {}
 
 
 def _episodes(p: dict[str, Any]) -> LeRobotEpisodes:
-    key = (p["root"], p["camera"], p["name"])
+    info = Path(p["root"]) / fmt.INFO
+    key = (p["root"], p["camera"], p["name"], str(file_signature(info)))  # a changed dataset is opened afresh
     if key not in _OPEN:
         _OPEN.clear()
-        _OPEN[key] = LeRobotEpisodes(Path(p["root"]), camera=p["camera"], name=p["name"])
+        # a unit's worker needs no dataset-wide label check (the command ran it): episodes are read lazily
+        _OPEN[key] = LeRobotEpisodes(Path(p["root"]), camera=p["camera"], name=p["name"], check=False)
     return _OPEN[key]
 
 
@@ -110,6 +112,12 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
     positions = storage_indices(n, p["frames"])
     unique, inverse = np.unique(positions, return_inverse=True)
     frames = eps.frames(i, unique)[inverse]  # short episodes repeat steps: decode each once
+    if not frames.any():  # `vlcdata validate` fails a dataset holding an all-black episode: never store one
+        others = eps.cameras_with_content(i, unique)
+        raise DataError(f"camera {eps.camera} is all black in the {len(unique)} frames read (validate rejects "
+                        "all-black episodes); " + (f"cameras with content in this episode: {', '.join(others)} "
+                                                   "(choose one with --camera)" if others else
+                                                   "no other camera of this episode has content"))
     frames = resize(frames, p["resolution"], p["aspect"])
     steps = [meta["frame_steps"][int(j)] for j in positions]
     vectors = eps.vectors(i, positions)  # action / state at the stored steps, where the dataset has them
@@ -152,8 +160,8 @@ class LeRobotSource:
         for i in range(p["start"], p["stop"]):
             try:
                 episode = episode_at(eps, i, p)
-            except (DataError, ValueError) as exc:
-                writer.reject(f"episode {i}", str(exc))
+            except (DataError, ValueError) as exc:  # a rerun retries it once one of its files changes
+                writer.reject(f"episode {i}", str(exc), watch=eps.episode_files(i))
                 continue
             except (KeyError, TypeError, IndexError) as exc:  # a malformed metadata row: a rerun would repeat it
                 writer.reject(f"episode {i}", f"malformed episode metadata ({type(exc).__name__}: {exc})")
@@ -162,5 +170,18 @@ class LeRobotSource:
 
 
 def source_info(eps: LeRobotEpisodes, origin: str) -> dict[str, Any]:
-    return {**SOURCE_INFO_BASE, "origin": origin, "codebase_version": eps.version,
+    """The manifest's (and card's) entry for the source: where it came from, and what the reader decided
+    about its labels (`notes`; captions that disagree with the episode tables, the first few listed)."""
+    info = {**SOURCE_INFO_BASE, "origin": origin, "codebase_version": eps.version,
             "license": eps.info.get("license", "see the source dataset"), "robot_type": eps.info.get("robot_type")}
+    if eps.notes:
+        info["notes"] = list(eps.notes)
+    if eps.disagreements:
+        info["caption_disagreements"] = {"episodes": len(eps.disagreements), "caption_from": "per-frame task_index",
+                                         "first": eps.disagreements[:5]}
+    return info
+
+
+def warning_lines(eps: LeRobotEpisodes) -> list[str]:
+    """What the user is told before the run: one `warning:` line per note."""
+    return [f"warning: {eps.name}: {note}" for note in eps.notes]

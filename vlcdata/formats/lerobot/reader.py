@@ -2,8 +2,10 @@
 
 `LeRobotEpisodes(root)` reads this project's LeRobot output (its `vlc/*` per-episode columns restore
 every Episode field) and real LeRobot datasets (the task string becomes the caption; episodes are failures
-only where the dataset says so: a per-episode `success`/`is_success` field, or per-frame
-`next.success`/`success`/`is_success` never true in the episode).
+only where the dataset says so: a per-episode `success`/`is_success` field, or a per-frame
+`next.success`/`success`/`is_success` declared in info.json and never true in the episode). The caption
+is the task of the frames' `task_index`, as LeRobot's reader has it (`frames_meta`); the command's open
+(`check=True`) compares it with the episode tables and fills `notes` / `disagreements`.
 
 Layouts (from LeRobot's own code):
 - v3.0: `meta/episodes/chunk-*/file-*.parquet` (one row per episode, rows in episode order), episodes
@@ -32,17 +34,19 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
-from vlcdata.core import limits
+from vlcdata.core import lfs, limits
 from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot import metadata as meta_io
+from vlcdata.formats.lerobot.frames_meta import FrameFacts
 from vlcdata.formats.lerobot.video import VideoCache
 
 NUMERIC_DTYPES = ("float32", "float64", "float16", "int64", "int32", "int16", "int8", "uint8", "bool")
 
 SUCCESS_EPISODE_FIELDS = ("success", "is_success", "episode_success")
-SUCCESS_FRAME_FIELDS = ("next.success", "success", "is_success")
+EPISODES_TABLE = "meta/episodes/*.parquet"
+UPFRONT_V2_EPISODES = 5000  # v2.x: one data file per episode; above this the up-front label check is skipped
 CAMERA_DTYPES = ("video", "image")
 LABEL_TASKS = {"valid", "invalid", "success", "failure", "successful", "unsuccessful"}  # annotations, not tasks
 
@@ -62,6 +66,8 @@ def choose_camera(info: dict[str, Any], camera: str | None, where: str,
     if not cams:
         raise UserError(f"{where}: the dataset has no video or image feature")
     if camera is not None and camera not in cams:
+        camera = _unique_suffix(camera, cams) or camera
+    if camera is not None and camera not in cams:
         present = [c for c in cams if has_files is None or has_files(c)]
         hint = f" (with files on disk: {', '.join(present) or 'none'})" if has_files is not None else ""
         raise UserError(f"{where}: no camera {camera!r}; choose one of {', '.join(cams)}{hint}")
@@ -70,6 +76,12 @@ def choose_camera(info: dict[str, Any], camera: str | None, where: str,
     if not isinstance(shape, list) or len(shape) < 2 or not all(isinstance(v, int) and v > 0 for v in shape[:2]):
         raise UserError(f"{where}: camera {chosen!r} declares no [height, width, ...] shape (got {shape!r})")
     return chosen
+
+
+def _unique_suffix(camera: str, cams: list[str]) -> str | None:
+    """The one declared camera whose dotted name ends in `camera` (`cam1` -> `observation.images.cam1`)."""
+    matches = [c for c in cams if c.endswith("." + camera.lstrip("."))]
+    return matches[0] if len(matches) == 1 else None
 
 
 def instruction_of(tasks: list[str]) -> str:
@@ -84,15 +96,20 @@ def instruction_of(tasks: list[str]) -> str:
 class LeRobotEpisodes:
     """Episodes of one LeRobot dataset; `meta(i)` is like a WebDataset sample's KEY.json."""
 
-    def __init__(self, root: Path, camera: str | None = None, name: str | None = None) -> None:
+    def __init__(self, root: Path, camera: str | None = None, name: str | None = None, check: bool = True) -> None:
         self.root = Path(root)
+        if (self.root / "meta_data/info.json").is_file() and not (self.root / fmt.INFO).is_file():
+            raise UserError(f"{self.root} is a LeRobot v1.x dataset (meta_data/), not supported: convert it with "
+                            f"LeRobot's convert_dataset_v1_to_v2.py (then v2.0 -> v2.1) and ingest the result")
         if not (self.root / fmt.INFO).is_file():
-            raise UserError(f"{self.root} is not a LeRobot dataset (no {fmt.INFO})")
+            raise UserError(f"{self.root} is not a LeRobot dataset (no {fmt.INFO}){_one_level_down(self.root)}")
         self.info = meta_io.read_info(self.root)
         self.version = str(self.info.get("codebase_version", "v?"))
         major = fmt.version_tuple(self.version)[:1]
         if major not in ((2,), (3,)):
-            raise UserError(f"{self.root}: LeRobot codebase {self.version} is not supported (v2.x or v3.0)")
+            raise UserError(f"{self.root}: LeRobot codebase {self.version} is not supported (v2.x or v3.0); "
+                            "convert it with LeRobot's conversion scripts, or set codebase_version in meta/info.json "
+                            "if the layout is v2.x or v3.0")
         self.v3 = major == (3,)
         self.fps = float(self.info["fps"])
         self.name = name or self.root.name
@@ -104,14 +121,83 @@ class LeRobotEpisodes:
         self._episodes = meta_io.load_episodes_v3(self.root) if self.v3 else meta_io.load_episodes_v2(self.root)
         self._splits = fmt.parse_splits(self.info.get("splits") or {}, len(self._episodes), where)
         self.ours = bool(self._episodes) and "vlc/key" in self._episodes[0]
-        self._frame_success = next((f for f in SUCCESS_FRAME_FIELDS if f in features), None)
-        self._frame_success_cache: dict[int, bool] = {}
         self._table_cache: tuple[Any, Any] = (None, None)
         self._videos = VideoCache()
+        self._check_files_present()
         self.camera = choose_camera(self.info, camera, str(self.root), self._camera_has_files)
         self.camera_is_video = features[self.camera]["dtype"] == "video"
+        self._check_not_pointers()
+        self._facts = FrameFacts(self.root, self.info, len(self._episodes), self.data_file, self.v3)
+        self.notes: list[str] = []  # one line each, for the user and the manifest: what was decided and why
+        self.disagreements: list[dict[str, Any]] = []
+        if check and not self.ours and (self.v3 or len(self) <= UPFRONT_V2_EPISODES):
+            self._facts.scan_all()
+            self.disagreements = self._caption_disagreements()
+            self._success_notes()
         self.vector_columns = {f: c for f, c in fmt.VECTOR_FEATURES.items()
                                if features.get(c, {}).get("dtype") in NUMERIC_DTYPES}
+
+    def _check_files_present(self) -> None:
+        """A copy with the metadata but not the data files (`meta/` only): one line naming what is missing."""
+        try:
+            rel = self.data_file(0).relative_to(self.root) if len(self) else None
+        except DataError:
+            return
+        if rel is not None and not (self.root / rel.parts[0]).exists():
+            raise UserError(f"{self.root}: no {rel.parts[0]}/ directory, only the metadata: the episodes' data "
+                            f"files (e.g. {rel}) are missing; download data/ and videos/ too (e.g. `hf download "
+                            f"REPO --repo-type dataset --local-dir {self.root}`)")
+
+    def _check_not_pointers(self) -> None:
+        """The first episode's data and video files as Git LFS pointers: the whole clone lacks its LFS files."""
+        if not len(self):
+            return
+        try:
+            paths = [self.data_file(0)] + ([self._video_file(0, self.camera)[0]] if self.camera_is_video else [])
+        except DataError:
+            return
+        for path in paths:
+            if lfs.is_pointer(path):
+                raise UserError(lfs.pointer_message(path.relative_to(self.root), self.root))
+
+    def _caption_disagreements(self) -> list[dict[str, Any]]:
+        """Episodes whose episode tables name another instruction than their frames' task_index (which the
+        caption follows), with one note saying how many."""
+        sources = [(EPISODES_TABLE if self.v3 else "meta/episodes.jsonl", {i: self.tasks(i) for i in
+                                                                            range(len(self))})]
+        if self.v3 and (self.root / "meta/episodes.jsonl").is_file():
+            try:
+                rows = meta_io.load_episodes_v2(self.root)
+                sources.append(("meta/episodes.jsonl", {r["episode_index"]: r["tasks"] for r in rows}))
+            except UserError:
+                pass
+        found = []
+        for i in range(len(self)):
+            chosen = instruction_of(self._facts.tasks.get(i) or self.tasks(i))
+            differ = {where: instruction_of(tasks[i]) for where, tasks in sources if i in tasks}
+            differ = {w: t for w, t in differ.items() if t and t != chosen}
+            if differ and i in self._facts.tasks:
+                found.append({"episode": i, "caption": chosen, **differ})
+        if found:
+            wheres = sorted({w for d in found for w in d if w.startswith("meta/")})
+            e = found[0]
+            self.notes.append(
+                f"{len(found)} of {len(self)} episodes name another task in {' and '.join(wheres)} than their "
+                f"frames' task_index (e.g. episode {e['episode']}: {e['caption']!r} by task_index, "
+                f"{next(e[w] for w in wheres if w in e)!r} in {next(w for w in wheres if w in e)}); captions "
+                "follow task_index, as LeRobot's reader does")
+        return found
+
+    def _success_notes(self) -> None:
+        """A per-frame success column in the data that info.json does not declare: ignored (see
+        `frames_meta`), and said, with how many episodes it would have made failures."""
+        col = self._facts.undeclared_column
+        if col is None or any(self._episodes[0].get(f) is not None for f in SUCCESS_EPISODE_FIELDS):
+            return
+        never = sum(1 for v in self._facts.undeclared.values() if not v)
+        self.notes.append(f"per-frame {col} is in the data files but not declared in {fmt.INFO}: ignored, so every "
+                          f"episode counts as a success ({never} of {len(self)} episodes never reach {col}=True; "
+                          "declare it in info.json's features to use it as failure labels)")
 
     def _camera_has_files(self, camera: str) -> bool:
         """Whether the first, middle or last episode has this camera's file (an image camera: its column)."""
@@ -153,12 +239,13 @@ class LeRobotEpisodes:
         for f in SUCCESS_EPISODE_FIELDS:
             if row.get(f) is not None:
                 return bool(row[f])
-        if self._frame_success is None:
+        column = self._facts.declared
+        if column is None:
             return True
-        if i not in self._frame_success_cache:
-            values = self.column(i, self._frame_success)
-            self._frame_success_cache[i] = bool(np.any(np.asarray(values, dtype=bool)))
-        return self._frame_success_cache[i]
+        success = self._facts.episode_success(i)
+        if success is None:  # its file could not be scanned: read it (the reason rejects the episode)
+            success = self._facts.success[i] = bool(np.any(np.asarray(self.column(i, column), dtype=bool)))
+        return success
 
     def meta(self, i: int) -> dict[str, Any]:
         """The episode's metadata with the fields of `Episode.metadata()` (caption None for a negative;
@@ -176,7 +263,7 @@ class LeRobotEpisodes:
                 "height": int(h), "width": int(w),
             }
         tasks = self.tasks(i)
-        task = instruction_of(tasks)
+        task = instruction_of(self._facts.episode_tasks(i)) or instruction_of(tasks)  # frames' task_index first
         success = self._success(i)
         split = self._splits[i]
         n = self.length(i)
@@ -241,7 +328,8 @@ class LeRobotEpisodes:
             else:
                 table = pq.read_table(path, columns=[*dict.fromkeys([*columns, *order])])
         except (pa.ArrowException, OSError) as exc:
-            raise DataError(f"{path.name}: unreadable parquet ({type(exc).__name__})") from None
+            raise DataError(lfs.pointer_hint(path) or f"{path.name}: unreadable parquet ({type(exc).__name__})") \
+                from None
         if order:
             table = table.take(pa.array(np.argsort(np.asarray(table.column(order[0])), kind="stable")))
         if table.num_rows != self.length(i):
@@ -274,20 +362,59 @@ class LeRobotEpisodes:
             out[field] = values
         return out
 
-    def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
-        """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None); decodes only those."""
+    def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None,
+               camera: str | None = None) -> np.ndarray:
+        """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None) of `camera` (the
+        chosen one by default); decodes only those."""
+        camera = camera or self.camera
         n = self.length(i)
         pos = np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64).reshape(-1)
         if len(pos) and (pos.min() < 0 or pos.max() >= n):
             raise IndexError(f"episode {i} has {n} frames; asked for positions {pos.min()}..{pos.max()}")
-        if not self.camera_is_video:
-            images = self.column(i, self.camera)
+        if self.info["features"][camera]["dtype"] != "video":
+            images = self.column(i, camera)
             return np.stack([_decode_image(images[int(p)]) for p in pos])
-        path, start = self._video_file(i, self.camera)
+        path, start = self._video_file(i, camera)
         return self._videos.get(path).frames_at([start + int(p) / self.fps for p in pos])
+
+    def cameras_with_content(self, i: int, positions: Sequence[int] | np.ndarray) -> list[str]:
+        """The other declared cameras whose frames at these positions of episode i are not all black."""
+        found = []
+        for cam in declared_cameras(self.info):
+            if cam == self.camera:
+                continue
+            try:
+                if self.frames(i, positions, camera=cam).max() > 0:
+                    found.append(cam)
+            except (DataError, KeyError, OSError, ValueError):
+                continue
+        return found
+
+    def episode_files(self, i: int) -> list[Path]:
+        """The files episode i is read from (data, and the chosen camera's video): what a rerun watches to
+        retry an episode rejected for a file that was missing or broken."""
+        out = []
+        for get in (lambda: self.data_file(i), lambda: self._video_file(i, self.camera)[0]):
+            try:
+                out.append(get())
+            except (DataError, KeyError, TypeError, IndexError):
+                continue
+        return out if self.camera_is_video else out[:1]
 
     def close(self) -> None:
         self._videos.clear()
+
+
+def _one_level_down(root: Path) -> str:
+    """'; ...: --root X' for the datasets one directory below `root` (a --root one level too high)."""
+    try:
+        found = sorted(p.parent.parent for p in root.glob(f"*/{fmt.INFO}"))
+    except OSError:
+        return ""
+    if not found:
+        return ""
+    shown = ", ".join(f"--root {p}" for p in found[:3]) + (f" ({len(found)} in all)" if len(found) > 3 else "")
+    return f"; one level down {'is a dataset' if len(found) == 1 else 'are datasets'}: {shown}"
 
 
 def _decode_image(value: Any) -> np.ndarray:

@@ -19,6 +19,7 @@ from pathlib import Path
 import av
 import numpy as np
 
+from vlcdata.core import lfs
 from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import commit_file, tmp_path_for
 
@@ -127,7 +128,7 @@ class VideoFile:
             self.container = av.open(str(self.path))
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError, OSError) as exc:
-            raise DataError(f"{self.path.name}: unreadable video ({exc})") from None
+            raise DataError(lfs.pointer_hint(self.path) or f"{self.path.name}: unreadable video ({exc})") from None
         self.stream.thread_type = "SLICE"
         self.stream.codec_context.thread_count = 1
         self.time_base = float(self.stream.time_base)
@@ -165,7 +166,12 @@ class VideoFile:
         j = bisect.bisect_right(self._keys, self._frame)
         if j < len(self._keys) and self._keys[j] <= target:
             return True  # a known keyframe after us, at or before the target
-        return target - self._frame > self._spacing
+        # No keyframe known between here and the target. The frames decoded since the last keyframe had none
+        # either, so the GOP is at least that long: a seek to a target closer than that would land on the
+        # keyframe already passed and decode the same frames again (H.264 as ffmpeg writes it: one keyframe
+        # per 250 frames; seeking every few frames decoded each frame ~7 times over).
+        open_gap = self._frame - self._keys[j - 1] + 1 if j else 0
+        return target - self._frame > max(self._spacing, open_gap)
 
     def frames_at(self, seconds: Sequence[float]) -> np.ndarray:
         """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame)."""
