@@ -129,3 +129,30 @@ def kill_after(proc: subprocess.Popen, seconds: float, poll: float = 0.01) -> bo
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     return True
+
+
+# ---- issue 24 --------------------------------------------------------------------------------------------------
+
+class _Forged:
+    """Pickles as whatever `__reduce__` returns (a test helper: the reduce tuple is the attack)."""
+
+    def __init__(self, reduce):
+        self._reduce = reduce
+
+    def __reduce__(self):
+        return self._reduce
+
+
+def forged_dtype_demo(offset: int = 1 << 40, kind: str = "offset") -> bytes:
+    """A Demo whose RNG keys are a Fortran-ordered array of a `V8` dtype whose BUILD state forges one field: at
+    byte `offset` of each 8-byte item (kind "offset"), or an object field with flags 0 (kind "object").
+    Only allowlisted globals; numpy's dtype `__setstate__` trusts the state, and copying the array to C order
+    then reads (or dereferences) far outside it: the issue's 664-byte segfault."""
+    field = (np.dtype("f8"), offset) if kind == "offset" else (np.dtype("O"), 0)
+    dtype = _Forged((np.dtype, ("V8", False, True), (3, "|", None, ("a",), {"a": field}, 8, 1, 0)))
+    keys = _Forged((np._core.multiarray._reconstruct, (np.ndarray, (0,), b"b"),
+                    (1, (2, 2), dtype, True, b"\x01" * 32)))
+    with fake_rlbench_modules("amsolver") as (Demo, Observation):
+        demo = Demo([Observation(step=i) for i in range(4)], random_seed=("MT19937", keys, 624, 0, 0.0))
+        demo.high_level_instructions = ["Grasp the forged cube."]
+        return pickle.dumps(demo, protocol=2)

@@ -25,6 +25,12 @@ What the allowlist may still be asked to do is bounded too (`vlcdata.core.limits
 - attribute writes: pickle's BUILD sets attributes on whatever object is on its stack. Guarded functions
   and stand-in classes refuse it, so a pickle cannot rewrite `__defaults__` (or anything else) on an
   allowlisted function or class;
+- dtypes: `numpy.dtype` builds a `_DtypeSpec` that only records its description (type code, byte order,
+  fields, subarray); numpy's own dtype `__setstate__` trusts its state, and a forged one (an object field
+  with flags 0, a field at offset 2^40) makes the next copy of the array segfault. Each dtype is rebuilt
+  from the description through numpy's public constructor, which checks it, with object fields refused;
+- loading: the unpickler counts every object it pushes while it runs and stops past `pickle_nodes`, so a
+  60 MB pickle of 30M references to one list is refused after the first million, not after 2.6 GB;
 - shape: the loaded object is walked once, iteratively; more than `pickle_nodes` objects (shared ones
   counted each time they are reached: a 644-byte "billion laughs" of nested lists is 10^9 of them) or
   nesting deeper than `pickle_depth` is refused, so nothing downstream (repr, hashing, JSON) can explode
@@ -154,11 +160,8 @@ def _numpy_attr(module_names: tuple[str, ...], name: str) -> Any:
 
 def _nbytes(shape: Any, dtype: Any) -> int:
     """Bytes an array of this shape and dtype needs; UnsafePickleError for anything but data shapes."""
-    if isinstance(shape, int):
-        shape = (shape,)
-    if not isinstance(shape, (tuple, list)) or not all(isinstance(d, int) and d >= 0 for d in shape):
-        raise UnsafePickleError(f"refused array shape {str(shape)[:60]}")
-    dt = dtype if isinstance(dtype, np.dtype) else np.dtype(dtype)
+    shape = _shape_of(tuple(shape) if isinstance(shape, list) else shape)
+    dt = resolve_dtype(dtype)
     if dt.hasobject:
         raise UnsafePickleError("refused an object array (only numeric arrays are read from low_dim_obs.pkl)")
     n = dt.itemsize
@@ -173,15 +176,104 @@ def _check_alloc(nbytes: int, what: str) -> None:
         raise UnsafePickleError(f"refused {what} of {nbytes} bytes (over the limit pickle_array_bytes={cap})")
 
 
+class _DtypeSpec:
+    """What the pickle's `numpy.dtype(...)` plus BUILD describe; `resolve_dtype` turns it into a real dtype."""
+
+    __slots__ = ("code", "state")
+
+    def __init__(self, code: str) -> None:
+        object.__setattr__(self, "code", code)
+        object.__setattr__(self, "state", None)
+
+    def __setstate__(self, state: Any) -> None:
+        if self.state is not None or not isinstance(state, tuple) or len(state) not in (8, 9):
+            raise UnsafePickleError("refused a dtype state that is not numpy's")
+        object.__setattr__(self, "state", state)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise UnsafePickleError(f"refused setting {name} on a dtype")
+
+    def __reduce__(self) -> Any:
+        raise UnsafePickleError("a pickled dtype description is not picklable")
+
+
+def _make_dtype_spec(obj: Any, *args: Any) -> _DtypeSpec:
+    _check_dtype(obj, *args)
+    return _DtypeSpec(obj)
+
+
+def resolve_dtype(spec: Any, depth: int = 0) -> np.dtype:
+    """A fresh numpy dtype built from a pickled description with numpy's checking constructor; object fields,
+    inconsistent sizes and anything else numpy's own pickles never hold are refused (UnsafePickleError)."""
+    if depth > 8:
+        raise UnsafePickleError("refused a dtype nested deeper than 8 levels")
+    if isinstance(spec, np.dtype):  # one rebuilt here already (a pickle cannot make others)
+        return spec
+    if isinstance(spec, str):
+        _check_dtype(spec)
+        spec = _DtypeSpec(spec)
+    if not isinstance(spec, _DtypeSpec):
+        raise UnsafePickleError(f"refused {type(spec).__name__} where a dtype belongs")
+    try:
+        base = np.dtype(spec.code)
+    except (TypeError, ValueError):
+        raise UnsafePickleError(f"refused dtype {spec.code[:40]!r}") from None
+    if base.hasobject:
+        raise UnsafePickleError("refused an object array (only numeric arrays are read from low_dim_obs.pkl)")
+    if base.names is not None or base.subdtype is not None:
+        raise UnsafePickleError(f"refused dtype {spec.code[:40]!r} (only plain type codes are rebuilt)")
+    if spec.state is None:
+        return base
+    _, order, sub, names, fields, elsize, _align, _flags = spec.state[:8]
+    if not isinstance(elsize, int) or not -1 <= elsize <= limits.current().pickle_array_bytes:
+        raise UnsafePickleError("refused a dtype with a nonsense item size")
+    try:
+        if sub is not None:
+            if not isinstance(sub, tuple) or len(sub) != 2:
+                raise UnsafePickleError("refused a subarray dtype that is not numpy's")
+            inner = resolve_dtype(sub[0], depth + 1)
+            dt = np.dtype((inner, _shape_of(sub[1])))
+        elif names is not None:
+            if not isinstance(names, tuple) or not isinstance(fields, dict) or len(names) > 1024 \
+                    or set(names) != set(fields) or not all(isinstance(n, str) for n in names):
+                raise UnsafePickleError("refused a structured dtype whose fields are not numpy's")
+            formats, offsets = [], []
+            for n in names:
+                f = fields[n]
+                if not isinstance(f, tuple) or len(f) not in (2, 3) or not isinstance(f[1], int) \
+                        or isinstance(f[1], bool):
+                    raise UnsafePickleError(f"refused dtype field {n[:20]!r}")
+                formats.append(resolve_dtype(f[0], depth + 1))
+                offsets.append(f[1])
+            dt = np.dtype({"names": list(names), "formats": formats, "offsets": offsets, "itemsize": elsize})
+        else:
+            dt = base.newbyteorder(order) if order in ("<", ">") and base.byteorder != "|" else base
+    except (TypeError, ValueError) as exc:  # numpy's constructor refused the description (overlap, offset...)
+        raise UnsafePickleError(f"refused dtype ({str(exc)[:80]})") from None
+    if dt.hasobject:
+        raise UnsafePickleError("refused an object array (a dtype with object fields; only numeric data is read)")
+    if elsize not in (-1, dt.itemsize) and sub is None:
+        raise UnsafePickleError(f"refused dtype {spec.code[:40]!r} of item size {elsize}, not {dt.itemsize}")
+    return dt
+
+
+def _shape_of(shape: Any) -> tuple[int, ...]:
+    if isinstance(shape, int):
+        shape = (shape,)
+    if not isinstance(shape, tuple) or len(shape) > 32 or \
+            not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
+        raise UnsafePickleError(f"refused array shape {str(shape)[:60]}")
+    return shape
+
+
 class _PickledArray(np.ndarray):
     """What `_reconstruct` builds: an ndarray whose pickled state is checked before numpy applies it."""
 
     def __setstate__(self, state: Any) -> None:
         if not isinstance(state, tuple) or len(state) not in (4, 5):
             raise UnsafePickleError("refused array state that is not numpy's")
-        shape, dtype, data = state[-4], state[-3], state[-1]
-        if not isinstance(dtype, np.dtype):
-            raise UnsafePickleError("refused array state without a dtype")
+        shape, dtype, data = state[-4], resolve_dtype(state[-3]), state[-1]
+        state = (*state[:-3], dtype, *state[-2:])
         nbytes = _nbytes(shape, dtype)
         _check_alloc(nbytes, "an array")
         if not isinstance(data, (bytes, bytearray, str)) or len(data) != nbytes:
@@ -224,20 +316,24 @@ def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
     """numpy's `_reconstruct(ndarray, shape, dtype)`, bounded, building a `_PickledArray`."""
     if subtype is not _NDARRAY_MARKER:
         raise UnsafePickleError("refused _reconstruct of anything but numpy.ndarray")
+    dtype = resolve_dtype(dtype.decode("latin1") if isinstance(dtype, bytes) else dtype)
     _check_alloc(_nbytes(shape, dtype), "an array")
     return np.ndarray.__new__(_PickledArray, shape, dtype)
 
 
-def _check_scalar(dtype: Any, data: Any = None) -> None:
-    if not isinstance(dtype, np.dtype) or dtype.hasobject or not isinstance(data, (bytes, str)) \
-            or len(data) != dtype.itemsize:
+def _scalar(dtype: Any, data: Any = None) -> Any:
+    dt = resolve_dtype(dtype)
+    if dt.hasobject or not isinstance(data, (bytes, str)) or len(data) != dt.itemsize:
         raise UnsafePickleError("refused a numpy scalar that is not plain numeric data")
+    return _numpy_attr(("numpy._core.multiarray", "numpy.core.multiarray"), "scalar")(dt, data)
 
 
-def _check_frombuffer(buf: Any, dtype: Any, shape: Any, order: Any = "C") -> None:
-    if not isinstance(buf, (bytes, bytearray, memoryview)):
+def _frombuffer(buf: Any, dtype: Any, shape: Any, order: Any = "C") -> Any:
+    if not isinstance(buf, (bytes, bytearray, memoryview)) or order not in ("C", "F"):
         raise UnsafePickleError("refused _frombuffer without a byte buffer")
-    _nbytes(shape, dtype)
+    dt = resolve_dtype(dtype)
+    _check_alloc(_nbytes(shape, dt), "an array")
+    return _numpy_attr(("numpy._core.numeric", "numpy.core.numeric"), "_frombuffer")(buf, dt, shape, order)
 
 
 def _check_dtype(obj: Any, *args: Any) -> None:
@@ -286,15 +382,16 @@ def _build_allowlist() -> dict[tuple[str, str], Any]:
     allowed[("pyrep.const", "RenderMode")] = RenderMode
     multiarray = ("numpy._core.multiarray", "numpy.core.multiarray")
     numeric = ("numpy._core.numeric", "numpy.core.numeric")
-    scalar = _Guarded("numpy scalar", _numpy_attr(multiarray, "scalar"), _check_scalar)
-    frombuffer = _Guarded("numpy _frombuffer", _numpy_attr(numeric, "_frombuffer"), _check_frombuffer)
+    _numpy_attr(multiarray, "scalar"), _numpy_attr(numeric, "_frombuffer")  # this numpy has both
+    scalar = _Guarded("numpy scalar", _scalar)
+    frombuffer = _Guarded("numpy _frombuffer", _frombuffer)
     reconstruct = _Guarded("numpy _reconstruct", _reconstruct)
     for spelling in ("numpy._core", "numpy.core"):
         allowed[(f"{spelling}.multiarray", "_reconstruct")] = reconstruct
         allowed[(f"{spelling}.multiarray", "scalar")] = scalar
         allowed[(f"{spelling}.numeric", "_frombuffer")] = frombuffer
     allowed[("numpy", "ndarray")] = _NDARRAY_MARKER
-    allowed[("numpy", "dtype")] = _Guarded("numpy.dtype", np.dtype, _check_dtype)
+    allowed[("numpy", "dtype")] = _Guarded("numpy.dtype", _make_dtype_spec)
     allowed[("builtins", "set")] = _Guarded("set", set, _check_iterable)
     allowed[("builtins", "frozenset")] = _Guarded("frozenset", frozenset, _check_iterable)
     allowed[("builtins", "bytearray")] = _Guarded("bytearray", bytearray, _check_bytearray)
@@ -312,7 +409,8 @@ def _build_allowlist() -> dict[tuple[str, str], Any]:
 
 
 _ALLOWED = _build_allowlist()
-_LEAVES = (str, bytes, bytearray, int, float, complex, bool, type(None), np.ndarray, np.generic, np.dtype)
+_LEAVES = (str, bytes, bytearray, int, float, complex, bool, type(None), np.ndarray, np.generic, np.dtype,
+           _DtypeSpec)
 
 
 def check_shape(obj: Any) -> None:
@@ -365,8 +463,38 @@ def _leaf_count(node: Any) -> int:
     return sum(1 for k in _children(node) if isinstance(k, _LEAVES))
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """Unpickler that resolves only allowlisted globals (see module docstring)."""
+# opcodes that push no new object (framing, marks, memo writes, and filling containers already counted)
+_NO_PUSH = {"PROTO", "FRAME", "STOP", "POP", "POP_MARK", "MARK", "PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE",
+            "APPEND", "APPENDS", "SETITEM", "SETITEMS", "ADDITEMS", "BUILD"}
+
+
+def _counting(op: Any) -> Any:
+    def run(self: RestrictedUnpickler) -> None:
+        self.pushed += 1
+        if self.pushed > self.max_pushed:
+            raise UnsafePickleError(f"refused a pickle of more than {self.max_pushed} objects while loading "
+                                    "(limit pickle_nodes; shared objects count once per reference)")
+        op(self)
+    return run
+
+
+def _counting_dispatch() -> dict[int, Any]:
+    import pickletools
+
+    no_push = {op.code.encode("latin1")[0] for op in pickletools.opcodes if op.name in _NO_PUSH}
+    return {code: fn if code in no_push else _counting(fn) for code, fn in pickle._Unpickler.dispatch.items()}
+
+
+class RestrictedUnpickler(pickle._Unpickler):
+    """Unpickler that resolves only allowlisted globals (see module docstring). It is pickle's Python
+    implementation, so every pushed object is counted as it is made (real demos push a few thousand)."""
+
+    dispatch = _counting_dispatch()
+
+    def __init__(self, file: Any) -> None:
+        super().__init__(file)
+        self.pushed = 0
+        self.max_pushed = limits.current().pickle_nodes
 
     def find_class(self, module: str, name: str) -> Any:
         try:
