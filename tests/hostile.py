@@ -156,3 +156,24 @@ def forged_dtype_demo(offset: int = 1 << 40, kind: str = "offset") -> bytes:
         demo = Demo([Observation(step=i) for i in range(4)], random_seed=("MT19937", keys, 624, 0, 0.0))
         demo.high_level_instructions = ["Grasp the forged cube."]
         return pickle.dumps(demo, protocol=2)
+
+
+def _crc32c(data: bytes) -> int:
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0x82F63B78 if crc & 1 else 0)
+    return crc ^ 0xFFFFFFFF
+
+
+def _masked_crc(data: bytes) -> int:
+    crc = _crc32c(data)
+    return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def tfrecord_claiming(length: int = 1 << 40, pad: int = 60) -> bytes:
+    """A TFRecord file of one record whose length header claims `length` bytes, with a valid header CRC (76
+    bytes at the default): TensorFlow allocates the claimed size before reading it."""
+    head = length.to_bytes(8, "little")
+    return head + _masked_crc(head).to_bytes(4, "little") + b"\x00" * pad + b"\x00" * 4

@@ -31,6 +31,7 @@ class Limits:
     json_bytes: int = 256 * MiB  # one JSON document (KEY.json, manifest, run.json, done record)
     json_depth: int = 64  # nesting of a JSON document
     json_number_digits: int = 100  # characters of one JSON number
+    record_bytes: int = 1 << 30  # one TFRecord record (one Open X episode; real ones are a few MB to ~100 MB)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -18,6 +18,7 @@ from vlcdata.pipeline.units import UnitWriter, WorkUnit
 from vlcdata.sources.openx.builders import FoundDataset, import_tf, open_builder
 from vlcdata.sources.openx.catalog import DatasetSpec
 from vlcdata.sources.openx.episodes import SOURCE, episode_from_features, parse_spec, step_vectors
+from vlcdata.sources.openx.records import good_records
 
 
 @dataclass(frozen=True)
@@ -109,12 +110,16 @@ class OpenXSource:
         spec = parse_spec(builder, p)
         image_path = f"steps/observation/{p['image_key']}"
         stem = p["file"].rsplit("/", 1)[-1]
-        records = iter(_record_dataset(tf, p["file"]))
+        framing = good_records(p["file"])  # TensorFlow trusts length headers: check them first
+        records = iter(_record_dataset(tf, p["file"]).take(framing.records))
         i = 0
         while True:
             try:
                 raw = next(records)
             except StopIteration:
+                if framing.problem:
+                    writer.reject(f"{p['dataset']}/{stem}#{i}+", f"{framing.problem}; rest of file skipped",
+                                  dataset=p["dataset"])
                 break
             except tf.errors.OpError as exc:  # truncated or corrupt record: the rest of the file is unreadable
                 writer.reject(f"{p['dataset']}/{stem}#{i}+",
