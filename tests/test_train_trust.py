@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from vlcdata.core import sampling
 from vlcmodel.checkpoint import build_critic, save_critic
 from vlcmodel.cli import app
-from vlcmodel.rundir import RunLock, checkpoint_dirs
+from vlcmodel.rundir import RUN_MARKER, RunLock, checkpoint_dirs
 from vlcmodel.score import read_video_frames
 
 
@@ -72,6 +72,7 @@ def test_a_literal_shard_path_that_does_not_exist_is_one_line(tmp_path):
 def test_a_second_trainer_on_the_same_out_is_refused(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
+    (out / RUN_MARKER).write_text('{"tool": "vlcmodel"}')  # a trainer holding the lock wrote its marker first
     held = RunLock(out)
     try:
         res = CliRunner().invoke(app, ["train", "--out", str(out), "--shards", str(tmp_path / "x.tar"), "-q"])

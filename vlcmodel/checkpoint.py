@@ -77,10 +77,36 @@ def _quiet_hf() -> None:
     hf_logging.disable_progress_bar()
 
 
+REMOTE_CODE_FILES = ("config.json", "tokenizer_config.json", "preprocessor_config.json", "processor_config.json")
+
+
+def refuse_remote_code(path: Path | str) -> None:
+    """UserError when a local model/tokenizer directory asks transformers to import its own Python (`auto_map`):
+    a checkpoint is data, and with `trust_remote_code` unset transformers would ask "run the custom code?" on a
+    terminal, where one "y" imports a file from the checkpoint. Hub ids are loaded with trust_remote_code=False."""
+
+    root = Path(path)
+    if not root.is_dir():
+        return
+    for name in REMOTE_CODE_FILES:
+        f = root / name
+        if not f.is_file():
+            continue
+        try:
+            doc = safejson.load_file(f)
+        except DataError as exc:
+            raise UserError(f"{f}: unreadable ({exc})") from None
+        if isinstance(doc, dict) and ("auto_map" in doc or (isinstance(doc.get("tokenizer_class"), str)
+                                                            and "." in doc["tokenizer_class"])):
+            raise UserError(f"{f} asks to run custom code from the checkpoint (auto_map); vlcmodel never runs "
+                            "code shipped with a model: remove auto_map or use another checkpoint")
+
+
 def _auto_tokenizer(path: Path | str) -> Any:
     from transformers import AutoTokenizer
 
-    return AutoTokenizer.from_pretrained(str(path))
+    refuse_remote_code(path)
+    return AutoTokenizer.from_pretrained(str(path), trust_remote_code=False)
 
 
 def _clip_text_config(tokenizer: Any, embed_dim: int, max_len: int, **sizes: Any) -> dict[str, Any]:
@@ -170,15 +196,18 @@ def _without_pooler(make: Any) -> torch.nn.Module:
 def _load_hf_tower(tower_dir: Path, embed_dim: int) -> HFTextTower:
     from transformers import AutoModel
 
-    return HFTextTower(_without_pooler(lambda **kw: AutoModel.from_pretrained(str(tower_dir), **kw)), embed_dim)
+    refuse_remote_code(tower_dir)
+    return HFTextTower(_without_pooler(lambda **kw: AutoModel.from_pretrained(str(tower_dir), trust_remote_code=False,
+                                                                              **kw)), embed_dim)
 
 
 def _build_pretrained(clip: str, tower_dir: Path | None, text_tower: str | None,
                       overrides: dict[str, Any]) -> VideoLanguageCritic:
     from transformers import AutoConfig, CLIPConfig, CLIPTextModelWithProjection, CLIPVisionModelWithProjection
 
+    refuse_remote_code(clip)
     try:
-        full = AutoConfig.from_pretrained(clip)
+        full = AutoConfig.from_pretrained(clip, trust_remote_code=False)
         kw: dict[str, Any] = {}
         if isinstance(full, CLIPConfig):  # sub-configs may not carry the shared projection width
             vcfg, tcfg = full.vision_config, full.text_config

@@ -6,6 +6,7 @@ Layout:
   metrics.jsonl              one line per logged step and per validation
   keys-rankR.txt             (--log-keys) the training samples each rank read, in order
   .lock                      held (flock) by the one trainer writing this run (rank 0 under DDP)
+  .vlcmodel-run.json         the trainer's marker: only an empty directory or one carrying it is written into
 Nothing is pickled: tensors go to safetensors, everything else to JSON.
 
 Crash safety: a checkpoint and best/ are filled in a temporary directory, fsynced (files and directories) and
@@ -34,6 +35,7 @@ from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import OLD_MARK, atomic_write_bytes, cleanup_tmp, fsync_dir, make_dirs, staged_dir
 from vlcdata.core.lock import DirLock
+from vlcdata.core.owned import claim_dir
 from vlcmodel.checkpoint import load_critic, write_critic_files
 from vlcmodel.model import VideoLanguageCritic
 from vlcmodel.optim import optimizer_tensors
@@ -43,6 +45,7 @@ STATE_FILE = "trainer_state.json"
 OPT_FILE = "optimizer.safetensors"
 METRICS_FILE = "metrics.jsonl"
 LOCK_FILE = ".lock"
+RUN_MARKER = ".vlcmodel-run.json"
 
 
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
@@ -57,6 +60,11 @@ def writing(what: Path) -> Iterator[None]:
     except OSError as exc:
         hint = "free space and rerun with --resume" if exc.errno in DISK_FULL else "fix it and rerun with --resume"
         raise DataError(f"cannot write {exc.filename or what} ({exc.strerror or exc}); {hint}") from None
+    except Exception as exc:  # safetensors reports a failed write (ENOSPC included) as its own SafetensorError
+        if type(exc).__name__ != "SafetensorError":
+            raise
+        raise DataError(f"cannot write {what} ({str(exc).splitlines()[0][:200]}); free space or fix it and rerun "
+                        "with --resume") from None
 
 
 class RunLock(DirLock):
@@ -67,7 +75,9 @@ class RunLock(DirLock):
 
 
 def open_run(out: Path) -> RunLock:
-    """Create OUT, lock it, and remove the temporaries crashed runs left in it (only names we make)."""
+    """Create OUT (or reopen one carrying our marker: any other non-empty directory is refused, the data
+    commands' rule), lock it, and remove the temporaries crashed runs left in it (only names we make)."""
+    claim_dir(out, RUN_MARKER, "vlcmodel", "training run")
     try:
         make_dirs(out)
         lock = RunLock(out)

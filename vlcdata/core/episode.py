@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import math
 import re
 import typing
 from dataclasses import dataclass, field, fields
@@ -11,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from vlcdata.core import limits
 from vlcdata.core.errors import DataError
 
 _KEY_BAD = re.compile(r"[^A-Za-z0-9_\-]+")
@@ -38,6 +40,25 @@ def check_name(value: object, what: str, pattern: re.Pattern[str] = SAFE_SPLIT) 
         shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
         raise InvalidEpisode(f"{what} {shown} is not a safe name (allowed: {pattern.pattern})")
     return value
+
+
+MAX_STEPS = 10_000_000  # steps of one episode (a day of control at 100 Hz)
+MAX_FPS = 1000.0  # control or camera rate; 0 means unknown
+
+
+def check_text(value: Any, what: str, max_bytes: int) -> None:
+    """InvalidEpisode unless `value` is text that can be written: a str of valid Unicode (no lone surrogate,
+    which no encoder accepts later) of at most `max_bytes` UTF-8 bytes (limit caption_bytes)."""
+    if not isinstance(value, str):
+        raise InvalidEpisode(f"{what} is {type(value).__name__}, not text")
+    if len(value) > max_bytes:
+        raise InvalidEpisode(f"{what} of {len(value)} characters, over the limit caption_bytes={max_bytes}")
+    try:
+        n = len(value.encode("utf-8"))
+    except UnicodeEncodeError:
+        raise InvalidEpisode(f"{what} is not valid Unicode text (a lone surrogate)") from None
+    if n > max_bytes:
+        raise InvalidEpisode(f"{what} of {n} bytes, over the limit caption_bytes={max_bytes}")
 
 
 @dataclass
@@ -82,8 +103,21 @@ class Episode:
             raise InvalidEpisode(f"{self.key}: no frames")
         if len(self.frame_steps) != len(f):
             raise InvalidEpisode(f"{self.key}: {len(self.frame_steps)} frame_steps for {len(f)} frames")
-        if self.caption is not None and not self.caption.strip():
-            raise InvalidEpisode(f"{self.key}: empty caption (use None for a failure)")
+        if self.caption is not None:
+            check_text(self.caption, f"{self.key}: caption", limits.current().caption_bytes)
+            if not self.caption.strip():
+                raise InvalidEpisode(f"{self.key}: empty caption (use None for a failure)")
+        for name in ("task", "source", "dataset", "embodiment", "camera"):
+            check_text(getattr(self, name), f"{self.key}: {name}", limits.current().caption_bytes)
+        if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, (int, np.integer)) \
+                or not len(f) <= self.num_steps <= MAX_STEPS:
+            raise InvalidEpisode(f"{self.key}: num_steps {self.num_steps!r} is not a step count of at least its "
+                                 f"{len(f)} frames (and at most {MAX_STEPS})")
+        if any(not 0 <= s < self.num_steps for s in self.frame_steps):
+            raise InvalidEpisode(f"{self.key}: frame_steps outside 0..num_steps-1")
+        if not isinstance(self.fps, (int, float, np.number)) or not math.isfinite(self.fps) \
+                or not 0 <= self.fps <= MAX_FPS:
+            raise InvalidEpisode(f"{self.key}: fps {self.fps!r} is not a frame rate in 0..{MAX_FPS:g} (0: unknown)")
         for name in VECTOR_FIELDS:
             value = getattr(self, name)
             if value is not None and len(value) != len(f):

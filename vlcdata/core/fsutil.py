@@ -199,6 +199,21 @@ def checked_path(root: Path, rel: str) -> Path:
     return path
 
 
+def inside(root: Path | str, path: Path | str) -> bool:
+    """Whether `path`, every symlink on the way resolved, lies inside `root` (resolved too): what a reader of
+    a dataset checks before opening a file, so a symlink in the data never reads a file outside --root."""
+    real_root = os.path.realpath(root)
+    return os.path.commonpath([real_root, os.path.realpath(path)]) == real_root
+
+
+def check_inside(root: Path | str, path: Path | str, what: str = "--root") -> None:
+    """DataError when `path` leads outside `root` (a symlink in the data, see `inside`)."""
+    if not inside(root, path):
+        from vlcdata.core.errors import DataError
+
+        raise DataError(f"{Path(path).name} is a symlink leading outside {what}; refused")
+
+
 def is_our_temporary(path: Path) -> bool:
     """A name only this project's writers make: a `.tmp-PID-NAME` file or a staged/replaced directory."""
     name = Path(path).name

@@ -8,13 +8,25 @@ existed); a field the record does not know, or a value of the wrong type, is a p
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Callable
 from functools import cache
 from typing import Any
 
-from vlcdata.core.episode import FRAME_SHAPE_FIELDS, SAFE_KEY, SAFE_SPLIT, Episode, metadata_schema
+from vlcdata.core import limits
+from vlcdata.core.episode import (
+    FRAME_SHAPE_FIELDS,
+    MAX_FPS,
+    MAX_STEPS,
+    SAFE_KEY,
+    SAFE_SPLIT,
+    Episode,
+    InvalidEpisode,
+    check_text,
+    metadata_schema,
+)
 
 Check = Callable[[Any], "bool | None"]
 
@@ -108,4 +120,19 @@ def metadata_problems(meta: Any) -> list[str]:
         problems.append("num_frames, height and width must be >= 1")
     if meta["caption"] is not None and not meta["caption"].strip():
         problems.append("empty caption (a failure has caption null)")
+    cap = limits.current().caption_bytes
+    for name in ("caption", "task", "source", "dataset", "embodiment", "camera"):
+        if meta.get(name) is not None:
+            try:
+                check_text(meta[name], name, cap)
+            except InvalidEpisode as exc:
+                problems.append(str(exc))
+    steps = meta["num_steps"]
+    if not len(meta["frame_steps"]) <= steps <= MAX_STEPS:
+        problems.append(f"num_steps {steps} is not a step count of at least its frames (and at most {MAX_STEPS})")
+    elif any(not 0 <= s < steps for s in meta["frame_steps"]):
+        problems.append("frame_steps outside 0..num_steps-1")
+    fps = meta["fps"]
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 <= fps <= MAX_FPS):
+        problems.append(f"fps {fps!r} is not a frame rate in 0..{MAX_FPS:g} (0: unknown)")
     return problems

@@ -12,7 +12,6 @@ and every path rendered from it must stay under the dataset root (no absolute pa
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass
@@ -23,7 +22,9 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from vlcdata.core import limits, safejson
 from vlcdata.core.errors import DataError, UserError
+from vlcdata.formats.lerobot import guard
 from vlcdata.formats.lerobot import layout as fmt
 
 V2_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -51,9 +52,9 @@ def read_json(path: Path) -> Any:
     if not text.strip():
         raise UserError(f"{path}: empty file (not JSON)")
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        return safejson.loads(text, str(path))  # bounded: depth, number length, size (untrusted metadata)
+    except DataError as exc:
+        raise UserError(str(exc)) from None
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -67,9 +68,11 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise UserError(f"{path} line {n}: not valid JSON ({exc.msg})") from None
+            row = safejson.loads(line, f"{path} line {n}")
+        except DataError as exc:
+            raise UserError(str(exc)) from None
+        if len(rows) >= limits.current().episodes_listed:
+            raise UserError(f"{path}: more than {len(rows)} lines, over the limit episodes_listed")
         if not isinstance(row, dict):
             raise UserError(f"{path} line {n}: not a JSON object")
         rows.append(row)
@@ -205,7 +208,15 @@ def load_episodes_v3(root: Path) -> list[dict[str, Any]]:
     if not paths:
         raise UserError(f"{root}: no {fmt.EPISODES_DIR}/chunk-*/file-*.parquet")
     rows: list[dict[str, Any]] = []
+    listed = 0
     for p in paths:
+        try:
+            listed += guard.parquet_rows(p)  # footer only: a 46 kB file can declare 10^7 rows
+        except DataError as exc:
+            raise UserError(str(exc)) from None
+        if listed > limits.current().episodes_listed:
+            raise UserError(f"{root}: episodes parquet files list {listed} episodes, over the limit episodes_listed="
+                            f"{limits.current().episodes_listed}")
         try:
             schema = pq.read_schema(p)
             cols = [c for c in schema.names if not c.startswith("stats/")]

@@ -21,7 +21,6 @@ task lists may hold annotations beside the instruction ("valid"); `splits` may n
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,9 +31,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
-from vlcdata.core import limits
+from vlcdata.core import limits, safejson
 from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
+from vlcdata.formats.lerobot import guard
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot import metadata as meta_io
 from vlcdata.formats.lerobot.video import VideoCache
@@ -172,7 +172,7 @@ class LeRobotEpisodes:
                 "task": row["vlc/task"], "frame_steps": list(row["vlc/frame_steps"]),
                 "num_steps": int(row["vlc/num_steps"]), "fps": float(row["vlc/source_fps"]),
                 "embodiment": row["vlc/embodiment"], "camera": row["vlc/camera"], "group": row["vlc/group"],
-                "extra": json.loads(row["vlc/extra"] or "{}"), "num_frames": self.length(i),
+                "extra": safejson.loads(row["vlc/extra"] or "{}", "vlc/extra"), "num_frames": self.length(i),
                 "height": int(h), "width": int(w),
             }
         tasks = self.tasks(i)
@@ -222,6 +222,8 @@ class LeRobotEpisodes:
         path = self.data_file(i)
         if not path.is_file():
             raise DataError(f"{path}: data file missing")
+        guard.check_file(self.root, path)
+        guard.parquet_rows(path, None if self.v3 else self.length(i), "frames")  # footer only, before reading
         try:
             names = pq.read_schema(path).names
             absent = [c for c in columns if c not in names]
@@ -284,7 +286,11 @@ class LeRobotEpisodes:
             images = self.column(i, self.camera)
             return np.stack([_decode_image(images[int(p)]) for p in pos])
         path, start = self._video_file(i, self.camera)
-        return self._videos.get(path).frames_at([start + int(p) / self.fps for p in pos])
+        video = self._videos.get(guard.check_file(self.root, path))
+        ctx = video.stream.codec_context
+        guard.check_video_size(path.name, int(ctx.width), int(ctx.height),
+                               tuple(self.info["features"][self.camera]["shape"][:2]))
+        return video.frames_at([start + int(p) / self.fps for p in pos])
 
     def close(self) -> None:
         self._videos.clear()

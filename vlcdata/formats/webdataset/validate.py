@@ -9,11 +9,13 @@ the shards: no file the manifest does not list (a stray `{split}-*.tar` would be
 
 from __future__ import annotations
 
+import io
 import re
 import tarfile
 from pathlib import Path
 from typing import Any
 
+from PIL import Image
 from tqdm import tqdm
 
 from vlcdata.core import limits
@@ -21,7 +23,7 @@ from vlcdata.core.episode import MAX_KEY
 from vlcdata.core.errors import DataError
 from vlcdata.core.schema import metadata_problems
 from vlcdata.formats.base import file_problems, unlisted_files
-from vlcdata.formats.webdataset.reader import iter_tar_samples, parse_sample
+from vlcdata.formats.webdataset.reader import TarEpisode, iter_tar_samples, parse_sample
 
 _MEMBER = re.compile(rf"^[A-Za-z0-9_\-]{{1,{MAX_KEY}}}\.(json|f\d{{3,}}\.jpg)$")
 
@@ -47,6 +49,38 @@ def _member_problems(path: Path) -> list[str]:
     except (tarfile.TarError, EOFError, OSError) as exc:
         return [f"{path.name}: unreadable tar ({exc})"]
     return problems
+
+
+def _header_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a JPEG's header, nothing decoded; None when PIL cannot read the header."""
+    try:
+        with Image.open(io.BytesIO(data), formats=("JPEG",)) as im:
+            return im.size[1], im.size[0]
+    except Exception:  # PIL raises many types for bad data; decoding then says what is wrong
+        return None
+
+
+def _frame_problems(ep: TarEpisode, name: str, size: tuple[int, int] | None) -> list[str]:
+    """Every frame's header size against the manifest first (a 4096x4096 frame is refused unread), then each
+    frame decoded on its own, never the episode at once: peak memory is one frame."""
+    if size is not None:
+        for i, data in enumerate(ep.encoded_frames):
+            got = _header_size(data)
+            if got is not None and got != size:
+                return [f"{name}: frame {i} is {got[1]}x{got[0]}, manifest says {size[1]}x{size[0]}"]
+    lit = False
+    first: tuple[int, ...] | None = None
+    for i in range(ep.num_frames):
+        try:
+            frame = ep.frames([i])[0]
+        except DataError as exc:
+            return [str(exc)]
+        first = first or frame.shape
+        if frame.shape != first:
+            return [f"{name}: frame {i} is {frame.shape[1]}x{frame.shape[0]}, frame 0 is {first[1]}x{first[0]}: "
+                    "frames of one episode must share one size"]
+        lit = lit or bool(frame.max())
+    return [] if lit else [f"{name}: all-black frames"]
 
 
 def _check_shard(path: Path, expected: dict[str, Any], frames_info: dict[str, Any],
@@ -86,16 +120,7 @@ def _check_shard(path: Path, expected: dict[str, Any], frames_info: dict[str, An
             if not sized:
                 problems.append(f"{name}: metadata says {meta['width']}x{meta['height']}, manifest says "
                                 f"{size[1]}x{size[0]}")
-            try:
-                frames = ep.frames()
-            except DataError as exc:
-                problems.append(str(exc))
-                continue
-            if sized and all(size) and frames.shape[1:3] != size:
-                problems.append(f"{name}: frames are {frames.shape[2]}x{frames.shape[1]}, manifest says "
-                                f"{size[1]}x{size[0]}")
-            if frames.max() == 0:
-                problems.append(f"{name}: all-black frames")
+            problems.extend(_frame_problems(ep, name, size if sized and all(size) else None))
     except DataError as exc:
         return [*problems, str(exc)]
     if n != expected["episodes"]:

@@ -11,9 +11,11 @@ import importlib.util
 import os
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
-from vlcdata.core.errors import UserError
+from vlcdata.core import limits, safejson
+from vlcdata.core.errors import DataError, UserError
 
 EXTRA_HINT = "Open X ingest needs TensorFlow and tensorflow-datasets: pip install '.[openx]'"
 
@@ -63,10 +65,44 @@ def import_tf() -> tuple[Any, Any]:
     return tf, tfds
 
 
+def check_metadata(builder_dir: str) -> None:
+    """dataset_info.json and features.json are data: read them with the bounded JSON reader first (deep
+    nesting, 5000-digit numbers), and count the shards they list against `shards_listed`, before TFDS
+    parses them (20 MB listing 2M shards plans for minutes). UserError, one line, naming the file."""
+    if "://" in builder_dir:  # remote: TFDS reads them through gfile (the bounds apply to local copies)
+        return
+    cap = limits.current().shards_listed
+    for name in ("dataset_info.json", "features.json"):
+        path = os.path.join(builder_dir, name)
+        if not os.path.isfile(path):
+            continue
+        try:
+            doc = safejson.load_file(Path(path))
+        except DataError as exc:
+            raise UserError(str(exc)) from None
+        if not isinstance(doc, dict):
+            raise UserError(f"{path}: not a JSON object")
+        if name == "dataset_info.json":
+            splits = doc.get("splits") or []
+            shards = sum(len(s.get("shardLengths") or []) for s in splits if isinstance(s, dict)) \
+                if isinstance(splits, list) else 0
+            if shards > cap:
+                raise UserError(f"{path} lists {shards} shards, over the limit shards_listed={cap}")
+
+
 @lru_cache(maxsize=64)
 def open_builder(builder_dir: str) -> Any:
-    """The TFDS builder of one prepared dataset version directory (cached per process)."""
-    return import_tfds().builder_from_directory(builder_dir)
+    """The TFDS builder of one prepared dataset version directory (cached per process); its metadata is
+    checked first (`check_metadata`), and anything TFDS cannot make of it is one UserError line."""
+    check_metadata(builder_dir)
+    tfds = import_tfds()
+    try:
+        return tfds.builder_from_directory(builder_dir)
+    except UserError:
+        raise
+    except Exception as exc:  # TFDS raises many types for bad metadata (unknown pythonClassName, ...)
+        raise UserError(f"{builder_dir}: unreadable TFDS metadata ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None
 
 
 def _join(base: str, *parts: str) -> str:

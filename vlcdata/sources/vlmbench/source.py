@@ -39,6 +39,7 @@ from vlcdata.core import limits
 from vlcdata.core.episode import Episode, make_key
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.frames import to_square
+from vlcdata.core.fsutil import check_inside
 from vlcdata.core.sampling import storage_indices
 from vlcdata.pipeline.units import UnitWriter, WorkUnit
 from vlcdata.sources.vlmbench.safe_pickle import Demo, load_demo
@@ -215,13 +216,19 @@ class EpisodeRef:
         return make_key(SOURCE, self.task, self.layout_split, f"variation{self.variation}")
 
 
-def read_episode(ref: EpisodeRef, *, camera: str, frames: int, resolution: int) -> Episode:
-    """One VLMbench episode as an Episode (DataError on anything wrong with it)."""
+def read_episode(ref: EpisodeRef, *, camera: str, frames: int, resolution: int, root: Path | None = None) -> Episode:
+    """One VLMbench episode as an Episode (DataError on anything wrong with it, and on any file that a
+    symlink leads outside `root`)."""
     pkl = ref.path / LOW_DIM_PICKLE
     if not pkl.is_file():
         raise DataError(f"missing {LOW_DIM_PICKLE}")
+    if root is not None:
+        check_inside(root, pkl)
     demo = load_demo(pkl)
     files = frame_files(ref.path / f"{camera}_rgb")
+    if root is not None:
+        for f in files:
+            check_inside(root, f)
     num_steps = len(files)
     if len(demo) and len(demo) != num_steps:
         raise DataError(f"{camera}_rgb/ has {num_steps} frames but {LOW_DIM_PICKLE} has {len(demo)} observations")
@@ -274,8 +281,13 @@ class VLMbenchSource:
             ref = EpisodeRef(path=path, kind=kind, number=number, split=p["split"], layout_split=p["layout_split"],
                              task=p["task"], variation=p["variation"])
             try:
-                episode = read_episode(ref, camera=p["camera"], frames=p["frames"], resolution=p["resolution"])
+                episode = read_episode(ref, camera=p["camera"], frames=p["frames"], resolution=p["resolution"],
+                                       root=root)
             except DataError as exc:
                 writer.reject(str(path.relative_to(root)), str(exc))
+                continue
+            except Exception as exc:  # anything else from third-party decoding costs this episode, not the unit
+                writer.reject(str(path.relative_to(root)), f"unreadable episode ({type(exc).__name__}: "
+                              f"{str(exc)[:200]})")
                 continue
             writer.add(episode)
