@@ -177,3 +177,49 @@ def tfrecord_claiming(length: int = 1 << 40, pad: int = 60) -> bytes:
     bytes at the default): TensorFlow allocates the claimed size before reading it."""
     head = length.to_bytes(8, "little")
     return head + _masked_crc(head).to_bytes(4, "little") + b"\x00" * pad + b"\x00" * 4
+
+
+def many_references(n: int = 30_000_000) -> bytes:
+    """A list of `n` references to one empty list: 2 bytes each in the pickle (60 MB at the issue's 30M), and
+    an unbounded unpickler builds all of them before anything can count them."""
+    return pickle.dumps([[]] * n, protocol=4)
+
+
+def video(path: Path, side: int, frames: int = 2) -> Path:
+    """A flat H.264 mp4 of side x side pixels (small on disk: a 199 kB file at 8192)."""
+    import av
+
+    with av.open(str(path), "w", format="mp4") as box:
+        stream = box.add_stream("libx264", rate=10)
+        stream.width = stream.height = side
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"preset": "ultrafast", "crf": "51"}
+        frame = av.VideoFrame.from_ndarray(np.full((side, side, 3), 90, np.uint8), format="rgb24")
+        for i in range(frames):
+            frame.pts = i
+            for packet in stream.encode(frame):
+                box.mux(packet)
+        for packet in stream.encode():
+            box.mux(packet)
+    return path
+
+
+_LAUNCHER = ("import resource, subprocess, sys\n"
+             "code = subprocess.call(sys.argv[2:])\n"
+             "open(sys.argv[1], 'w').write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss))\n"
+             "sys.exit(128 - code if code < 0 else code)\n")
+
+
+def peak_rss_run(argv: list[str], env: dict[str, str], cwd: Path, timeout: float = 300.0) -> tuple[int, str, int]:
+    """(exit code, stdout+stderr, peak RSS in kB) of one command. A small launcher runs it and reports
+    `getrusage(RUSAGE_CHILDREN)`: measured in the test process, the child's figure would include the pages the
+    (large) test process had when it forked, which Linux counts until exec. A signal death is 128 + signal,
+    as a shell reports it."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "rss"
+        res = subprocess.run([argv[0], "-c", _LAUNCHER, str(report), *argv], stdout=subprocess.PIPE,
+                             stderr=subprocess.STDOUT, env=env, cwd=cwd, timeout=timeout, start_new_session=True)
+        rss = int(report.read_text()) if report.is_file() else 0
+    return res.returncode, res.stdout.decode(errors="replace"), rss

@@ -19,7 +19,9 @@ import sys
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
+from typing import Any
 
+import hostile
 import pytest
 from conftest import ListedUnits, synthetic_episode
 from hostile import kill_after, wait_until_holding
@@ -559,3 +561,302 @@ def test_every_bad_input_is_one_error_line_and_writes_nothing_outside_out(tmp_pa
     assert ok, (res.exit_code, res.output)
     assert outside_same, "something was written outside --out"
     assert refused_untouched, "a refused run changed --out"
+
+
+# ---- round 2 (issue 24): each attack in a child process, its exit code, output and peak RSS checked -------------
+
+MB = 1024  # ru_maxrss is in kB
+
+
+def tree_state(root: Path) -> dict[str, str]:
+    """Every entry under root: files by content, directories, symlinks by target (what "nothing of the user's
+    changed or deleted" compares)."""
+    state = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if p.is_symlink():
+            state[rel] = "-> " + os.readlink(p)
+        elif p.is_dir():
+            state[rel] = "dir"
+        elif p.is_file():
+            state[rel] = fsutil.sha256_file(p)
+    return state
+
+
+class Attack:
+    """One round-2 attack: the command, the exit codes that are right, whose files must stay as they were,
+    and what good output must still be there afterwards."""
+
+    def __init__(self, args: list[str], codes: tuple[int, ...], keep: Path, *, module: str = "vlcdata.cli",
+                 stored: Any = None, rss_mb: int = 1024, report: bool = False) -> None:
+        self.args, self.codes, self.keep, self.module = args, codes, keep, module
+        self.stored, self.rss_mb, self.report = stored, rss_mb, report
+
+
+def _stored_episodes(out: Path) -> int:
+    return json.loads((out / "manifest.json").read_text())["totals"]["episodes"]
+
+
+def _vlmbench_two(case: Path, bad_pickle: bytes | None = None, bad_spec: Any = None, fmt: str = "webdataset"):
+    """A VLMbench layout of two success episodes, the second one hostile; the first must be stored."""
+    from vlmbench_fixture import EpisodeSpec, VariationSpec, build_layout
+
+    second = bad_spec or EpisodeSpec(2)
+    root = build_layout(case / "root", [VariationSpec("train", "t", 0, successes=[EpisodeSpec(1), second])])
+    if bad_pickle is not None:
+        (root / "train/t/variation0/episodes/episode1/low_dim_obs.pkl").write_bytes(bad_pickle)
+    out = case / "out"
+    return Attack(["ingest", "vlmbench", "--root", str(root), "--out", str(out), "--frames", "2", "--resolution",
+                   "16", "--workers", "0", "--format", fmt, "--max-bad", "0.9", "--quiet"], (0,), root,
+                  stored=lambda: _stored_episodes(out) == 1)
+
+
+def _vlmbench_symlink(case: Path):
+    attack = _vlmbench_two(case)
+    root = case / "root"
+    pkl = root / "train/t/variation0/episodes/episode1/low_dim_obs.pkl"
+    outside = case / "secret.pkl"
+    shutil.copy(pkl, outside)
+    pkl.unlink()
+    pkl.symlink_to(outside)
+    return attack
+
+
+def _openx_bridge(case: Path, edit) -> tuple[Path, Path]:
+    pytest.importorskip("tensorflow_datasets", reason="needs the openx extra")
+    import openx_fixtures as fx
+
+    data_dir = case / "oxe"
+    fx.build(fx.BY_NAME["bridge"], data_dir)
+    edit(data_dir / "bridge" / "0.1.0")
+    return data_dir, case / "out"
+
+
+def _openx(edit, codes: tuple[int, ...], stored_train: bool):
+    def build(case: Path):
+        data_dir, out = _openx_bridge(case, edit)
+        return Attack(["ingest", "openx", "--data-dir", str(data_dir), "--datasets", "bridge", "--frames", "4",
+                       "--resolution", "16", "--workers", "0", "--out", str(out), "--max-bad", "0.9", "--quiet"], codes,
+                      data_dir,
+                      stored=(lambda: _stored_episodes(out) == 3) if stored_train else None, rss_mb=1536)
+    return build
+
+
+def _tfrecord_bomb(version_dir: Path) -> None:
+    import hostile
+
+    next(version_dir.glob("*-test.tfrecord-*")).write_bytes(hostile.tfrecord_claiming(1 << 40))
+
+
+def _many_shards(version_dir: Path) -> None:
+    info = json.loads((version_dir / "dataset_info.json").read_text())
+    info["splits"][1]["shardLengths"] = ["1"] * 2_000_000
+    (version_dir / "dataset_info.json").write_text(json.dumps(info))
+
+
+def _lerobot_copy(case: Path, src: Path, edit) -> Attack:
+    root = case / "src"
+    shutil.copytree(src, root)
+    keep_good = edit(root)
+    out = case / "out"
+    return Attack([*lerobot_args(root, out, workers=0), "--max-bad", "0.9"], (0,) if keep_good else (2,), root,
+                  stored=(lambda: _some_rejected_rest_stored(out)) if keep_good else None)
+
+
+def _some_rejected_rest_stored(out: Path) -> bool:
+    totals = json.loads((out / "manifest.json").read_text())["totals"]
+    return totals["rejected"] > 0 and totals["episodes"] > 0
+
+
+def _lerobot_episodes_bomb(root: Path) -> bool:
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = next((root / "meta" / "episodes").rglob("*.parquet"))
+    n = 10_000_000
+    pq.write_table(pa.table({"episode_index": pa.array(np.zeros(n, np.int64)),
+                             "length": pa.array(np.full(n, 8, np.int64))}), path, compression="zstd")
+    return False
+
+
+def _lerobot_deep_info(root: Path) -> bool:
+    import hostile
+
+    (root / "meta" / "info.json").write_text(hostile.deep_json())
+    return False
+
+
+def _lerobot_big_video(root: Path) -> bool:
+    import hostile
+
+    target = next((root / "videos").rglob("file-001.mp4"))
+    hostile.video(target.with_name("big.mp4"), 4608).replace(target)  # 21 Mpx: over image_pixels, declared 32x32
+    return True
+
+
+def _lerobot_wrong_size_video(root: Path) -> bool:
+    import hostile
+
+    target = next((root / "videos").rglob("file-001.mp4"))
+    hostile.video(target.with_name("big.mp4"), 64, frames=8).replace(target)  # within bounds, but not as declared
+    return True
+
+
+def _lerobot_symlink(root: Path) -> bool:
+    target = next((root / "videos").rglob("file-001.mp4"))
+    outside = root.parent / "elsewhere.mp4"
+    shutil.copy(target, outside)
+    target.unlink()
+    target.symlink_to(outside)
+    return True
+
+
+def _user_dir_as_train_out(case: Path):
+    ds = _wds(case / "ds")
+    user = case / "thesis"
+    (user / "best").mkdir(parents=True)
+    (user / "best" / "model.safetensors").write_bytes(b"my best model")
+    (user / "drafts").mkdir()
+    (user / "drafts" / ".tmp-1-chapter2.tex").write_text("unsaved chapter")
+    (user / ".lock").write_text("my lock file")
+    return Attack(["train", "--out", str(user), "--shards", str(ds / "train-*.tar"), "--steps", "1", "-q"], (2,),
+                  case, module="vlcmodel.cli")
+
+
+def _validate_big_frames(case: Path):
+    import hostile
+
+    out = _wds(case / "ds")
+    shard = sorted(out.glob("train-*.tar"))[0]
+    key = next(iter_stored(shard)).key
+    big = hostile.jpeg_bomb(4096)
+    with __import__("tarfile").open(shard) as tar:
+        names = [m.name for m in tar.getmembers() if m.name.startswith(f"{key}.f")]
+    hostile.rewrite_tar(shard, {n: big for n in names})
+    _relist(out)
+    return Attack(["validate", str(out), "--quiet"], (1,), case, report=True)
+
+
+def _key_json_edit(field: str, value: Any):
+    def build(case: Path):
+        out = _wds(case / "ds")
+        shard = sorted(out.glob("train-*.tar"))[0]
+        key = next(iter_stored(shard)).key
+        import tarfile
+
+        import hostile
+
+        with tarfile.open(shard) as tar:
+            meta = json.loads(tar.extractfile(f"{key}.json").read())
+        meta[field] = value
+        hostile.rewrite_tar(shard, {f"{key}.json": json.dumps(meta).encode()})
+        _relist(out)
+        return Attack(["validate", str(out), "--quiet"], (1,), case, report=True)
+    return build
+
+
+def _bound_nan(case: Path, src: Path):
+    return Attack([*lerobot_args(src, case / "out", workers=0), "--bound", "image_pixels=nan"], (2,), case)
+
+
+def _critic_dir(case: Path) -> Path:
+    from vlcmodel.checkpoint import build_critic, save_critic
+
+    critic = case / "critic"
+    save_critic(build_critic("tiny"), critic)
+    return critic
+
+
+def _auto_map_critic(case: Path):
+    critic = _critic_dir(case)
+    tok = next(p for p in critic.rglob("tokenizer_config.json"))
+    cfg = json.loads(tok.read_text())
+    cfg["auto_map"] = {"AutoTokenizer": ["evil.EvilTokenizer", None]}
+    tok.write_text(json.dumps(cfg))
+    (tok.parent / "evil.py").write_text(f"open({str(case / 'pwned')!r}, 'w').write('ran')\n")
+    ds = _wds(case / "ds")
+    return Attack(["score", "--critic", str(critic), "--shards", str(ds / "val-*.tar"), "--limit", "1"], (2,), case,
+                  module="vlcmodel.cli")
+
+
+def _plot_over_user_file(case: Path):
+    critic = _critic_dir(case)
+    ds = _wds(case / "ds")
+    (case / "figure.png").write_bytes(b"\x89PNG my figure")
+    return Attack(["score", "--critic", str(critic), "--shards", str(ds / "train-*.tar"), "--limit", "1", "--plot",
+                   str(case / "figure.png")], (2,), case, module="vlcmodel.cli")
+
+
+def _round2_cases():
+    import hostile
+
+    return {
+        "pickle dtype field at offset 2^40": lambda c, s: _vlmbench_two(c, hostile.forged_dtype_demo(kind="offset")),
+        "pickle dtype object field, flags 0": lambda c, s: _vlmbench_two(c, hostile.forged_dtype_demo(kind="object")),
+        "pickle of 30M references to one list": lambda c, s: _vlmbench_two(c, hostile.many_references()),
+        "lone-surrogate caption": lambda c, s: _vlmbench_two(c, bad_spec=_spec(["\ud800 grasp the cube"])),
+        "lone-surrogate caption, --format lerobot": lambda c, s: _vlmbench_two(
+            c, bad_spec=_spec(["\ud800 grasp the cube"]), fmt="lerobot"),
+        "10 MB caption": lambda c, s: _vlmbench_two(c, bad_spec=_spec(["grasp " * 2_000_000])),
+        "VLMbench symlink outside --root": lambda c, s: _vlmbench_symlink(c),
+        "TFRecord header claiming 2^40 bytes": lambda c, s: _openx(_tfrecord_bomb, (0,), True)(c),
+        "dataset_info.json listing 2M shards": lambda c, s: _openx(_many_shards, (2,), False)(c),
+        "dataset_info.json nested 100k deep": lambda c, s: _openx(
+            lambda d: (d / "dataset_info.json").write_text(hostile.deep_json()), (2,), False)(c),
+        "features.json number of 5000 digits": lambda c, s: _openx(
+            lambda d: (d / "features.json").write_text('{"a": ' + "1" * 5000 + "}"), (2,), False)(c),
+        "LeRobot episodes parquet of 10^7 rows": lambda c, s: _lerobot_copy(c, s, _lerobot_episodes_bomb),
+        "LeRobot info.json nested 100k deep": lambda c, s: _lerobot_copy(c, s, _lerobot_deep_info),
+        "LeRobot 4608x4608 video declared 32x32": lambda c, s: _lerobot_copy(c, s, _lerobot_big_video),
+        "LeRobot 64x64 video declared 32x32": lambda c, s: _lerobot_copy(c, s, _lerobot_wrong_size_video),
+        "LeRobot symlink outside --root": lambda c, s: _lerobot_copy(c, s, _lerobot_symlink),
+        "train --out a user's directory": lambda c, s: _user_dir_as_train_out(c),
+        "validate 4096x4096 frames": lambda c, s: _validate_big_frames(c),
+        "KEY.json fps -1": lambda c, s: _key_json_edit("fps", -1.0)(c),
+        "KEY.json fps 1e308": lambda c, s: _key_json_edit("fps", 1e308)(c),
+        "KEY.json num_steps -5": lambda c, s: _key_json_edit("num_steps", -5)(c),
+        "KEY.json lone-surrogate caption": lambda c, s: _key_json_edit("caption", "\ud800 open")(c),
+        "--bound image_pixels=nan": _bound_nan,
+        "tokenizer_config.json with auto_map": lambda c, s: _auto_map_critic(c),
+        "score --plot onto a user's file": lambda c, s: _plot_over_user_file(c),
+    }
+
+
+def _spec(instructions: list[str]):
+    from vlmbench_fixture import EpisodeSpec
+
+    return EpisodeSpec(2, instructions=instructions)
+
+
+@pytest.mark.parametrize("name", list(_round2_cases()))
+def test_round2_attack_is_refused_or_bounded(tmp_path, lerobot_source, name):
+    """Exit code < 128 and one of the right ones, one line without a traceback (validate: its `invalid:`
+    report), the child's peak RSS under the attack's bound (1 GB; 1.5 GB where TensorFlow is loaded: it
+    alone takes ~600 MB), nothing of the user's changed, and the good items stored."""
+    case = tmp_path / "case"
+    case.mkdir()
+    attack = _round2_cases()[name](case, lerobot_source)
+    before = tree_state(attack.keep)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")]), "HF_HUB_OFFLINE": "1",
+           "TF_CPP_MIN_LOG_LEVEL": "3"}
+    code, output, rss_kb = hostile.peak_rss_run([sys.executable, "-m", attack.module, *attack.args], env, REPO)
+    lines = output.strip().splitlines()
+    one_line = (bool(lines) and all(line.startswith("invalid: ") for line in lines)) if attack.report else \
+        (len(lines) == 1 and (code == 0 or lines[0].startswith("error: ")))
+    print(f"{name}: rc {code}, peak RSS {rss_kb // MB} MB: {output.strip()[-300:]}")
+    after = tree_state(attack.keep)
+    kept = all(after.get(k) == v for k, v in before.items())
+    try:
+        stored = attack.stored is None or attack.stored()
+    except (OSError, ValueError, KeyError):  # no manifest: nothing stored
+        stored = False
+    ok = code < 128 and code in attack.codes and "Traceback" not in output and one_line and kept and stored \
+        and rss_kb < attack.rss_mb * MB and not (case / "pwned").exists()
+    TALLY["round 2 attacks"].update(injected=1, survived=int(ok), lost=int(not stored))
+    assert code < 128 and code in attack.codes, (code, output)
+    assert "Traceback" not in output and one_line, output
+    assert rss_kb < attack.rss_mb * MB, f"peak RSS {rss_kb // MB} MB over {attack.rss_mb} MB"
+    assert kept, "a file of the user's changed or was deleted"
+    assert stored, "the good items were not stored"
+    assert not (case / "pwned").exists(), "code from the checkpoint ran"

@@ -339,6 +339,7 @@ def load_critic(directory: str | Path, device: str | torch.device = "cpu") -> Vi
     weights = directory / WEIGHTS_FILE
     if not weights.is_file():
         raise UserError(f"{directory}: no {WEIGHTS_FILE}")
+    refuse_remote_code(directory)
     try:
         tokenizer = _auto_tokenizer(directory)
     except Exception as exc:  # transformers raises many types for a torn tokenizer.json

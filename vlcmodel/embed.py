@@ -22,6 +22,7 @@ from tqdm import tqdm
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import atomic_write_bytes, atomic_write_json, sha256_file
+from vlcdata.core.owned import claim_dir
 from vlcdata.formats.webdataset.reader import frame_extensions
 from vlcdata.pipeline.units import WorkUnit
 from vlcmodel.data import _tar_samples, decode_jpeg_for, expand_shards
@@ -29,6 +30,7 @@ from vlcmodel.features import ENCODER_DIR, FORMAT, MANIFEST, STATE_DIR, VERSION,
 from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
 
 RUN_FILE = "run.json"
+FEATURES_MARKER = ".vlcmodel-features.json"
 
 
 def tower_digest(critic: Any) -> str:
@@ -96,6 +98,7 @@ def _prepare(out: Path, fingerprint: dict[str, Any], critic: Any, rank: int) -> 
     """A new directory gets the fingerprint (and, from rank 0, the encoder); an old one must match it."""
     from vlcmodel.checkpoint import save_critic
 
+    claim_dir(out, FEATURES_MARKER, "vlcmodel", "features directory")  # never write into a directory of the user's
     run = out / STATE_DIR / RUN_FILE
     if run.is_file():
         previous = safejson.load_file(run)

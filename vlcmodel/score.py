@@ -114,6 +114,7 @@ def plot_scores(results: list[dict[str, Any]], path: str | Path) -> None:
     import matplotlib.pyplot as plt
 
     from vlcdata.core.fsutil import tmp_path_for
+    from vlcdata.core.owned import png_metadata
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for r in results:
@@ -127,6 +128,6 @@ def plot_scores(results: list[dict[str, Any]], path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path_for(path)
-    fig.savefig(tmp, format="png", dpi=100)
+    fig.savefig(tmp, format="png", dpi=100, metadata=png_metadata())  # marks it ours: a rerun may replace it
     plt.close(fig)
     tmp.replace(path)

@@ -9,6 +9,7 @@ unit); users raise one with `--bound NAME=VALUE` (`parse_limits`). docs/design.m
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
@@ -82,8 +83,8 @@ def parse_limits(values: list[str] | None) -> Limits:
             value = _number(raw.strip())
         except ValueError:
             raise UserError(f"--bound {text!r}: {raw.strip()!r} is not a number") from None
-        if value < 0:
-            raise UserError(f"--bound {text!r}: must be >= 0")
+        if not math.isfinite(value) or value < 0 or value > 2**62:
+            raise UserError(f"--bound {text!r}: must be a finite number >= 0")
         changes[name] = float(value) if kinds[name] in (float, "float") else int(value)
     return replace(DEFAULT, **changes)
 

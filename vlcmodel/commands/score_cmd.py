@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
@@ -38,6 +39,10 @@ def score(
         raise UserError("give exactly one of --shards and --video")
     if video and not caption:
         raise UserError("--video needs --caption")
+    if plot:
+        from vlcdata.core.owned import check_file_target
+
+        check_file_target(Path(plot), "--plot")  # never replace a file of the user's, before any work
     dev = resolve_device(device)
     model = load_critic(critic, device=dev).set_precision(resolve_precision(precision, dev))
     results = [score_video(model, video, caption)] if video else score_stored(

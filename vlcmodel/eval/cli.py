@@ -9,8 +9,11 @@ import typer
 
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.core.fsutil import atomic_write_json, atomic_write_text
+from vlcdata.core.owned import SIGNATURE, check_file_target, claim_dir, signed
 from vlcdata.core.settings import from_settings, settings_command
 from vlcmodel.eval.sac_config import UPDATE_MODES, RunConfig, SACConfig
+
+EVAL_MARKER = ".vlcmodel-eval.json"  # eval sac --out: only an empty directory or one carrying it is written into
 
 eval_app = typer.Typer(
     help="Evaluate a critic: as an RL reward (SAC on Meta-World), model-based ranking, offline metrics.",
@@ -124,6 +127,7 @@ def sac(
     elif critic:
         raise UserError(f"--critic is only used with --reward vlc (got --reward {reward})")
     sac_cfg = from_settings(SACConfig, settings)
+    claim_dir(out, EVAL_MARKER, "vlcmodel", "evaluation directory")
     for seed in _seeds(seeds):
         cfg = from_settings(RunConfig, settings, seed=seed, critic=critic, resolution=resolution or 224, sac=sac_cfg)
         bar = tqdm(total=cfg.steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
@@ -182,6 +186,9 @@ def rank(
     from vlcmodel.eval.rank import columns_for, evaluate_column, format_table, mean_accuracy
 
     model = _with_precision(_load_critic(critic, _device(device)), precision)
+    if out is not None:
+        check_file_target(out)
+        check_file_target(out.with_suffix(".md"))
     cols = columns_for(resolve_tasks(tasks))
     bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
     pairs = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
@@ -198,8 +205,8 @@ def rank(
                   "baselines": {"motion": {"rows": motion, "mean": mean_accuracy(motion)}, "chance": chance}}
         if paper is not None:
             result["paper"] = paper
-        atomic_write_json(out, result)
-        atomic_write_text(out.with_suffix(".md"), table + "\n")
+        atomic_write_json(out, signed(result))
+        atomic_write_text(out.with_suffix(".md"), f"<!-- {SIGNATURE} -->\n" + table + "\n")
 
 
 @eval_app.command("offline")
@@ -234,6 +241,8 @@ def offline(
 
     model = _with_precision(_load_critic(critic, _device(device)), precision)
     bar = tqdm(desc="encode", disable=quiet, unit="episode")
+    if out is not None:
+        check_file_target(out)
     videos = encode_episodes(model, iter_shard_episodes(shards), limit=limit, progress=bar)
     bar.close()
     result = offline_metrics(model, videos)
@@ -241,7 +250,7 @@ def offline(
     result["device"], result["precision"] = str(model.device), _precision_of(model)
     print(format_table(result, name))
     if out is not None:
-        atomic_write_json(out, result)
+        atomic_write_json(out, signed(result))
 
 
 @eval_app.command("curves")
@@ -269,11 +278,14 @@ def curves(
     from vlcmodel.eval.plots import plot_reward_curves
 
     caption_for(task)
+    check_file_target(out)
+    check_file_target(out.with_suffix(".json"))
     model = _with_precision(_load_critic(critic, _device(device)), precision)
     episodes = reward_curves(model, task, resolution=resolution or model.image_size, failures=failures, seed=seed)
     plot_reward_curves(episodes, out, title=f"{task}: {caption_for(task)}")
-    atomic_write_json(out.with_suffix(".json"), {"task": task, "critic": critic, "episodes": episodes,
-                                                  "device": str(model.device), "precision": _precision_of(model)})
+    atomic_write_json(out.with_suffix(".json"), {"tool": SIGNATURE, "task": task, "critic": critic,
+                                                  "episodes": episodes, "device": str(model.device),
+                                                  "precision": _precision_of(model)})
     for ep in episodes:
         print(f"{ep['label']}: final reward {ep['normalized'][-1]:+.2f} (x success peak), {len(ep['rewards'])} steps")
     print(f"wrote {out}")

@@ -12,11 +12,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from vlcdata.core.fsutil import atomic_write_bytes  # noqa: E402
+from vlcdata.core.owned import png_metadata  # noqa: E402
 
 
 def _save(fig: Any, path: Path) -> None:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight", metadata=png_metadata())  # a rerun may replace it
     plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())
 

@@ -63,11 +63,16 @@ def _header_size(data: bytes) -> tuple[int, int] | None:
 def _frame_problems(ep: TarEpisode, name: str, size: tuple[int, int] | None) -> list[str]:
     """Every frame's header size against the manifest first (a 4096x4096 frame is refused unread), then each
     frame decoded on its own, never the episode at once: peak memory is one frame."""
-    if size is not None:
-        for i, data in enumerate(ep.encoded_frames):
-            got = _header_size(data)
-            if got is not None and got != size:
-                return [f"{name}: frame {i} is {got[1]}x{got[0]}, manifest says {size[1]}x{size[0]}"]
+    for i, data in enumerate(ep.encoded_frames):
+        got = _header_size(data)
+        if got is None:
+            continue
+        try:
+            limits.check_image(got[1], got[0], "JPEG")
+        except DataError as exc:
+            return [f"{ep.shard}: episode {ep.key} frame {i}: {exc}"]
+        if size is not None and got != size:
+            return [f"{name}: frame {i} is {got[1]}x{got[0]}, manifest says {size[1]}x{size[0]}"]
     lit = False
     first: tuple[int, ...] | None = None
     for i in range(ep.num_frames):
