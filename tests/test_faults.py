@@ -30,6 +30,7 @@ from typer.testing import CliRunner
 from vlcdata.cli import app
 from vlcdata.core import fsutil
 from vlcdata.core.errors import UserError
+from vlcdata.core.limits import Limits
 from vlcdata.dataset.card import write_card
 from vlcdata.formats.webdataset.reader import iter_stored
 from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset
@@ -860,3 +861,34 @@ def test_round2_attack_is_refused_or_bounded(tmp_path, lerobot_source, name):
     assert kept, "a file of the user's changed or was deleted"
     assert stored, "the good items were not stored"
     assert not (case / "pwned").exists(), "code from the checkpoint ran"
+
+
+class CrashingToy(Toy):
+    """Unit 1 kills its own worker with SIGSEGV (what a forged dtype or a TFRecord header did to numpy and
+    TensorFlow); unit 2 asks for 64 GiB, over the worker's address-space cap."""
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        import signal
+
+        if unit.index == 1:
+            os.kill(os.getpid(), signal.SIGSEGV)
+        if unit.index == 2:
+            bytearray(64 << 30)
+        super().read_unit(unit, writer)
+
+
+def test_a_unit_that_kills_its_worker_costs_that_unit_not_the_run(tmp_path):
+    units = [WorkUnit(u, f"u{u}", {"ids": [3 * u, 3 * u + 1, 3 * u + 2]}) for u in range(4)]
+    job = toy_job(tmp_path / "out", "webdataset")
+    job.units, job.source, job.workers = units, CrashingToy(units), 2
+    job.limits = Limits(worker_memory=8 << 30)
+    write_dataset(job)
+    m = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    rejected = {r["item"]: r["reason"] for r in m["rejected"]}
+    assert set(rejected) == {"u1 (whole unit)", "u2 (rest of the unit)"}, rejected
+    assert "worker process died" in rejected["u1 (whole unit)"]
+    assert rejected["u2 (rest of the unit)"] == "out of memory (limit worker_memory)"
+    assert sorted(episode_keys(tmp_path / "out")) == sorted(  # units 0 and 3 whole
+        synthetic_episode(i, split="val" if i % 4 == 3 else "train", num_frames=8, size=64).key
+        for u in (0, 3) for i in (3 * u, 3 * u + 1, 3 * u + 2))
+    TALLY["round 2 attacks"].update(injected=2, survived=2)

@@ -9,12 +9,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlcdata.core import sampling
-from vlcdata.core.errors import UserError
+from vlcdata.core import limits, sampling
+from vlcdata.core.errors import DataError, UserError
 from vlcmodel.captions import ScoringCaptions
 from vlcmodel.data import distinct_positions, expand_shards
 from vlcmodel.model import VideoLanguageCritic
-from vlcmodel.preprocess import frames_to_pixels
+from vlcmodel.preprocess import frames_to_pixels, resize_crop_uint8
 
 
 @torch.no_grad()
@@ -74,12 +74,19 @@ def _decoded(path: str | Path) -> Iterator[Any]:
 
     try:
         with av.open(str(path)) as container:
+            if len(container.streams.video) > 16:
+                raise UserError(f"--video {path}: {len(container.streams.video)} video streams (16 at most)")
+            ctx = container.streams.video[0].codec_context
+            try:  # from the stream header, before a frame is decoded: a 199 kB 8192x8192 file would take 12 GB
+                limits.check_image(int(ctx.width), int(ctx.height), "video frame")
+            except DataError as exc:
+                raise UserError(f"--video {path}: {exc} (raise it with --bound if you mean it)") from None
             yield from container.decode(video=0)
     except (av.error.FFmpegError, OSError, IndexError) as exc:  # IndexError: no video stream
         raise UserError(f"--video {path}: cannot read ({exc})") from None
 
 
-def read_video_frames(path: str | Path, num_frames: int) -> tuple[np.ndarray, np.ndarray]:
+def read_video_frames(path: str | Path, num_frames: int, size: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(indices, uint8 [n, H, W, 3]) of the frames the critic samples from a video: `eval_indices` over its
     length. Streams it twice (count, then keep only the sampled frames), so memory holds n frames, not all."""
     total = sum(1 for _ in _decoded(path))
@@ -90,8 +97,9 @@ def read_video_frames(path: str | Path, num_frames: int) -> tuple[np.ndarray, np
     wanted = set(int(i) for i in idx)
     kept: dict[int, np.ndarray] = {}
     for i, frame in enumerate(_decoded(path)):
-        if i in wanted:
-            kept[i] = frame.to_ndarray(format="rgb24")
+        if i in wanted:  # resized as it is kept: memory holds n frames of the critic's size, not the video's
+            kept[i] = resize_crop_uint8(frame.to_ndarray(format="rgb24")[None], size)[0] if size else \
+                frame.to_ndarray(format="rgb24")
         if len(kept) == len(wanted):
             break
     if len(kept) < len(wanted):
@@ -100,7 +108,7 @@ def read_video_frames(path: str | Path, num_frames: int) -> tuple[np.ndarray, np
 
 
 def score_video(critic: VideoLanguageCritic, path: str | Path, caption: str) -> dict[str, Any]:
-    idx, frames = read_video_frames(path, critic.config.max_frames)
+    idx, frames = read_video_frames(path, critic.config.max_frames, critic.image_size)
     scores = score_frames(critic, frames, caption)
     return {"key": Path(path).name, "caption": caption, "success": None, "steps": idx.tolist(),
             "scores": scores.tolist()}

@@ -36,6 +36,7 @@ class Limits:
     parquet_rows: int = 10_000_000  # rows of one parquet file (data or meta/episodes), from its footer
     episodes_listed: int = 1_000_000  # episodes (or shards) one dataset's metadata may list
     shards_listed: int = 100_000  # shards (TFRecord files) one dataset's metadata may list
+    worker_memory: int = 32 << 30  # address space (RLIMIT_AS) of one pool worker; 0 turns the cap off
     record_bytes: int = 1 << 30  # one TFRecord record (one Open X episode; real ones are a few MB to ~100 MB)
 
     def as_dict(self) -> dict[str, Any]:

@@ -158,6 +158,9 @@ def run_unit(unit: WorkUnit, source: Source, sink: Sink, out_dir: Path,
                 except ItemTimeout as exc:  # the source could not go on past a slow item: end the unit here
                     writer.rejected.append({"unit": unit.uid, "item": f"{unit.uid} (rest of the unit)",
                                             "reason": str(exc)})
+                except MemoryError:  # an item asked for more than the worker may have (worker_memory)
+                    writer.rejected.append({"unit": unit.uid, "item": f"{unit.uid} (rest of the unit)",
+                                            "reason": "out of memory (limit worker_memory)"})
             files = sink_unit.commit()
         except BaseException:
             sink_unit.abort()
@@ -185,3 +188,22 @@ class UnitTask:
 
     def __call__(self, unit: WorkUnit) -> UnitRecord:
         return run_unit(unit, self.source, self.sink, self.out_dir, self.limits)
+
+    def crashed(self, unit: WorkUnit, reason: str) -> UnitRecord:
+        """The record of a unit whose reading kills its process (run by the engine in its own process, reading
+        nothing): no episode, one rejected item with the reason, so the run completes and a rerun skips it."""
+        return run_unit(unit, _Unreadable(reason), self.sink, self.out_dir, self.limits)
+
+
+@dataclass(frozen=True)
+class _Unreadable:
+    """The source of a crashed unit: nothing is read, the whole unit is one rejected item."""
+
+    reason: str
+    name: str = "unreadable"
+
+    def plan(self) -> list[WorkUnit]:
+        return []
+
+    def read_unit(self, unit: WorkUnit, writer: UnitWriter) -> None:
+        writer.reject(f"{unit.uid} (whole unit)", self.reason)

@@ -61,29 +61,36 @@ def _header_size(data: bytes) -> tuple[int, int] | None:
 
 
 def _frame_problems(ep: TarEpisode, name: str, size: tuple[int, int] | None) -> list[str]:
-    """Every frame's header size against the manifest first (a 4096x4096 frame is refused unread), then each
-    frame decoded on its own, never the episode at once: peak memory is one frame."""
+    """Every frame's header size first, against `image_pixels`, frame 0 and the manifest (a 4096x4096 frame is
+    refused unread), then each frame decoded on its own, never the episode at once: peak memory is one frame."""
+    first: tuple[int, int] | None = None
     for i, data in enumerate(ep.encoded_frames):
         got = _header_size(data)
-        if got is None:
-            continue
+        if got is None:  # decoding says what is wrong with it
+            break
         try:
             limits.check_image(got[1], got[0], "JPEG")
         except DataError as exc:
             return [f"{ep.shard}: episode {ep.key} frame {i}: {exc}"]
-        if size is not None and got != size:
-            return [f"{name}: frame {i} is {got[1]}x{got[0]}, manifest says {size[1]}x{size[0]}"]
+        first = first or got
+        if got != first:
+            return [f"{ep.shard}: episode {ep.key} frame {i} is {got[1]}x{got[0]}, frame 0 is {first[1]}x{first[0]}: "
+                    "frames of one episode must share one size"]
+        if i == 0 and size is not None and got != size:
+            return [f"{name}: frames are {got[1]}x{got[0]}, manifest says {size[1]}x{size[0]}"]
     lit = False
-    first: tuple[int, ...] | None = None
+    shape: tuple[int, ...] | None = None
     for i in range(ep.num_frames):
         try:
             frame = ep.frames([i])[0]
         except DataError as exc:
             return [str(exc)]
-        first = first or frame.shape
-        if frame.shape != first:
-            return [f"{name}: frame {i} is {frame.shape[1]}x{frame.shape[0]}, frame 0 is {first[1]}x{first[0]}: "
-                    "frames of one episode must share one size"]
+        shape = shape or frame.shape
+        if frame.shape != shape:
+            return [f"{ep.shard}: episode {ep.key} frame {i} is {frame.shape[1]}x{frame.shape[0]}, frame 0 is "
+                    f"{shape[1]}x{shape[0]}: frames of one episode must share one size"]
+        if i == 0 and size is not None and frame.shape[:2] != size:
+            return [f"{name}: frames are {frame.shape[1]}x{frame.shape[0]}, manifest says {size[1]}x{size[0]}"]
         lit = lit or bool(frame.max())
     return [] if lit else [f"{name}: all-black frames"]
 
