@@ -20,6 +20,10 @@ from torch import Tensor, nn
 
 from vlcmodel.backbones import frame_features
 
+_MAX_SIZE = 1 << 20  # any width, depth, vocabulary or length in a backbone config (CLIP-L: 1024 wide, 49408 tokens)
+_CONFIG_RANGES = (("embed_dim", 1, 1 << 16), ("temporal_layers", 0, 1024), ("temporal_heads", 1, 1024),
+                  ("max_frames", 1, 4096), ("image_size", 1, 8192), ("max_text_len", 1, 1 << 16))
+
 
 @dataclass
 class CriticConfig:
@@ -42,6 +46,28 @@ class CriticConfig:
     init_logit_scale: float = math.log(1 / 0.07)
     head_init_std: float = 0.02  # std of the score head's initial weights (0: zeros, which collapses, see above)
     frame_conditioning: str = "all"  # "all": the score at t sees frames 1..t; "first_last": frames 1 and t (LOReL)
+
+    def __post_init__(self) -> None:
+        """A config is data (a checkpoint's, or --model overrides): sizes that make no sense, or that would
+        allocate without bound (`hidden_size: 2**31-1`), are one UserError line, not a traceback."""
+        from vlcdata.core.errors import UserError
+
+        for name, low, high in _CONFIG_RANGES:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise UserError(f"critic config: {name} {value!r} is not an integer in {low}..{high}")
+        if self.embed_dim % self.temporal_heads:
+            raise UserError(f"critic config: embed_dim {self.embed_dim} is not a multiple of temporal_heads "
+                            f"{self.temporal_heads}")
+        for part in ("vision_config", "text_config"):
+            sizes = getattr(self, part)
+            if not isinstance(sizes, dict):
+                raise UserError(f"critic config: {part} is not an object")
+            for key, value in sizes.items():
+                if isinstance(value, int) and not isinstance(value, bool) and \
+                        (key.endswith(("_size", "_dim", "_layers", "_heads", "_embeddings", "_channels")) or
+                         key.startswith("num_")) and not 0 <= value <= _MAX_SIZE:
+                    raise UserError(f"critic config: {part}.{key} {value} is not a size in 0..{_MAX_SIZE}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

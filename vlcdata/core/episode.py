@@ -110,11 +110,8 @@ class Episode:
         for name in ("task", "source", "dataset", "embodiment", "camera"):
             check_text(getattr(self, name), f"{self.key}: {name}", limits.current().caption_bytes)
         if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, (int, np.integer)) \
-                or not len(f) <= self.num_steps <= MAX_STEPS:
-            raise InvalidEpisode(f"{self.key}: num_steps {self.num_steps!r} is not a step count of at least its "
-                                 f"{len(f)} frames (and at most {MAX_STEPS})")
-        if any(not 0 <= s < self.num_steps for s in self.frame_steps):
-            raise InvalidEpisode(f"{self.key}: frame_steps outside 0..num_steps-1")
+                or not 1 <= self.num_steps <= MAX_STEPS:
+            raise InvalidEpisode(f"{self.key}: num_steps {self.num_steps!r} is not a step count in 1..{MAX_STEPS}")
         if not isinstance(self.fps, (int, float, np.number)) or not math.isfinite(self.fps) \
                 or not 0 <= self.fps <= MAX_FPS:
             raise InvalidEpisode(f"{self.key}: fps {self.fps!r} is not a frame rate in 0..{MAX_FPS:g} (0: unknown)")

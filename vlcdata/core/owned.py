@@ -61,14 +61,14 @@ def claim_dir(out: Path, marker: str, tool: str, what: str = "run") -> None:
 
 def carries_signature(path: Path) -> bool:
     """Whether a file is one of our outputs: a PNG with Software=vlcmodel metadata, a JSON with tool=vlcmodel,
-    or a text file whose first line names vlcmodel."""
+    or a text file (a Markdown table) carrying the `<!-- vlcmodel -->` comment."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(_PROBE_BYTES)
     except OSError:
         return False
     return (b"Software\x00" + SIGNATURE.encode()) in head or f'"tool": "{SIGNATURE}"'.encode() in head \
-        or head.split(b"\n", 1)[0].endswith(f"<!-- {SIGNATURE} -->".encode())
+        or f"<!-- {SIGNATURE} -->".encode() in head
 
 
 def check_file_target(path: Path, option: str = "--out") -> None:

@@ -128,10 +128,8 @@ def metadata_problems(meta: Any) -> list[str]:
             except InvalidEpisode as exc:
                 problems.append(str(exc))
     steps = meta["num_steps"]
-    if not len(meta["frame_steps"]) <= steps <= MAX_STEPS:
-        problems.append(f"num_steps {steps} is not a step count of at least its frames (and at most {MAX_STEPS})")
-    elif any(not 0 <= s < steps for s in meta["frame_steps"]):
-        problems.append("frame_steps outside 0..num_steps-1")
+    if not 1 <= steps <= MAX_STEPS:
+        problems.append(f"num_steps {steps} is not a step count in 1..{MAX_STEPS}")
     fps = meta["fps"]
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and 0 <= fps <= MAX_FPS):
         problems.append(f"fps {fps!r} is not a frame rate in 0..{MAX_FPS:g} (0: unknown)")

@@ -206,7 +206,7 @@ def rank(
         if paper is not None:
             result["paper"] = paper
         atomic_write_json(out, signed(result))
-        atomic_write_text(out.with_suffix(".md"), f"<!-- {SIGNATURE} -->\n" + table + "\n")
+        atomic_write_text(out.with_suffix(".md"), table + f"\n<!-- {SIGNATURE} -->\n")
 
 
 @eval_app.command("offline")
