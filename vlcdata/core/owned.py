@@ -71,8 +71,9 @@ def carries_signature(path: Path) -> bool:
         or f"<!-- {SIGNATURE} -->".encode() in head
 
 
-def check_file_target(path: Path, option: str = "--out") -> None:
-    """UserError unless `path` may be written: missing, or a regular file we wrote (see the docstring)."""
+def check_file_target(path: Path, option: str = "--out", partner: Path | None = None) -> None:
+    """UserError unless `path` may be written: missing, or a regular file we wrote (see the docstring); a file
+    written as a pair with a signed `partner` (a Markdown table beside its JSON) counts as ours when it is."""
     path = Path(path)
     if path.is_symlink():
         raise UserError(f"{option} {path} is a symlink; refusing to write through it (choose another path)")
@@ -80,7 +81,8 @@ def check_file_target(path: Path, option: str = "--out") -> None:
         return
     if not path.is_file():
         raise UserError(f"{option} {path} exists and is not a regular file; choose another path")
-    if not carries_signature(path):
+    if not carries_signature(path) and not (partner is not None and Path(partner).is_file()
+                                            and not Path(partner).is_symlink() and carries_signature(partner)):
         raise UserError(f"{option} {path} exists and was not written by {SIGNATURE}, so it may be your file; "
                         "choose another path or remove it yourself")
 

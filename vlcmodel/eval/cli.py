@@ -188,7 +188,7 @@ def rank(
     model = _with_precision(_load_critic(critic, _device(device)), precision)
     if out is not None:
         check_file_target(out)
-        check_file_target(out.with_suffix(".md"))
+        check_file_target(out.with_suffix(".md"), partner=out)  # written as a pair with the JSON
     cols = columns_for(resolve_tasks(tasks))
     bar = tqdm(total=len(cols) * inits, desc="rank", disable=quiet, unit="init")
     pairs = [evaluate_column(model, c, inits=inits, resolution=resolution or model.image_size, max_steps=max_steps,
@@ -206,7 +206,7 @@ def rank(
         if paper is not None:
             result["paper"] = paper
         atomic_write_json(out, signed(result))
-        atomic_write_text(out.with_suffix(".md"), table + f"\n<!-- {SIGNATURE} -->\n")
+        atomic_write_text(out.with_suffix(".md"), table + "\n")
 
 
 @eval_app.command("offline")
