@@ -46,10 +46,13 @@ def check_file(root: Path, path: Path) -> Path:
     return path
 
 
-def check_video_size(name: str, width: int, height: int, declared: tuple[int, int] | None) -> None:
-    """A video stream's frame size, from its header: within `image_pixels` and equal to the declared shape
-    (an 8192x8192 stream declared 24x40 is refused before one frame is decoded)."""
+def check_video_size(name: str, width: int, height: int, declared: list | tuple | None) -> None:
+    """A video stream's frame size, from its header: within `image_pixels` and equal to the declared shape,
+    [height, width, channels] or channels first (an 8192x8192 stream declared 24x40 is refused before one
+    frame is decoded)."""
     limits.check_image(width, height, f"{name}: video")
-    if declared is not None and (height, width) != tuple(declared):
-        raise DataError(f"{name}: video frames are {width}x{height}, info.json declares "
-                        f"{declared[1]}x{declared[0]}")
+    if not declared or len(declared) < 2:
+        return
+    shape = tuple(declared)
+    if (height, width) not in (shape[:2], shape[1:3]):
+        raise DataError(f"{name}: video frames are {width}x{height}, info.json declares shape {list(shape)}")

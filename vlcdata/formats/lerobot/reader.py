@@ -289,7 +289,7 @@ class LeRobotEpisodes:
         video = self._videos.get(guard.check_file(self.root, path))
         ctx = video.stream.codec_context
         guard.check_video_size(path.name, int(ctx.width), int(ctx.height),
-                               tuple(self.info["features"][self.camera]["shape"][:2]))
+                               self.info["features"][self.camera].get("shape"))
         return video.frames_at([start + int(p) / self.fps for p in pos])
 
     def close(self) -> None:
