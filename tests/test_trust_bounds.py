@@ -66,6 +66,36 @@ def one_error_line(res, code: int) -> str:
 
 # ---- the restricted unpickler ---------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("protocol", [0, 2, 4, 5])
+def test_numpy_data_rebuilt_from_dtype_descriptions_reads_as_numpy_itself_reads_it(protocol):
+    """Dtypes are rebuilt from their pickled description, never by numpy's trusting dtype.__setstate__; every
+    numeric kind a demo can hold still reads back exactly as a plain unpickler reads it."""
+    import pickle
+
+    values = [np.arange(12, dtype="f4").reshape(3, 4), np.arange(6, dtype=">i2").reshape(2, 3).T,
+              np.zeros(3, dtype=[("a", "<f4"), ("b", "<i4")]), np.ones(2, dtype=("f4", (2,))),
+              np.asfortranarray(np.arange(6.0).reshape(2, 3)), np.array([b"ab"], "S5"), np.array([True, False]),
+              np.float32(3.5), np.int64(-7)]
+    for value in values:
+        data = pickle.dumps(value, protocol=protocol)
+        ours, plain = loads_restricted(data), pickle.loads(data)
+        assert ours.dtype == plain.dtype and np.array_equal(np.asarray(ours), np.asarray(plain)), value
+        assert np.ascontiguousarray(ours).tobytes() == np.ascontiguousarray(plain).tobytes()
+
+
+@pytest.mark.parametrize("kind,reason", [("offset", "refused dtype"), ("object", "refused an object array")])
+def test_a_forged_dtype_state_is_refused_before_numpy_sees_it(kind, reason):
+    with pytest.raises(UnsafePickleError, match=reason):
+        loads_restricted(hostile.forged_dtype_demo(kind=kind))
+
+
+def test_objects_are_counted_while_loading_not_after():
+    t0 = time.perf_counter()
+    with pytest.raises(UnsafePickleError, match="while loading"):
+        loads_restricted(hostile.many_references(3_000_000))
+    assert time.perf_counter() - t0 < 10.0  # stops at the first million pushes (~1 s here on a shared core)
+
+
 @pytest.mark.parametrize("bomb,reason", [
     (hostile.bytearray_bomb, "refused bytearray(int)"),
     (hostile.laughs_demo, "more than 1000000 objects (limit pickle_nodes"),
