@@ -41,6 +41,11 @@ DEFAULT_TEMPLATES = {("data_path", 3): fmt.DATA_PATH, ("video_path", 3): fmt.VID
 _INT_SPEC = re.compile(r"(0?[1-9][0-9]?)?d?")  # '', 'd', '3d', '03d', '06d'
 
 
+def _worded(exc: DataError) -> str:
+    """safejson's message in this module's words ("not valid JSON"), which users and tests know."""
+    return str(exc).replace(": invalid JSON (", ": not valid JSON (", 1)
+
+
 def read_json(path: Path) -> Any:
     """A JSON file's value; UserError (one line) when it is missing, empty or not JSON."""
     try:
@@ -54,7 +59,7 @@ def read_json(path: Path) -> Any:
     try:
         return safejson.loads(text, str(path))  # bounded: depth, number length, size (untrusted metadata)
     except DataError as exc:
-        raise UserError(str(exc)) from None
+        raise UserError(_worded(exc)) from None
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -70,7 +75,7 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
         try:
             row = safejson.loads(line, f"{path} line {n}")
         except DataError as exc:
-            raise UserError(str(exc)) from None
+            raise UserError(_worded(exc)) from None
         if len(rows) >= limits.current().episodes_listed:
             raise UserError(f"{path}: more than {len(rows)} lines, over the limit episodes_listed")
         if not isinstance(row, dict):

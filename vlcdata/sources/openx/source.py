@@ -118,8 +118,8 @@ class OpenXSource:
                 raw = next(records)
             except StopIteration:
                 if framing.problem:
-                    writer.reject(f"{p['dataset']}/{stem}#{i}+", f"{framing.problem}; rest of file skipped",
-                                  dataset=p["dataset"])
+                    writer.reject(f"{p['dataset']}/{stem}#{i}+",
+                                  f"corrupt record ({framing.problem}); rest of file skipped", dataset=p["dataset"])
                 break
             except tf.errors.OpError as exc:  # truncated or corrupt record: the rest of the file is unreadable
                 writer.reject(f"{p['dataset']}/{stem}#{i}+",

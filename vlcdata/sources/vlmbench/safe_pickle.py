@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import codecs
 import collections
+import functools
 import importlib
 import io
 import pickle
@@ -179,11 +180,12 @@ def _check_alloc(nbytes: int, what: str) -> None:
 class _DtypeSpec:
     """What the pickle's `numpy.dtype(...)` plus BUILD describe; `resolve_dtype` turns it into a real dtype."""
 
-    __slots__ = ("code", "state")
+    __slots__ = ("code", "state", "resolved")
 
     def __init__(self, code: str) -> None:
         object.__setattr__(self, "code", code)
         object.__setattr__(self, "state", None)
+        object.__setattr__(self, "resolved", None)  # the dtype rebuilt from the full description, once
 
     def __setstate__(self, state: Any) -> None:
         if self.state is not None or not isinstance(state, tuple) or len(state) not in (8, 9):
@@ -202,28 +204,37 @@ def _make_dtype_spec(obj: Any, *args: Any) -> _DtypeSpec:
     return _DtypeSpec(obj)
 
 
-def resolve_dtype(spec: Any, depth: int = 0) -> np.dtype:
-    """A fresh numpy dtype built from a pickled description with numpy's checking constructor; object fields,
-    inconsistent sizes and anything else numpy's own pickles never hold are refused (UnsafePickleError)."""
-    if depth > 8:
-        raise UnsafePickleError("refused a dtype nested deeper than 8 levels")
-    if isinstance(spec, np.dtype):  # one rebuilt here already (a pickle cannot make others)
-        return spec
-    if isinstance(spec, str):
-        _check_dtype(spec)
-        spec = _DtypeSpec(spec)
-    if not isinstance(spec, _DtypeSpec):
-        raise UnsafePickleError(f"refused {type(spec).__name__} where a dtype belongs")
+@functools.lru_cache(maxsize=256)
+def _plain_dtype(code: str) -> np.dtype:
+    """The dtype of a plain type code ('<f4', 'b', 'S5'); object and structured codes refused."""
+    _check_dtype(code)
     try:
-        base = np.dtype(spec.code)
+        base = np.dtype(code)
     except (TypeError, ValueError):
-        raise UnsafePickleError(f"refused dtype {spec.code[:40]!r}") from None
+        raise UnsafePickleError(f"refused dtype {code[:40]!r}") from None
     if base.hasobject:
         raise UnsafePickleError("refused an object array (only numeric arrays are read from low_dim_obs.pkl)")
     if base.names is not None or base.subdtype is not None:
-        raise UnsafePickleError(f"refused dtype {spec.code[:40]!r} (only plain type codes are rebuilt)")
+        raise UnsafePickleError(f"refused dtype {code[:40]!r} (only plain type codes are rebuilt)")
+    return base
+
+
+def resolve_dtype(spec: Any, depth: int = 0) -> np.dtype:
+    """A fresh numpy dtype built from a pickled description with numpy's checking constructor; object fields,
+    inconsistent sizes and anything else numpy's own pickles never hold are refused (UnsafePickleError)."""
+    if isinstance(spec, np.dtype):  # one rebuilt here already (a pickle cannot make others)
+        return spec
+    if isinstance(spec, str):
+        return _plain_dtype(spec)
+    if depth > 8:
+        raise UnsafePickleError("refused a dtype nested deeper than 8 levels")
+    if not isinstance(spec, _DtypeSpec):
+        raise UnsafePickleError(f"refused {type(spec).__name__} where a dtype belongs")
+    base = _plain_dtype(spec.code)
     if spec.state is None:
         return base
+    if spec.resolved is not None:  # a pickle shares one description among all its arrays
+        return spec.resolved
     _, order, sub, names, fields, elsize, _align, _flags = spec.state[:8]
     if not isinstance(elsize, int) or not -1 <= elsize <= limits.current().pickle_array_bytes:
         raise UnsafePickleError("refused a dtype with a nonsense item size")
@@ -254,6 +265,7 @@ def resolve_dtype(spec: Any, depth: int = 0) -> np.dtype:
         raise UnsafePickleError("refused an object array (a dtype with object fields; only numeric data is read)")
     if elsize not in (-1, dt.itemsize) and sub is None:
         raise UnsafePickleError(f"refused dtype {spec.code[:40]!r} of item size {elsize}, not {dt.itemsize}")
+    object.__setattr__(spec, "resolved", dt)
     return dt
 
 
@@ -446,7 +458,11 @@ def check_shape(obj: Any) -> None:
         if len(on_path) > lim.pickle_depth:
             raise UnsafePickleError(f"refused a pickle nested deeper than {lim.pickle_depth} levels "
                                     "(limit pickle_depth)")
-        stack.extend((k, False) for k in _children(node) if not isinstance(k, _LEAVES) and id(k) not in size)
+        pushed: set[int] = set()  # each distinct child once: 4M references to one list are one entry, not 4M
+        for k in _children(node):
+            if not isinstance(k, _LEAVES) and id(k) not in size and id(k) not in pushed:
+                pushed.add(id(k))
+                stack.append((k, False))
 
 
 def _children(node: Any) -> list[Any]:
@@ -485,16 +501,8 @@ def _counting_dispatch() -> dict[int, Any]:
     return {code: fn if code in no_push else _counting(fn) for code, fn in pickle._Unpickler.dispatch.items()}
 
 
-class RestrictedUnpickler(pickle._Unpickler):
-    """Unpickler that resolves only allowlisted globals (see module docstring). It is pickle's Python
-    implementation, so every pushed object is counted as it is made (real demos push a few thousand)."""
-
-    dispatch = _counting_dispatch()
-
-    def __init__(self, file: Any) -> None:
-        super().__init__(file)
-        self.pushed = 0
-        self.max_pushed = limits.current().pickle_nodes
+class _Allowlist:
+    """find_class / persistent_load of both unpicklers."""
 
     def find_class(self, module: str, name: str) -> Any:
         try:
@@ -509,10 +517,34 @@ class RestrictedUnpickler(pickle._Unpickler):
         raise UnsafePickleError("refused persistent id in pickle")
 
 
+class RestrictedUnpickler(_Allowlist, pickle._Unpickler):
+    """Unpickler that resolves only allowlisted globals (see module docstring). It is pickle's Python
+    implementation, so every pushed object is counted as it is made."""
+
+    dispatch = _counting_dispatch()
+
+    def __init__(self, file: Any) -> None:
+        super().__init__(file)
+        self.pushed = 0
+        self.max_pushed = limits.current().pickle_nodes
+
+
+C_PATH_FACTOR = 1  # pickles up to this many times pickle_nodes bytes are loaded by the C unpickler
+
+
+class _SmallUnpickler(_Allowlist, pickle.Unpickler):
+    """The C unpickler with the same allowlist, for a pickle of at most C_PATH_FACTOR x `pickle_nodes` bytes:
+    every opcode takes at least one byte and pushes at most one object, so it cannot push more than the limit
+    and counting as it loads would only cost time (the Python unpickler is ~2.5x slower on a 3 MB demo).
+    Measured: at 4x (4M pushes) the shape walk then took 16 s on a loaded core to refuse 2M references,
+    against 3.5 s for the counting loader, so the C path stays within the limit itself."""
+
+
 def loads_restricted(data: bytes) -> Any:
     """Unpickle bytes with the allowlist and the limits; any failure is a DataError."""
     try:
-        obj = RestrictedUnpickler(io.BytesIO(data)).load()
+        small = len(data) <= C_PATH_FACTOR * limits.current().pickle_nodes
+        obj = (_SmallUnpickler if small else RestrictedUnpickler)(io.BytesIO(data)).load()
         check_shape(obj)
         return obj
     except DataError:
