@@ -789,6 +789,15 @@ def _plot_over_user_file(case: Path):
                    str(case / "figure.png")], (2,), case, module="vlcmodel.cli")
 
 
+def _embed_into_user_dir(case: Path):
+    critic = _critic_dir(case)
+    ds = _wds(case / "ds")
+    (case / "notes").mkdir()
+    (case / "notes" / "features.json").write_text('{"mine": true}')
+    return Attack(["embed", "--shards", str(ds / "train-*.tar"), "--critic", str(critic), "--out", str(case / "notes"),
+                   "-q"], (2,), case, module="vlcmodel.cli")
+
+
 def _round2_cases():
     import hostile
 
@@ -821,6 +830,7 @@ def _round2_cases():
         "--bound image_pixels=nan": _bound_nan,
         "tokenizer_config.json with auto_map": lambda c, s: _auto_map_critic(c),
         "score --plot onto a user's file": lambda c, s: _plot_over_user_file(c),
+        "embed --out a user's directory": lambda c, s: _embed_into_user_dir(c),
     }
 
 
