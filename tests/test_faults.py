@@ -887,9 +887,10 @@ class CrashingToy(Toy):
         super().read_unit(unit, writer)
 
 
-def test_a_unit_that_kills_its_worker_costs_that_unit_not_the_run(tmp_path):
+@pytest.mark.parametrize("storage", ["webdataset", "lerobot"])
+def test_a_unit_that_kills_its_worker_costs_that_unit_not_the_run(tmp_path, storage):
     units = [WorkUnit(u, f"u{u}", {"ids": [3 * u, 3 * u + 1, 3 * u + 2]}) for u in range(4)]
-    job = toy_job(tmp_path / "out", "webdataset")
+    job = toy_job(tmp_path / "out", storage)
     job.units, job.source, job.workers = units, CrashingToy(units), 2
     job.limits = Limits(worker_memory=8 << 30)
     write_dataset(job)
