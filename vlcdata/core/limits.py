@@ -32,6 +32,7 @@ class Limits:
     json_bytes: int = 256 * MiB  # one JSON document (KEY.json, manifest, run.json, done record)
     json_depth: int = 64  # nesting of a JSON document
     json_number_digits: int = 100  # characters of one JSON number
+    frames_per_sample: int = 4096  # frame members of one stored sample (48 as written here)
     caption_bytes: int = 64 << 10  # one caption (or task / camera name), UTF-8; real ones are under 1 kB
     parquet_rows: int = 10_000_000  # rows of one parquet file (data or meta/episodes), from its footer
     episodes_listed: int = 1_000_000  # episodes (or shards) one dataset's metadata may list

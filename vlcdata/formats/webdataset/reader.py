@@ -85,6 +85,7 @@ def iter_tar_samples(source: Path | str | IO[bytes], name: str | None = None) ->
     current: str | None = None
     members: dict[str, bytes] = {}
     max_bytes = limits.current().tar_member_bytes
+    max_members = limits.current().frames_per_sample + 1  # the frames and KEY.json
     try:
         with (tarfile.open(fileobj=source, mode="r|*") if is_stream else tarfile.open(source, "r")) as tar:
             for info in tar:
@@ -103,6 +104,9 @@ def iter_tar_samples(source: Path | str | IO[bytes], name: str | None = None) ->
                     members = {}
                 current = key
                 members[ext] = data
+                if len(members) > max_members:  # one sample's members are held together: bound their number
+                    raise DataError(f"{name}: sample {key[:100]} has more than {max_members - 1} frames, over the "
+                                    f"limit frames_per_sample={max_members - 1}")
     except (tarfile.TarError, EOFError, OSError) as exc:
         raise DataError(f"{name}: unreadable tar ({exc})") from None
     if current is not None:
