@@ -26,9 +26,8 @@ from vlcdata.core import limits as limits_mod
 from vlcdata.core.episode import Episode
 from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import atomic_write_json
-from vlcdata.formats.base import Sink, UnitSink
+from vlcdata.formats.base import STATE_DIR, Sink, UnitSink  # noqa: F401 - STATE_DIR: OUT/.vlcdata, the run's state
 
-STATE_DIR = ".vlcdata"  # OUT/.vlcdata: the run's fingerprint and the units' completion records
 DONE_DIR = "done"
 
 UnitRecord = dict[str, Any]  # {index, uid, payload, files, episodes, rejected}: OUT/.vlcdata/done/NNNNNN.json
@@ -207,3 +206,15 @@ class _Unreadable:
 
     def read_unit(self, unit: WorkUnit, writer: UnitWriter) -> None:
         writer.reject(f"{unit.uid} (whole unit)", self.reason)
+
+
+class UnitFn(Protocol):
+    """What every engine runs for each unit (a `UnitTask`)."""
+
+    def __call__(self, unit: WorkUnit) -> UnitRecord: ...
+
+
+def failure(unit: WorkUnit, exc: BaseException) -> UnitFailure:
+    """What an engine reports for a unit that raised `exc`."""
+    return UnitFailure(unit.index, unit.uid, f"{type(exc).__name__}: {exc}",
+                       exc.errno if isinstance(exc, OSError) else None)
