@@ -798,6 +798,15 @@ def _embed_into_user_dir(case: Path):
                    "-q"], (2,), case, module="vlcmodel.cli")
 
 
+def _resume_with_symlinked_data(case: Path, src: Path):
+    out = case / "out"
+    args = [*lerobot_args(src, out, workers=0), "--format", "lerobot"]
+    assert CliRunner().invoke(app, args).exit_code == 0
+    (out / "data").rename(case / "elsewhere")
+    (out / "data").symlink_to(case / "elsewhere")
+    return Attack(args, (2,), case / "elsewhere")  # what the link leads to (OUT's own lock file names the pid)
+
+
 def _round2_cases():
     import hostile
 
@@ -831,6 +840,7 @@ def _round2_cases():
         "tokenizer_config.json with auto_map": lambda c, s: _auto_map_critic(c),
         "score --plot onto a user's file": lambda c, s: _plot_over_user_file(c),
         "embed --out a user's directory": lambda c, s: _embed_into_user_dir(c),
+        "resume into an --out whose data/ is a symlink": _resume_with_symlinked_data,
     }
 
 

@@ -155,6 +155,8 @@ def write_dataset(job: DatasetJob) -> dict[str, Any]:
     with limits_mod.use(job.limits), prepare_out_dir(out_dir, job.fingerprint, job.overwrite, job.inputs):
         try:
             return _write_locked(job, out_dir, engine)
+        except UnsafePath as exc:  # a path under OUT leads elsewhere (a symlink placed after the run began)
+            raise RunFailed(f"--out {out_dir}: {exc}; remove what leads outside it and rerun") from None
         except OSError as exc:  # finalize, post-steps, manifest: the machine failed, not the input
             where = exc.filename or out_dir
             hint = "free space and rerun" if exc.errno in DISK_FULL else "fix it and rerun"

@@ -108,6 +108,17 @@ def _remove(path: Path) -> None:
         path.unlink()
 
 
+def _refuse_symlinks(out_dir: Path) -> None:
+    """A run never writes a symlink into OUT; one there (`data/` pointing elsewhere) would make the resumed run
+    read or write outside OUT. UserError naming it (--overwrite removes symlinks without following them)."""
+    for top, dirs, files in os.walk(out_dir, followlinks=False):
+        for name in [*dirs, *files]:
+            p = Path(top) / name
+            if p.is_symlink():
+                raise UserError(f"--out {out_dir}: {p.relative_to(out_dir)} is a symlink, which no vlcdata run "
+                                "writes; remove it (or rerun with --overwrite) to go on")
+
+
 def _differs(previous: dict[str, Any], fingerprint: dict[str, Any]) -> list[str]:
     return sorted(k for k in set(previous) | set(fingerprint) if previous.get(k) != fingerprint.get(k))
 
@@ -144,6 +155,8 @@ def prepare_out_dir(out_dir: Path, fingerprint: dict[str, Any], overwrite: bool 
             raise UserError(f"--out {out_dir} holds a different dataset (differs in: "
                             f"{', '.join(_differs(run['fingerprint'], fingerprint))}); use a new --out, or "
                             "--overwrite to replace it")
+        if run is not None and not overwrite:
+            _refuse_symlinks(out_dir)
         if run is not None and overwrite:
             _empty_ours(out_dir)
         atomic_write_json(out_dir / STATE_DIR / RUN_FILE, {"tool": RUN_TOOL, "fingerprint": fingerprint})
