@@ -9,6 +9,7 @@ unit); users raise one with `--bound NAME=VALUE` (`parse_limits`). docs/design.m
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields, replace
@@ -31,6 +32,13 @@ class Limits:
     json_bytes: int = 256 * MiB  # one JSON document (KEY.json, manifest, run.json, done record)
     json_depth: int = 64  # nesting of a JSON document
     json_number_digits: int = 100  # characters of one JSON number
+    frames_per_sample: int = 4096  # frame members of one stored sample (48 as written here)
+    caption_bytes: int = 64 << 10  # one caption (or task / camera name), UTF-8; real ones are under 1 kB
+    parquet_rows: int = 10_000_000  # rows of one parquet file (data or meta/episodes), from its footer
+    episodes_listed: int = 1_000_000  # episodes (or shards) one dataset's metadata may list
+    shards_listed: int = 100_000  # shards (TFRecord files) one dataset's metadata may list
+    worker_memory: int = 32 << 30  # address space (RLIMIT_AS) of one pool worker; 0 turns the cap off
+    record_bytes: int = 1 << 30  # one TFRecord record (one Open X episode; real ones are a few MB to ~100 MB)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -77,8 +85,8 @@ def parse_limits(values: list[str] | None) -> Limits:
             value = _number(raw.strip())
         except ValueError:
             raise UserError(f"--bound {text!r}: {raw.strip()!r} is not a number") from None
-        if value < 0:
-            raise UserError(f"--bound {text!r}: must be >= 0")
+        if not math.isfinite(value) or value < 0 or value > 2**62:
+            raise UserError(f"--bound {text!r}: must be a finite number >= 0")
         changes[name] = float(value) if kinds[name] in (float, "float") else int(value)
     return replace(DEFAULT, **changes)
 

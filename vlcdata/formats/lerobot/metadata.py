@@ -12,7 +12,6 @@ and every path rendered from it must stay under the dataset root (no absolute pa
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from dataclasses import dataclass
@@ -23,8 +22,9 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vlcdata.core import lfs
+from vlcdata.core import lfs, limits, safejson
 from vlcdata.core.errors import DataError, UserError
+from vlcdata.formats.lerobot import guard
 from vlcdata.formats.lerobot import layout as fmt
 
 V2_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -44,6 +44,11 @@ DEFAULT_TEMPLATES = {("data_path", 3): fmt.DATA_PATH, ("video_path", 3): fmt.VID
 _INT_SPEC = re.compile(r"(0?[1-9][0-9]?)?d?")  # '', 'd', '3d', '03d', '06d'
 
 
+def _worded(exc: DataError) -> str:
+    """safejson's message in this module's words ("not valid JSON"), which users and tests know."""
+    return str(exc).replace(": invalid JSON (", ": not valid JSON (", 1)
+
+
 def read_json(path: Path) -> Any:
     """A JSON file's value; UserError (one line) when it is missing, empty or not JSON."""
     try:
@@ -55,10 +60,10 @@ def read_json(path: Path) -> Any:
     if not text.strip():
         raise UserError(f"{path}: empty file (not JSON)")
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
+        return safejson.loads(text, str(path))  # bounded: depth, number length, size (untrusted metadata)
+    except DataError as exc:
         _raise_if_pointer(path)
-        raise UserError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        raise UserError(_worded(exc)) from None
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -72,10 +77,12 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
+            row = safejson.loads(line, f"{path} line {n}")
+        except DataError as exc:
             _raise_if_pointer(path)
-            raise UserError(f"{path} line {n}: not valid JSON ({exc.msg})") from None
+            raise UserError(_worded(exc)) from None
+        if len(rows) >= limits.current().episodes_listed:
+            raise UserError(f"{path}: more than {len(rows)} lines, over the limit episodes_listed")
         if not isinstance(row, dict):
             raise UserError(f"{path} line {n}: not a JSON object")
         rows.append(row)
@@ -224,7 +231,15 @@ def load_episodes_v3(root: Path) -> list[dict[str, Any]]:
     if not paths:
         raise UserError(f"{root}: no {fmt.EPISODES_DIR}/chunk-*/file-*.parquet")
     rows: list[dict[str, Any]] = []
+    listed = 0
     for p in paths:
+        try:
+            listed += guard.parquet_rows(p)  # footer only: a 46 kB file can declare 10^7 rows
+        except DataError as exc:
+            raise UserError(str(exc)) from None
+        if listed > limits.current().episodes_listed:
+            raise UserError(f"{root}: episodes parquet files list {listed} episodes, over the limit episodes_listed="
+                            f"{limits.current().episodes_listed}")
         try:
             schema = pq.read_schema(p)
             cols = [c for c in schema.names if not c.startswith("stats/")]

@@ -23,7 +23,6 @@ task lists may hold annotations beside the instruction ("valid"); `splits` may n
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,9 +33,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image
 
-from vlcdata.core import lfs, limits
+from vlcdata.core import lfs, limits, safejson
 from vlcdata.core.episode import make_key
 from vlcdata.core.errors import DataError, UserError
+from vlcdata.formats.lerobot import guard
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot import metadata as meta_io
 from vlcdata.formats.lerobot.frames_meta import FrameFacts
@@ -259,7 +259,7 @@ class LeRobotEpisodes:
                 "task": row["vlc/task"], "frame_steps": list(row["vlc/frame_steps"]),
                 "num_steps": int(row["vlc/num_steps"]), "fps": float(row["vlc/source_fps"]),
                 "embodiment": row["vlc/embodiment"], "camera": row["vlc/camera"], "group": row["vlc/group"],
-                "extra": json.loads(row["vlc/extra"] or "{}"), "num_frames": self.length(i),
+                "extra": safejson.loads(row["vlc/extra"] or "{}", "vlc/extra"), "num_frames": self.length(i),
                 "height": int(h), "width": int(w),
             }
         tasks = self.tasks(i)
@@ -309,6 +309,8 @@ class LeRobotEpisodes:
         path = self.data_file(i)
         if not path.is_file():
             raise DataError(f"{path}: data file missing")
+        guard.check_file(self.root, path)
+        guard.parquet_rows(path, None if self.v3 else self.length(i), "frames")  # footer only, before reading
         try:
             names = pq.read_schema(path).names
             absent = [c for c in columns if c not in names]
@@ -375,7 +377,11 @@ class LeRobotEpisodes:
             images = self.column(i, camera)
             return np.stack([_decode_image(images[int(p)]) for p in pos])
         path, start = self._video_file(i, camera)
-        return self._videos.get(path).frames_at([start + int(p) / self.fps for p in pos])
+        video = self._videos.get(guard.check_file(self.root, path))
+        ctx = video.stream.codec_context
+        guard.check_video_size(path.name, int(ctx.width), int(ctx.height),
+                               self.info["features"][camera].get("shape"))
+        return video.frames_at([start + int(p) / self.fps for p in pos])
 
     def cameras_with_content(self, i: int, positions: Sequence[int] | np.ndarray) -> list[str]:
         """The other declared cameras whose frames at these positions of episode i are not all black."""
