@@ -10,7 +10,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from vlcdata.core import limits
+from vlcdata.core import lfs, limits
 from vlcdata.core.errors import DataError
 from vlcdata.core.fsutil import inside
 
@@ -22,7 +22,8 @@ def parquet_rows(path: Path, most: int | None = None, what: str = "rows") -> int
     try:
         n = int(pq.ParquetFile(path).metadata.num_rows)
     except (pa.ArrowException, OSError) as exc:
-        raise DataError(f"{Path(path).name}: unreadable parquet ({type(exc).__name__})") from None
+        raise DataError(lfs.pointer_hint(Path(path)) or f"{Path(path).name}: unreadable parquet ({type(exc).__name__})"
+                        ) from None
     if n > cap:
         raise DataError(f"{Path(path).name}: {n} rows, over the limit parquet_rows={cap}")
     if most is not None and n > most:
