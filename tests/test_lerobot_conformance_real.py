@@ -32,17 +32,22 @@ json.dump({"num_episodes": ds.num_episodes, "tasks": tasks}, open(sys.argv[2], "
 """
 
 
-@pytest.mark.parametrize("per_file,jsonl", [(100, True), (2, False)])
-def test_real_reader_and_our_ingest_give_the_same_captions(tmp_path: Path, per_file: int, jsonl: bool) -> None:
-    eps = [{"length": 4 + e % 3, "task": RED if e % 2 else YELLOW, **({"meta_task": YELLOW} if e in (1, 3) else {})}
-           for e in range(5)]
-    root = build_v3(tmp_path / "ds", eps, per_file=per_file, episodes_jsonl=jsonl)
+def _read_with_lerobot(root: Path, tmp_path: Path) -> dict:
+    """What the real LeRobot reader (its own venv) says of the dataset at root."""
     script = tmp_path / "read.py"
     script.write_text(READ)
     res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real.json")],
                          capture_output=True, text=True, env=_env(), timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
-    real = json.loads((tmp_path / "real.json").read_text())
+    return json.loads((tmp_path / "real.json").read_text())
+
+
+@pytest.mark.parametrize("per_file,jsonl", [(100, True), (2, False)])
+def test_real_reader_and_our_ingest_give_the_same_captions(tmp_path: Path, per_file: int, jsonl: bool) -> None:
+    eps = [{"length": 4 + e % 3, "task": RED if e % 2 else YELLOW, **({"meta_task": YELLOW} if e in (1, 3) else {})}
+           for e in range(5)]
+    root = build_v3(tmp_path / "ds", eps, per_file=per_file, episodes_jsonl=jsonl)
+    real = _read_with_lerobot(root, tmp_path)
     assert real["num_episodes"] == 5
     out = tmp_path / "out"
     got = CliRunner().invoke(app, ["ingest", "lerobot", "--root", str(root), "--out", str(out), "--frames", "2",
@@ -64,10 +69,5 @@ def test_corpus_v3_layouts_read_alike(tmp_path: Path, name: str) -> None:
 
     build, _, captions = INGESTED[name]
     root = build(tmp_path / name)
-    script = tmp_path / "read.py"
-    script.write_text(READ)
-    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real.json")],
-                         capture_output=True, text=True, env=_env(), timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    real = json.loads((tmp_path / "real.json").read_text())
+    real = _read_with_lerobot(root, tmp_path)
     assert {int(e): t for e, t in real["tasks"].items()} == {e: [c] for e, c in enumerate(captions)}
