@@ -61,7 +61,9 @@ def test_gathered_negatives_give_the_one_process_loss_and_gradients_of_the_globa
         assert ref["rank"].item() > 0 and ref["ce"].item() > 0  # both terms are present
         # two processes of 4 videos + all-gathers vs one process of 8: the same sums in other shapes. The loss
         # carries the critic's forward bound; a gradient its backward too (twice the depth, and the weight
-        # gradients sum over all 8 x 4 frames' tokens), each at its own tensor's scale.
+        # gradients sum over all 8 x 4 frames' tokens), at the scale of the whole backward pass: some
+        # gradients are zero up to cancellation (a bias just before a LayerNorm), their ~1e-10 values are
+        # rounding noise of terms at that scale, not a scale of their own.
         fwd = critic_reductions(objective.critic)
         bwd = {"terms": max(fwd["terms"], 8 * 4 * 5), "depth": 2 * fwd["depth"]}
         for got in ranks:
@@ -69,8 +71,9 @@ def test_gathered_negatives_give_the_one_process_loss_and_gradients_of_the_globa
             assert_fp32_close(got[ranking]["rank"], ref["rank"].detach(), **fwd, scale=float(ref["loss"].abs()))
             grads = {n: p.grad for n, p in objective.named_parameters() if p.grad is not None}
             assert got[ranking]["grads"].keys() == grads.keys()
+            grad_scale = max(float(g.abs().max()) for g in grads.values())
             for name, g in grads.items():
-                assert_fp32_close(got[ranking]["grads"][name], g, **bwd)
+                assert_fp32_close(got[ranking]["grads"][name], g, **bwd, scale=grad_scale)
     # per-rank negatives (what the trainer did before) give another loss: the check above can fail
     objective = make_objective("absolute")
     half = objective(batch["pixels"][:4], batch["mask"][:4], batch["caption"][:4], batch["success"][:4])

@@ -115,7 +115,8 @@ def test_two_process_ddp_on_cpu_reads_disjoint_data_and_keeps_replicas_equal(toy
 
 def test_cli_errors_are_one_line(tmp_path):
     res = CliRunner().invoke(app, ["train", "--out", str(tmp_path / "x")])
-    assert res.exit_code == 2 and "error: give exactly one of --shards, --lerobot and --features" in res.output
+    assert res.exit_code == 2
+    assert "error: give exactly one of --shards, --lerobot, --features and --mixture" in res.output
     res = CliRunner().invoke(app, ["train", "--out", str(tmp_path / "x"), "--shards", str(tmp_path / "none-*.tar")])
     assert res.exit_code == 2 and "no shard matched" in res.output
     res = CliRunner().invoke(app, ["score", "--critic", str(tmp_path), "--video", "v.mp4"])
