@@ -5,7 +5,8 @@
 - mw50:     train on all 50 tasks; SAC with dense, sparse and VLC rewards on the tasks that the dense reward
             solves (>= 98% within the step budget, the paper's selection), 5 seeds.
 - mw40:     train on MW40; offline metrics, the model-based table and SAC on the MW10 held-out tasks, 10 seeds.
-- openx:    ingest Open X-Embodiment, train, SAC on Meta-World with the Open X critic (cross-domain).
+- openx:    ingest Open X-Embodiment, train on a weighted mixture of its datasets (Octo's magic-soup weights),
+            SAC on Meta-World with the Open X critic (cross-domain).
 - vlmbench: ingest VLMbench, train, offline metrics with group (1-of-N) accuracy on its test split.
 - mw40-cpu: MW40 -> MW10 on a 2-core CPU in under an hour: small-resolution data, the from-scratch conv critic
             (+ the LOReL objective for a second row), offline metrics and 1-of-6 ranking, ROOT/results.md.
@@ -40,7 +41,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
              "workers": 8, "sac_tasks": ""},
     "openx": {"root": "runs/openx", "data": "data/openx", "openx_dir": "/data/open_x", "datasets": "language",
               "clip": "openai/clip-vit-base-patch32", "train_steps": 200000, "batch_size": 64, "seeds": "0,1,2,3,4",
-              "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8},
+              "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8,
+              "mixture_weights": "manifests/openx_mixture.yaml"},
     # measured on 2 shared cores (docs/critic-learning.md): the conv critic, grouped batches, relative ranking at
     # alpha 1, MiniLM tuned at 1e-4 (text_lr_mult 0.1: better on held-out tasks than 1e-6); 1500 steps took about
     # 20 min of training; --threads 1 plus one data worker keeps both cores busy
@@ -161,7 +163,13 @@ def openx(s: dict[str, Any]) -> Iterator[Step]:
     root, data = Path(s["root"]), Path(s["data"])
     yield Step("data", VLCDATA + ["ingest", "openx", "--data-dir", s["openx_dir"], "--datasets", s["datasets"],
                                   "--workers", str(s["workers"]), "--out", str(data), "--quiet"])
-    yield _train(s, root, str(data / "train-*.tar"), None)
+    # the datasets are mixed by Octo's magic-soup weights (manifests/openx_mixture.yaml), not by their sizes
+    mixture = root / "mixture.yaml"
+    yield Step("mixture", [sys.executable, "-m", "pipelines.openx_mixture", "--data", str(data),
+                           "--weights", str(s["mixture_weights"]), "--out", str(mixture)])
+    train = _train(s, root, str(data / "train-*.tar"), None)
+    shards_at = train.argv.index("--shards")
+    yield Step("train", train.argv[:shards_at] + ["--mixture", str(mixture)] + train.argv[shards_at + 2:])
     from vlcmodel.eval.envs import resolve_tasks
 
     # the tasks the dense reward solves, from the mw50 recipe's dense runs (or --set sac_tasks=...)

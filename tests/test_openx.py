@@ -468,3 +468,38 @@ def test_tfrecord_files_that_are_git_lfs_pointers_are_named(oxe_dir, tmp_path):
     assert res.exit_code == 2 and res.output.count("\n") == 1, res.output
     assert res.output.startswith("error: bridge: 2 of 2 TFRecord file(s) are Git LFS pointers, not the files (first: ")
     assert res.output.rstrip().endswith(f"run `git lfs pull` in {shards[0].parent}"), res.output
+
+
+def test_the_recipe_mixture_takes_each_dataset_by_its_magic_soup_weight(ingested, tmp_path):
+    """`python -m pipelines.openx_mixture` on a real ingest: one entry per stored dataset over the same shards,
+    filtered to that dataset, weighted by Octo's weights x its episodes (manifests/openx_mixture.yaml)."""
+    import itertools
+    import sys
+    from collections import Counter
+
+    import yaml
+
+    sys.path.insert(0, str(REPO))
+    from pipelines.openx_mixture import main as mixture_main
+    from vlcmodel.batching import BatchSettings
+    from vlcmodel.data import StreamSettings
+    from vlcmodel.mixture import MixtureStream, parse_mixture
+
+    out = tmp_path / "mixture.yaml"
+    assert mixture_main(["--data", str(ingested), "--out", str(out)]) == 0
+    doc = yaml.safe_load(out.read_text())
+    manifest = json.loads((ingested / "manifest.json").read_text())
+    soup = yaml.safe_load((REPO / "manifests" / "openx_mixture.yaml").read_text())
+    raw = {n: soup["weights"].get(n, soup["default_weight"]) * c["episodes"] for n, c in manifest["by_dataset"].items()}
+    want = {n: w / sum(raw.values()) for n, w in raw.items()}
+    assert {e["name"]: e["weight"] for e in doc["datasets"]} == pytest.approx(want, rel=1e-9)
+    assert all(e["datasets"] == [e["name"]] and e["shards"] == str(ingested / "train-*.tar") for e in doc["datasets"])
+    mix = MixtureStream(parse_mixture(str(out)), StreamSettings(image_size=32, seed=0), 4, shuffle_buffer=4,
+                        batching=BatchSettings())
+    taken = Counter()
+    for i, items in itertools.islice(mix.planned(), 400):  # nothing decoded: which episodes, by which entry
+        name = mix.entries[i].name
+        assert {meta["dataset"] for meta, *_ in items} == {name}  # the dataset filter
+        taken[name] += 1
+    for name, w in want.items():  # smooth round-robin: within one batch of the weight at every prefix
+        assert abs(taken[name] - 400 * w) <= 1, taken

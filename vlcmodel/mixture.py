@@ -37,11 +37,13 @@ class MixtureEntry:
     path: str  # a shard spec (glob, brace list, `::`), or a directory
     weight: float
     tasks: tuple[str, ...] = ()  # keep only these tasks (empty: all)
+    datasets: tuple[str, ...] = ()  # keep only episodes of these source datasets (empty: all), e.g. one Open X set
     captions: dict[str, str] = field(default_factory=dict)  # rewrite: original caption -> caption trained on
     camera: str | None = None  # LeRobot camera
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, self.kind: self.path, "weight": self.weight, "tasks": list(self.tasks),
+                **({"datasets": list(self.datasets)} if self.datasets else {}),
                 "captions": dict(self.captions), **({"camera": self.camera} if self.camera else {})}
 
 
@@ -51,7 +53,7 @@ def _entry(raw: Any, i: int, where: str) -> MixtureEntry:
     kinds = [k for k in KINDS if k in raw]
     if len(kinds) != 1:
         raise UserError(f"{where}: entry {i} needs exactly one of {', '.join(KINDS)}")
-    unknown = sorted(set(raw) - {*KINDS, "name", "weight", "tasks", "captions", "camera"})
+    unknown = sorted(set(raw) - {*KINDS, "name", "weight", "tasks", "datasets", "captions", "camera"})
     if unknown:
         raise UserError(f"{where}: entry {i}: unknown key {unknown[0]!r}")
     weight = raw.get("weight", 1.0)
@@ -60,6 +62,9 @@ def _entry(raw: Any, i: int, where: str) -> MixtureEntry:
     tasks, captions = raw.get("tasks") or [], raw.get("captions") or {}
     if not isinstance(tasks, list) or not all(isinstance(t, str) for t in tasks):
         raise UserError(f"{where}: entry {i}: tasks must be a list of task names")
+    datasets = raw.get("datasets") or []
+    if not isinstance(datasets, list) or not all(isinstance(d, str) for d in datasets):
+        raise UserError(f"{where}: entry {i}: datasets must be a list of source dataset names")
     if not isinstance(captions, dict) or not all(isinstance(k, str) and isinstance(v, str)
                                                  for k, v in captions.items()):
         raise UserError(f"{where}: entry {i}: captions must map original captions to new ones")
@@ -67,7 +72,8 @@ def _entry(raw: Any, i: int, where: str) -> MixtureEntry:
     first = Path(path.split("::")[0])  # a shard pattern is named after its directory
     named = first.parent if any(c in first.name for c in "*?[{") or first.name.endswith(".tar") else first
     name = str(raw.get("name") or named.name or f"dataset{i}")
-    return MixtureEntry(name, kinds[0], path, float(weight), tuple(tasks), dict(captions), raw.get("camera"))
+    return MixtureEntry(name, kinds[0], path, float(weight), tuple(tasks), tuple(datasets), dict(captions),
+                        raw.get("camera"))
 
 
 def parse_mixture(spec: str) -> list[MixtureEntry]:
@@ -153,6 +159,8 @@ class MixtureStream(_BatchStream):
         for meta, num_stored, fetch, epoch in comp._epochs():
             if entry.tasks and str(meta.get("task")) not in entry.tasks:
                 continue
+            if entry.datasets and str(meta.get("dataset")) not in entry.datasets:
+                continue
             if entry.captions and meta.get("caption") in entry.captions:
                 meta = {**meta, "caption": entry.captions[meta["caption"]]}
             yield meta, num_stored, fetch, epoch
@@ -169,7 +177,7 @@ class MixtureStream(_BatchStream):
             items = next(batchers[i], None)
             if items is None:
                 raise UserError(f"--mixture {self.entries[i].name}: no training data for this process's worker "
-                                f"{worker} (too few shards or episodes, or none of its tasks)")
+                                f"{worker} (too few shards or episodes, or none of its tasks or datasets)")
             yield i, items
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
