@@ -17,18 +17,6 @@ def normalize(pixels: torch.Tensor) -> torch.Tensor:
     return (pixels - mean) / std
 
 
-_LUT = ((np.arange(256, dtype=np.float32)[:, None] / 255.0 - np.array(CLIP_MEAN, np.float32))
-        / np.array(CLIP_STD, np.float32)).astype(np.float32)  # [256, 3]: uint8 value -> normalised, per channel
-
-
-def normalize_uint8(frames: np.ndarray) -> torch.Tensor:
-    """uint8 [T, S, S, 3] -> CLIP-normalised float [T, 3, S, S] by table look-up (~10x faster than float maths)."""
-    out = np.empty((frames.shape[0], 3, *frames.shape[1:3]), dtype=np.float32)
-    for c in range(3):
-        out[:, c] = _LUT[:, c][frames[..., c]]
-    return torch.from_numpy(out)
-
-
 def resize_crop_uint8(frames: np.ndarray, image_size: int) -> np.ndarray:
     """uint8 [T, H, W, 3] -> uint8 [T, S, S, 3]: short side resized to S (bicubic, antialiased), centre crop."""
     if frames.ndim != 4 or frames.shape[-1] != 3:

@@ -144,7 +144,6 @@ class SACAgent:
         self.alpha_opt = _adam([self.log_alpha], cfg.q_lr, graph)
         self._q_params = list(self.qf.parameters())
         self._target_params = list(self.qf_target.parameters())
-        self.num_updates = 0
         self.last_stats: dict[str, torch.Tensor] = {}  # device tensors of the latest update, read when logging
         self._q_loss_fn = self._q_loss
         self._actor_loss_fn = self._actor_loss
@@ -186,7 +185,6 @@ class SACAgent:
             self._graphed(obs, act, rew, next_obs, done, actor_step, target_step)
         else:
             self.update_step(obs, act, rew, next_obs, done, actor_step, target_step, self.last_stats)
-        self.num_updates += 1
 
     def update_step(self, obs: torch.Tensor, act: torch.Tensor, rew: torch.Tensor, next_obs: torch.Tensor,
                     done: torch.Tensor, actor_step: bool, target_step: bool, stats: dict[str, torch.Tensor]) -> None:
