@@ -12,6 +12,13 @@ load time.
                   scratch on small data on a CPU it learns Meta-World success where the tiny ViT does not
                   (docs/critic-learning.md): it keeps where things are in the frame, which is what tells a
                   success from a failure of the same task.
+
+Pretrained image towers brought without the hub (`vlcmodel.towers` finds them: a package, a local directory or
+a state-dict file) are two more kinds, wrapped in `ProjectedTower` (the tower, its own input statistics, a new
+linear projection to embed_dim):
+
+- effnet: an EfficientNet-Lite of the `efficientnet-lite-pytorch` package (config: variant, image_size).
+- hf:     a Hugging Face vision model rebuilt from its config dict (CLIP or SigLIP vision, ViT, DINOv2).
 """
 
 from __future__ import annotations
@@ -82,8 +89,68 @@ def vision_config(arch: dict[str, Any], embed_dim: int, image_size: int) -> dict
     return {"embed_dim": embed_dim, "image_size": image_size, **arch["vision"]}
 
 
+class ProjectedTower(nn.Module):
+    """A pretrained image tower -> its pooled feature [N, out_dim] -> a new linear projection [N, embed_dim].
+
+    The data path hands every frame encoder CLIP-normalised pixels; this tower maps them to its own statistics
+    (one per-channel affine map, exact), so its preprocessing comes from the tower, not from CLIP's constants.
+    `tower_features` is what `vlcmodel embed` stores for a frozen tower: the projection stays trainable.
+    """
+
+    def __init__(self, tower: nn.Module, pool: str, out_dim: int, embed_dim: int, image_size: int,
+                 mean: list[float], std: list[float]) -> None:
+        super().__init__()
+        from vlcmodel.preprocess import CLIP_MEAN, CLIP_STD
+
+        self.tower = tower
+        self.pool = pool
+        self.image_size = image_size
+        self.projection = nn.Linear(out_dim, embed_dim)
+        m, s, cm, cs = (torch.tensor(v, dtype=torch.float32).view(3, 1, 1) for v in (mean, std, CLIP_MEAN, CLIP_STD))
+        # x_tower = (x_clip * clip_std + clip_mean - mean) / std; not saved: the config rebuilds them
+        self.register_buffer("scale", cs / s, persistent=False)
+        self.register_buffer("shift", (cm - m) / s, persistent=False)
+
+    def tower_features(self, pixel_values: Tensor) -> Tensor:
+        x = pixel_values * self.scale.to(pixel_values.dtype) + self.shift.to(pixel_values.dtype)
+        if self.pool == "effnet":
+            return self.tower.extract_features(x).mean(dim=(-2, -1))
+        out = self.tower(pixel_values=x)
+        pooled = getattr(out, "pooler_output", None)
+        return pooled if pooled is not None else out.last_hidden_state[:, 0]  # "cls": the normed CLS token
+
+    def forward(self, pixel_values: Tensor) -> Tensor:
+        return self.projection(self.tower_features(pixel_values))
+
+
+def _effnet(variant: str, image_size: int) -> nn.Module:
+    try:
+        from efficientnet_lite_pytorch import EfficientNet
+    except ImportError:
+        raise ValueError("this critic's image tower needs the efficientnet-lite-pytorch package "
+                         "(pip install 'vlc[towers]')") from None
+    net = EfficientNet.from_name(variant, image_size=image_size)
+    net._fc = nn.Identity()  # the ImageNet classifier is never used (and would get no gradient under DDP)
+    return net
+
+
+def _hf_vision(hf_config: dict[str, Any]) -> nn.Module:
+    from transformers import AutoConfig, AutoModel
+
+    cfg = dict(hf_config)
+    cfg = AutoConfig.for_model(cfg.pop("model_type"), **cfg)
+    try:
+        return AutoModel.from_config(cfg, add_pooling_layer=False)  # ViT's pooler (dense + tanh) is not used
+    except TypeError:
+        return AutoModel.from_config(cfg)
+
+
 def build_vision(kind: str, config: dict[str, Any]) -> nn.Module:
     """The frame encoder of a stored config, randomly initialised (weights are loaded afterwards, if any)."""
+    if kind in ("effnet", "hf"):
+        tower = _effnet(config["variant"], config["image_size"]) if kind == "effnet" else _hf_vision(config["hf"])
+        return ProjectedTower(tower, "effnet" if kind == "effnet" else "hf", int(config["out_dim"]),
+                              int(config["embed_dim"]), int(config["image_size"]), config["mean"], config["std"])
     if kind == "clip":
         from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
 
@@ -94,6 +161,24 @@ def build_vision(kind: str, config: dict[str, Any]) -> nn.Module:
 
 
 def frame_features(vision: nn.Module, pixels: Tensor) -> Tensor:
-    """[N, 3, S, S] -> [N, D] for either kind (Hugging Face models return an output object)."""
+    """[N, 3, S, S] -> [N, D] for every kind (Hugging Face models return an output object)."""
     out = vision(pixel_values=pixels)
     return out if isinstance(out, torch.Tensor) else out.image_embeds
+
+
+def stored_features(vision: nn.Module, pixels: Tensor) -> Tensor:
+    """What `vlcmodel embed` stores per frame: a pretrained tower's own feature (before its new projection),
+    else the frame feature itself."""
+    if isinstance(vision, ProjectedTower):
+        return vision.tower_features(pixels)
+    return frame_features(vision, pixels)
+
+
+def project_stored(vision: nn.Module, features: Tensor) -> Tensor:
+    """Stored features -> frame features (the new projection of a pretrained tower; identity otherwise)."""
+    return vision.projection(features) if isinstance(vision, ProjectedTower) else features
+
+
+def pretrained_part(vision: nn.Module) -> nn.Module:
+    """The part of a frame encoder that came with pretrained weights (a ProjectedTower's projection is new)."""
+    return vision.tower if isinstance(vision, ProjectedTower) else vision

@@ -18,9 +18,10 @@ from safetensors.torch import load_file, save_model
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import staged_dir
-from vlcmodel.backbones import architecture, build_vision, vision_config
+from vlcmodel.backbones import ARCHITECTURES, architecture, build_vision, vision_config
 from vlcmodel.distributed import resolve_device
 from vlcmodel.model import CriticConfig, HFTextTower, VideoLanguageCritic
+from vlcmodel.towers import is_tower_spec, load_tower
 
 FORMAT = "vlc-critic"
 OLD_POOLER = "text.encoder.pooler."  # BERT pooler weights of checkpoints written before the tower dropped it
@@ -124,7 +125,8 @@ def _init_temporal_from_clip_text(critic: VideoLanguageCritic, clip_text: torch.
 
 def build_critic(clip: str = TINY, **overrides: Any) -> VideoLanguageCritic:
     """A new critic. clip: a named architecture of `vlcmodel.backbones` (tiny, conv, vit-b32-random: random
-    weights, offline) or a CLIP hub id / local dir (pretrained).
+    weights, offline), a pretrained image tower of `vlcmodel.towers` (efficientnet-lite0, an HF vision directory,
+    a timm-style state dict: offline), or a CLIP hub id / local dir (pretrained).
 
     overrides: CriticConfig fields (embed_dim, temporal_layers, image_size, text_tower, ...); text_tower
     "minilm" or any HF text-encoder directory replaces CLIP's text model with that (pretrained) encoder.
@@ -135,6 +137,8 @@ def build_critic(clip: str = TINY, **overrides: Any) -> VideoLanguageCritic:
     text_tower = overrides.pop("text_tower", None)
     tower_dir = _resolve_text_tower(text_tower)
     arch = architecture(clip)
+    if arch is None and is_tower_spec(clip):
+        return _build_with_tower(clip, tower_dir, text_tower, overrides)
     if arch is None:
         return _build_pretrained(clip, tower_dir, text_tower, overrides)
     embed_dim = int(overrides.pop("embed_dim", arch["embed_dim"]))
@@ -144,11 +148,41 @@ def build_critic(clip: str = TINY, **overrides: Any) -> VideoLanguageCritic:
                           vision_kind=arch["vision_kind"],
                           vision_config=vision_config(arch, embed_dim, image_size), **overrides)
     vision = build_vision(config.vision_kind, config.vision_config)
+    return _with_text(config, vision, tower_dir, text_tower, arch["text"])
+
+
+# The random CLIP text model of a pretrained image tower used without --text-tower: the small one of conv / tiny
+TOWER_TEXT_SIZES = ARCHITECTURES["conv"]["text"]
+TOWER_EMBED_DIM = 64  # the conv critic's temporal width: a tower row then differs from the conv row in the tower
+
+
+def _build_with_tower(clip: str, tower_dir: Path | None, text_tower: str | None,
+                      overrides: dict[str, Any]) -> VideoLanguageCritic:
+    """A critic whose frame encoder is a pretrained tower of `vlcmodel.towers` (package, directory or file) with
+    a new projection; the temporal and text sides are built as for a named architecture."""
+    source = load_tower(clip, overrides.pop("image_size", None))
+    embed_dim = int(overrides.pop("embed_dim", TOWER_EMBED_DIM))
+    max_len = int(overrides.pop("max_text_len", 32))
+    vcfg = {**source.config, "embed_dim": embed_dim}
+    config = CriticConfig(clip=clip, embed_dim=embed_dim, image_size=int(vcfg["image_size"]), max_text_len=max_len,
+                          vision_kind=source.kind, vision_config=vcfg, pretrained_vision=True, **overrides)
+    vision = build_vision(config.vision_kind, config.vision_config)
+    missing, unexpected = vision.tower.load_state_dict(source.state_dict, strict=False)
+    if missing or unexpected:
+        raise UserError(f"--clip {clip}: its weights do not fit the tower (missing {missing[:3]}, unexpected "
+                        f"{unexpected[:3]})")
+    return _with_text(config, vision, tower_dir, text_tower, TOWER_TEXT_SIZES)
+
+
+def _with_text(config: CriticConfig, vision: torch.nn.Module, tower_dir: Path | None, text_tower: str | None,
+               text_sizes: dict[str, Any]) -> VideoLanguageCritic:
+    """The critic around a frame encoder: MiniLM (or another HF text tower), else a random CLIP text model."""
+    embed_dim, max_len = config.embed_dim, config.max_text_len
     tokenizer = _auto_tokenizer(tower_dir or minilm_tokenizer_dir())
     if tower_dir is None:
         from transformers import CLIPTextConfig, CLIPTextModelWithProjection
 
-        tcfg = _clip_text_config(tokenizer, embed_dim, max_len, **arch["text"])
+        tcfg = _clip_text_config(tokenizer, embed_dim, max_len, **text_sizes)
         text: torch.nn.Module = CLIPTextModelWithProjection(CLIPTextConfig.from_dict(tcfg))
         config.text_config, config.text_kind = tcfg, "clip"
     else:

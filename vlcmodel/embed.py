@@ -24,6 +24,7 @@ from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import atomic_write_bytes, atomic_write_json, sha256_file
 from vlcdata.formats.webdataset.reader import frame_extensions
 from vlcdata.pipeline.units import WorkUnit
+from vlcmodel.backbones import ProjectedTower, stored_features
 from vlcmodel.data import _tar_samples, decode_jpeg_for, expand_shards
 from vlcmodel.features import ENCODER_DIR, FORMAT, MANIFEST, STATE_DIR, VERSION, unit_files
 from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
@@ -38,6 +39,12 @@ def tower_digest(critic: Any) -> str:
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().float().numpy().tobytes())
     return h.hexdigest()
+
+
+def feature_dim(critic: Any) -> int:
+    """Width of the stored features: a pretrained tower's own (its projection trains on them), else embed_dim."""
+    vision = critic.vision
+    return int(vision.projection.in_features) if isinstance(vision, ProjectedTower) else int(critic.config.embed_dim)
 
 
 def _record_path(out: Path, index: int) -> Path:
@@ -75,10 +82,12 @@ def embed_unit(critic: Any, unit: WorkUnit, out: Path, batch_frames: int) -> dic
         pixels = pixels_from_uint8(torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, size))))
         for i in range(0, len(pixels), batch_frames):
             chunk = pixels[i : i + batch_frames].to(critic.device)[None]
-            feats.append(critic.encode_frames(chunk)[0].float().cpu().numpy().astype(np.float16))
+            with critic._autocast():
+                stored = stored_features(critic.vision, chunk[0])
+            feats.append(stored.float().cpu().numpy().astype(np.float16))
         offsets.append(offsets[-1] + len(frames))
         metas.append(meta)
-    dim = int(critic.config.embed_dim)
+    dim = feature_dim(critic)
     tensors = {"features": np.concatenate(feats) if feats else np.zeros((0, dim), np.float16),
                "offsets": np.asarray(offsets, dtype=np.int64)}
     tensors_file, meta_file = unit_files(unit.index)
@@ -140,7 +149,7 @@ def embed(shards: str, out: str | Path, *, critic_dir: str | None = None, clip: 
     records = [_intact(out, u) for u in units]
     if any(r is None for r in records) or not (out / ENCODER_DIR / "config.json").is_file():
         return None  # other ranks still have units to do; the last to finish writes the manifest
-    manifest = {**fingerprint, "dim": int(critic.config.embed_dim), "dtype": "float16",
+    manifest = {**fingerprint, "dim": feature_dim(critic), "dtype": "float16",
                 "episodes": sum(r["episodes"] for r in records), "frames": sum(r["frames"] for r in records),
                 "units": [{k: r[k] for k in ("index", "uid", "source", "files", "episodes", "frames")}
                           for r in records]}

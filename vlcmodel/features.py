@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from vlcdata.core import safejson
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import UnsafePath, checked_path, sha256_file
+from vlcmodel.backbones import ProjectedTower, pretrained_part, project_stored
 from vlcmodel.batching import BatchSettings
 from vlcmodel.data import StreamSettings, _BatchStream, node_rank, sample_seed, shuffle_buffer
 
@@ -127,13 +128,14 @@ class FeatureCritic(nn.Module):
     """The critic as the objective sees it when frames come as stored features: its image tower is skipped.
 
     It holds the full critic (whose frozen tower is saved with it, so checkpoints score pixels as before) and
-    hands `encode_frames` the features as they are.
+    hands `encode_frames` the features as they are, or through the new projection of a pretrained tower
+    (`backbones.ProjectedTower`: the tower is frozen, its projection trains).
     """
 
     def __init__(self, critic: nn.Module) -> None:
         super().__init__()
         self.critic = critic
-        for p in critic.vision.parameters():
+        for p in pretrained_part(critic.vision).parameters():
             p.requires_grad_(False)
 
     @property
@@ -141,9 +143,11 @@ class FeatureCritic(nn.Module):
         return self.critic.logit_scale
 
     def encode_frames(self, features: Tensor) -> Tensor:
-        if features.shape[-1] != self.critic.config.embed_dim:
-            raise ValueError(f"features of width {features.shape[-1]}, the critic's is {self.critic.config.embed_dim}")
-        return features
+        vision = self.critic.vision
+        width = vision.projection.in_features if isinstance(vision, ProjectedTower) else self.critic.config.embed_dim
+        if features.shape[-1] != width:
+            raise ValueError(f"features of width {features.shape[-1]}, the critic's tower gives {width}")
+        return project_stored(vision, features)
 
     def encode_text(self, captions: list[str]) -> Tensor:
         return self.critic.encode_text(captions)
@@ -167,9 +171,11 @@ def critic_for_features(root: str | Path, text_tower: str | None, seed: int, ove
     overrides = {**overrides, "embed_dim": cfg.embed_dim, "image_size": cfg.image_size}
     if cfg.vision_kind == "clip" and cfg.pretrained_vision:
         overrides.pop("embed_dim"), overrides.pop("image_size")  # a pretrained CLIP fixes both
+    if cfg.vision_kind == "hf":
+        overrides.pop("image_size")  # a Hugging Face tower's position embeddings fix it
     critic = build_critic(cfg.clip, text_tower=text_tower, seed=seed, **overrides)
-    try:
-        critic.vision.load_state_dict(encoder.vision.state_dict(), strict=True)
+    try:  # a pretrained tower's projection stays as this seed initialised it: it is trained on the features
+        pretrained_part(critic.vision).load_state_dict(pretrained_part(encoder.vision).state_dict(), strict=True)
     except RuntimeError as exc:
         raise UserError(f"--features {root}: its encoder's image tower does not fit --clip {cfg.clip} "
                         f"({str(exc).splitlines()[0]})") from None

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vlcmodel.backbones import frame_features
+from vlcmodel.backbones import frame_features, pretrained_part
 
 
 @dataclass
@@ -34,7 +34,8 @@ class CriticConfig:
     text_tower: str | None = None  # HF text-encoder dir used instead of CLIP's text model (provenance)
     text_kind: str = "clip"  # "clip": CLIPTextModelWithProjection; "hf": AutoModel + mean pooling + linear
     max_text_len: int = 32
-    vision_kind: str = "clip"  # "clip": CLIPVisionModelWithProjection; "conv": backbones.ConvFrameEncoder
+    vision_kind: str = "clip"  # "clip": CLIPVisionModelWithProjection; "conv": backbones.ConvFrameEncoder;
+    # "effnet" / "hf": a pretrained tower (vlcmodel.towers) in backbones.ProjectedTower
     vision_config: dict[str, Any] = field(default_factory=dict)  # CLIPVisionConfig.to_dict() or the conv sizes
     text_config: dict[str, Any] = field(default_factory=dict)  # CLIPTextConfig or the HF text config
     pretrained_vision: bool = False  # weights came from a checkpoint (-> the small learning rate)
@@ -284,7 +285,7 @@ class VideoLanguageCritic(nn.Module):
         """ids of parameters loaded from pretrained backbones (they get the small learning rate)."""
         ids: set[int] = set()
         if self.config.pretrained_vision:
-            ids |= {id(p) for p in self.vision.parameters()}
+            ids |= {id(p) for p in pretrained_part(self.vision).parameters()}
         if self.config.pretrained_text:
             tower = self.text.encoder if isinstance(self.text, HFTextTower) else self.text
             ids |= {id(p) for p in tower.parameters()}  # with CLIP this includes its (pretrained) text projection
