@@ -18,6 +18,7 @@ a state-dict file) are two more kinds, wrapped in `ProjectedTower` (the tower, i
 linear projection to embed_dim):
 
 - effnet: an EfficientNet-Lite of the `efficientnet-lite-pytorch` package (config: variant, image_size).
+- timm_vit: timm's VisionTransformer under timm's parameter names (`TimmViT`; config: width, depth, heads, ...).
 - hf:     a Hugging Face vision model rebuilt from its config dict (CLIP or SigLIP vision, ViT, DINOv2).
 """
 
@@ -80,6 +81,9 @@ class ConvFrameEncoder(nn.Module):
         return self.projection(self.pool(self.features(x)).flatten(1))
 
 
+TOWER_KINDS = ("effnet", "timm_vit", "hf")  # pretrained towers (vlcmodel.towers), wrapped in ProjectedTower
+
+
 def vision_config(arch: dict[str, Any], embed_dim: int, image_size: int) -> dict[str, Any]:
     """The stored `vision_config` of a named architecture at the chosen width and resolution."""
     if arch["vision_kind"] == "clip":
@@ -115,12 +119,51 @@ class ProjectedTower(nn.Module):
         x = pixel_values * self.scale.to(pixel_values.dtype) + self.shift.to(pixel_values.dtype)
         if self.pool == "effnet":
             return self.tower.extract_features(x).mean(dim=(-2, -1))
+        if self.pool == "timm_vit":
+            return self.tower(x)
         out = self.tower(pixel_values=x)
         pooled = getattr(out, "pooler_output", None)
         return pooled if pooled is not None else out.last_hidden_state[:, 0]  # "cls": the normed CLS token
 
     def forward(self, pixel_values: Tensor) -> Tensor:
         return self.projection(self.tower_features(pixel_values))
+
+
+class TimmViT(nn.Module):
+    """timm's VisionTransformer (class token, pre-LN blocks, token pooling) under timm's own parameter names, so
+    a timm state dict loads as it is: [N, 3, S, S] -> the final-normed class token [N, width]."""
+
+    def __init__(self, width: int, depth: int, heads: int, patch: int, image_size: int, mlp_dim: int,
+                 qkv_bias: bool = True, eps: float = 1e-6) -> None:
+        super().__init__()
+        if width % heads:
+            raise ValueError(f"ViT width {width} is not divisible by {heads} heads")
+        self.heads, self.eps = heads, eps
+        self.patch_embed = nn.Module()
+        self.patch_embed.proj = nn.Conv2d(3, width, kernel_size=patch, stride=patch)
+        self.cls_token = nn.Parameter(torch.zeros(1, 1, width))
+        self.pos_embed = nn.Parameter(torch.zeros(1, (image_size // patch) ** 2 + 1, width))
+        self.blocks = nn.ModuleList()
+        for _ in range(depth):
+            b = nn.Module()
+            b.norm1, b.norm2 = nn.LayerNorm(width, eps=eps), nn.LayerNorm(width, eps=eps)
+            b.attn = nn.Module()
+            b.attn.qkv, b.attn.proj = nn.Linear(width, 3 * width, bias=qkv_bias), nn.Linear(width, width)
+            b.mlp = nn.Module()
+            b.mlp.fc1, b.mlp.fc2 = nn.Linear(width, mlp_dim), nn.Linear(mlp_dim, width)
+            self.blocks.append(b)
+        self.norm = nn.LayerNorm(width, eps=eps)
+
+    def forward(self, pixel_values: Tensor) -> Tensor:
+        x = self.patch_embed.proj(pixel_values).flatten(2).transpose(1, 2)
+        x = torch.cat([self.cls_token.expand(len(x), -1, -1).to(x.dtype), x], 1) + self.pos_embed.to(x.dtype)
+        n, t, d = x.shape
+        for b in self.blocks:
+            q, k, v = b.attn.qkv(b.norm1(x)).view(n, t, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+            a = torch.nn.functional.scaled_dot_product_attention(q, k, v)
+            x = x + b.attn.proj(a.transpose(1, 2).reshape(n, t, d))
+            x = x + b.mlp.fc2(torch.nn.functional.gelu(b.mlp.fc1(b.norm2(x))))
+        return self.norm(x)[:, 0]
 
 
 def _effnet(variant: str, image_size: int) -> nn.Module:
@@ -147,10 +190,15 @@ def _hf_vision(hf_config: dict[str, Any]) -> nn.Module:
 
 def build_vision(kind: str, config: dict[str, Any]) -> nn.Module:
     """The frame encoder of a stored config, randomly initialised (weights are loaded afterwards, if any)."""
-    if kind in ("effnet", "hf"):
-        tower = _effnet(config["variant"], config["image_size"]) if kind == "effnet" else _hf_vision(config["hf"])
-        return ProjectedTower(tower, "effnet" if kind == "effnet" else "hf", int(config["out_dim"]),
-                              int(config["embed_dim"]), int(config["image_size"]), config["mean"], config["std"])
+    if kind in TOWER_KINDS:
+        if kind == "effnet":
+            tower = _effnet(config["variant"], config["image_size"])
+        elif kind == "timm_vit":
+            tower = TimmViT(**config["vit"], image_size=int(config["image_size"]))
+        else:
+            tower = _hf_vision(config["hf"])
+        return ProjectedTower(tower, kind, int(config["out_dim"]), int(config["embed_dim"]),
+                              int(config["image_size"]), config["mean"], config["std"])
     if kind == "clip":
         from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
 

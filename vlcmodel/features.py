@@ -171,8 +171,8 @@ def critic_for_features(root: str | Path, text_tower: str | None, seed: int, ove
     overrides = {**overrides, "embed_dim": cfg.embed_dim, "image_size": cfg.image_size}
     if cfg.vision_kind == "clip" and cfg.pretrained_vision:
         overrides.pop("embed_dim"), overrides.pop("image_size")  # a pretrained CLIP fixes both
-    if cfg.vision_kind == "hf":
-        overrides.pop("image_size")  # a Hugging Face tower's position embeddings fix it
+    if cfg.vision_kind in ("hf", "timm_vit"):
+        overrides.pop("image_size")  # a ViT tower's position embeddings fix it
     critic = build_critic(cfg.clip, text_tower=text_tower, seed=seed, **overrides)
     try:  # a pretrained tower's projection stays as this seed initialised it: it is trained on the features
         pretrained_part(critic.vision).load_state_dict(pretrained_part(encoder.vision).state_dict(), strict=True)

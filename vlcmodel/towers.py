@@ -9,7 +9,7 @@
 - a timm-style ViT state dict (patch_embed / blocks.N / norm names) as .safetensors, or .pt / .pth / .bin read
   with torch.load(weights_only=True) (tensors only, no pickled code), or a directory holding one
   (model.safetensors or pytorch_model.bin) with timm's config.json (architecture, pretrained_cfg: mean, std,
-  input_size, num_heads). It is mapped onto transformers' ViTModel.
+  num_heads). It loads under its own names into `vlcmodel.backbones.TimmViT`.
 
 Each resolves to a `TowerSource`: the vision kind and config that `vlcmodel.backbones.build_vision` rebuilds
 offline (stored in the checkpoint's config.json) and the tower's weights for the first build. This module reads
@@ -161,47 +161,25 @@ def _hf_dir(path: Path, doc: dict[str, Any]) -> TowerSource:
 
 
 def _timm(sd: dict[str, torch.Tensor], meta: dict[str, Any], spec: str) -> TowerSource:
-    """A timm VisionTransformer state dict -> transformers ViTModel weights and config (shapes read from the
-    tensors; the head count from timm's config.json, the architecture name, or width / 64)."""
-    from transformers import ViTConfig
-
+    """A timm VisionTransformer state dict, loaded under its own names (`backbones.TimmViT`): shapes are read from
+    the tensors; the head count from timm's config.json (num_heads), the architecture name, or width / 64."""
     if "patch_embed.proj.weight" not in sd or "blocks.0.attn.qkv.weight" not in sd:
         raise UserError(f"--clip {spec}: not a timm-style ViT state dict (no patch_embed.proj / blocks.0.attn.qkv)")
     width, _, patch, _ = sd["patch_embed.proj.weight"].shape
     depth = 1 + max(int(m.group(1)) for k in sd if (m := re.match(r"blocks\.(\d+)\.", k)))
-    cfg_pre = meta.get("pretrained_cfg", {}) if isinstance(meta.get("pretrained_cfg"), dict) else {}
+    pre = meta.get("pretrained_cfg") if isinstance(meta.get("pretrained_cfg"), dict) else {}
     arch = str(meta.get("architecture", ""))
     heads = meta.get("num_heads") or next((h for k, h in TIMM_HEADS.items() if f"_{k}_" in f"_{arch}_"), width // 64)
     tokens = sd["pos_embed"].shape[1]
     grid = round((tokens - 1) ** 0.5)
-    if grid * grid != tokens - 1:
-        raise UserError(f"--clip {spec}: pos_embed of {tokens} tokens is not a class token plus a square grid")
-    size = int(grid * patch)
-    cfg = ViTConfig(hidden_size=int(width), num_hidden_layers=depth, num_attention_heads=int(heads),
-                    intermediate_size=int(sd["blocks.0.mlp.fc1.weight"].shape[0]), image_size=size,
-                    patch_size=int(patch), layer_norm_eps=1e-6, qkv_bias="blocks.0.attn.qkv.bias" in sd)
+    if grid * grid != tokens - 1 or "cls_token" not in sd:
+        raise UserError(f"--clip {spec}: a ViT with a class token and a square grid is supported (pos_embed has "
+                        f"{tokens} tokens)")
     if width % int(heads):
         raise UserError(f"--clip {spec}: width {width} is not divisible by {heads} heads")
-    out: dict[str, torch.Tensor] = {
-        "embeddings.cls_token": sd["cls_token"], "embeddings.position_embeddings": sd["pos_embed"],
-        "embeddings.patch_embeddings.projection.weight": sd["patch_embed.proj.weight"],
-        "embeddings.patch_embeddings.projection.bias": sd["patch_embed.proj.bias"],
-        "layernorm.weight": sd["norm.weight"], "layernorm.bias": sd["norm.bias"],
-    }
-    for i in range(depth):
-        b, o = f"blocks.{i}.", f"encoder.layer.{i}."
-        qkv_w = sd[b + "attn.qkv.weight"].chunk(3)
-        for name, w in zip(("query", "key", "value"), qkv_w, strict=True):
-            out[f"{o}attention.attention.{name}.weight"] = w
-        if b + "attn.qkv.bias" in sd:
-            for name, v in zip(("query", "key", "value"), sd[b + "attn.qkv.bias"].chunk(3), strict=True):
-                out[f"{o}attention.attention.{name}.bias"] = v
-        pairs = {"attn.proj": "attention.output.dense", "norm1": "layernorm_before", "norm2": "layernorm_after",
-                 "mlp.fc1": "intermediate.dense", "mlp.fc2": "output.dense"}
-        for src, dst in pairs.items():
-            out[f"{o}{dst}.weight"], out[f"{o}{dst}.bias"] = sd[f"{b}{src}.weight"], sd[f"{b}{src}.bias"]
-    hf = cfg.to_dict()
-    return TowerSource("hf", {"hf": hf, "image_size": size, "out_dim": int(width),
-                              "mean": [float(v) for v in cfg_pre.get("mean", IMAGENET_MEAN)],
-                              "std": [float(v) for v in cfg_pre.get("std", IMAGENET_STD)],
-                              "source": spec}, out)
+    vit = {"width": int(width), "depth": depth, "heads": int(heads), "patch": int(patch),
+           "mlp_dim": int(sd["blocks.0.mlp.fc1.weight"].shape[0]), "qkv_bias": "blocks.0.attn.qkv.bias" in sd}
+    keep = {k: v for k, v in sd.items() if not k.startswith(("head.", "fc_norm.", "head_drop."))}
+    return TowerSource("timm_vit", {"vit": vit, "image_size": int(grid * patch), "out_dim": int(width),
+                                    "mean": [float(v) for v in pre.get("mean", IMAGENET_MEAN)],
+                                    "std": [float(v) for v in pre.get("std", IMAGENET_STD)], "source": spec}, keep)
