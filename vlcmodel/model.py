@@ -43,6 +43,9 @@ class CriticConfig:
     init_logit_scale: float = math.log(1 / 0.07)
     head_init_std: float = 0.02  # std of the score head's initial weights (0: zeros, which collapses, see above)
     frame_conditioning: str = "all"  # "all": the score at t sees frames 1..t; "first_last": frames 1 and t (LOReL)
+    # "early": the caption is the first token of the temporal transformer (CLIP4Clip's tight design); "late": the
+    # transformer sees the frames alone and the caption meets each frame state at the score (a gated bilinear head)
+    fusion: str = "early"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -88,6 +91,7 @@ class TemporalBlock(nn.Module):
         return x + self.mlp.fc2(h)
 
 
+FUSIONS = ("early", "late")  # where the caption enters the temporal side (CriticConfig.fusion)
 TEXT_CACHE_ENTRIES = 200_000  # distinct captions a frozen text encoder keeps (~0.3 GB at width 384)
 
 
@@ -246,6 +250,8 @@ class VideoLanguageCritic(nn.Module):
         b, t, d = frames.shape
         text = F.normalize(text.float(), dim=-1).to(frames.dtype)
         frames = F.normalize(frames, dim=-1)
+        if self.config.fusion == "late":
+            return self._score_late(text, frames, mask)
         x = torch.cat([text[:, None, :], frames], dim=1)  # [B, 1 + T, D]
         types = torch.ones(t + 1, dtype=torch.long, device=x.device)
         types[0] = 0
@@ -260,6 +266,22 @@ class VideoLanguageCritic(nn.Module):
         for block in self.blocks:
             x = block(x, bias)
         return self._head(x[:, 1:])
+
+    def _score_late(self, text: Tensor, frames: Tensor, mask: Tensor | None) -> Tensor:
+        """Late fusion: a causal transformer over the frames alone (positions 1..T, as in early fusion), then
+        head(norm(h_t) * c * sqrt(D)): the caption, unit-norm, gates each feature of the frame state."""
+        b, t, d = frames.shape
+        x = frames + self.position_embedding[1 : t + 1].to(frames.dtype) + self.type_embedding[1].to(frames.dtype)
+        allowed = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()[None].expand(b, -1, -1)
+        if mask is not None:
+            eye = torch.eye(t, dtype=torch.bool, device=x.device)[None]
+            allowed = (allowed & mask.to(x.device).bool()[:, None, :]) | eye
+        bias = torch.zeros(allowed.shape, dtype=x.dtype, device=x.device).masked_fill(~allowed, float("-inf"))[:, None]
+        for block in self.blocks:
+            x = block(x, bias)
+        with torch.autocast(x.device.type, enabled=False):
+            gated = self.final_norm(x.float()) * (text.float()[:, None, :] * math.sqrt(d))
+            return self.head(gated).squeeze(-1)
 
     def _head(self, x: Tensor) -> Tensor:
         """final_norm and the score head in fp32, also under bf16 autocast: bf16 scores are spaced ~0.008 near 1,

@@ -27,6 +27,7 @@ from vlcmodel.checkpoint import build_critic
 from vlcmodel.data import DeviceInputs, LeRobotStream, ShardStream, StreamSettings, expand_shards, make_loader
 from vlcmodel.distributed import Dist, gather_objects, replica_difference, setup_distributed
 from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features, read_manifest
+from vlcmodel.model import FUSIONS
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
 from vlcmodel.precision import autocast_for, resolve_precision
@@ -212,6 +213,10 @@ def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dic
         overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
     if cfg.image_size:
         overrides["image_size"] = cfg.image_size
+    if cfg.fusion not in FUSIONS:
+        raise UserError(f"unknown --fusion {cfg.fusion!r}; choose {' or '.join(FUSIONS)}")
+    if cfg.fusion != "early":
+        overrides["fusion"] = cfg.fusion
     if cfg.features:  # the encoder's frozen image tower, fresh temporal and text sides
         critic = critic_for_features(cfg.features, cfg.text_tower, cfg.seed, overrides).train()
     else:

@@ -37,6 +37,9 @@ class TrainConfig:
     text_tower: str | None = setting(None, "'minilm' or a HF text-encoder dir.")
     image_size: int | None = setting(None, "Input resolution (named architectures; a pretrained CLIP fixes its "
                                      "own).")
+    fusion: str = setting("early", "early: the caption is the temporal transformer's first token (the paper); late: "
+                          "the transformer sees the frames alone and the caption gates each frame state at the "
+                          "score (docs/critic-learning.md, levers).")
     objective: str = setting("vlc", "vlc (contrastive + ranking) or lorel.")
     alpha: float = setting(33.0, "Sequential ranking weight (0: the paper's ablation).")
     alpha_warmup: int = setting(0, "Ramp the ranking weight in linearly from 0 over these first steps.", min=0)
