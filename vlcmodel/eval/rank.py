@@ -15,6 +15,7 @@ expert grasps, "(Goal)" only the place it moves the object to. Other tasks pertu
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -114,22 +115,17 @@ def _row(col: Column, used: int, skipped: int, correct: int, margins: list[float
             "accuracy": correct / used if used else None, "mean_margin": float(np.mean(margins)) if margins else None}
 
 
-def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, max_steps: int = 200,
-                    failures: int = 5, max_draws: int = 20, seed: int = 0,
-                    progress: Any = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Rows of the critic and of the motion rule for one column, over `inits` scene initialisations.
+def column_videos(col: Column, *, inits: int, resolution: int, frames: int, max_steps: int = 200,
+                  failures: int = 5, max_draws: int = 20, seed: int = 0,
+                  progress: Any = None) -> Iterator[tuple[list[np.ndarray], np.ndarray] | None]:
+    """Per scene initialisation: the rendered runs (the success first, uint8 [frames, S, S, 3] at `resolution`)
+    and their frame mask, or None where the init is skipped (the expert fails, or too few failing draws).
 
-    Inits whose expert fails (or with too few failing draws) are skipped. Both scorers judge the same
-    rendered videos; a scorer is right when the success scores strictly highest.
-    """
+    Rendering is most of an evaluation's cost; `evaluate_column` scores these, and so may a caller that keeps
+    them to score several critics on identical videos."""
     env = mw.make_env(col.task, seed)
     policy = mw.expert_policy(col.task)
-    caption = mw.caption(col.task)
     rng = np.random.default_rng([seed, inits, *col.task.encode(), len(col.mode)])
-    used, skipped = 0, 0
-    correct = {"critic": 0, "motion": 0}
-    margins: dict[str, list[float]] = {"critic": [], "motion": []}
-    n = critic.config.max_frames
     with mw.FrameRenderer(env, camera="corner", size=resolution) as renderer:
         for init in range(inits):
             if progress is not None:
@@ -137,9 +133,9 @@ def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, ma
             scene = scene_seed(seed, col.task, init)
             states, ok, length = rollout(env, policy, col.task, scene, None, max_steps)
             if not ok:
-                skipped += 1
+                yield None
                 continue
-            idx, mask = sampling.eval_indices(length, n)
+            idx, mask = sampling.eval_indices(length, frames)
             runs = [states]
             for _ in range(failures):
                 for _draw in range(max_draws):
@@ -150,19 +146,47 @@ def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, ma
                         runs.append(fail_states)
                         break
             if len(runs) < failures + 1:
-                skipped += 1
+                yield None
                 continue
-            # rendered once, at the critic's input size: the critic and the motion rule see the same frames
-            videos = [resize_crop_uint8(np.stack([renderer.render_state(r[i]) for i in idx]), critic.image_size)
-                      for r in runs]
-            scores = {"critic": _final_scores(critic, caption, videos, mask),
-                      "motion": np.array([motion_score(v, mask) for v in videos])}
-            used += 1
-            for name, s in scores.items():
-                correct[name] += int(s[0] > s[1:].max())
-                margins[name].append(float(s[0] - s[1:].max()))
+            yield [np.stack([renderer.render_state(r[i]) for i in idx]) for r in runs], mask
+
+
+def score_column(critic: Any, col: Column,
+                 inits: Iterable[tuple[list[np.ndarray], np.ndarray] | None]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Rows of the critic and of the motion rule over rendered inits (`column_videos`): a scorer is right when the
+    success scores strictly highest."""
+    caption = mw.caption(col.task)
+    used, skipped = 0, 0
+    correct = {"critic": 0, "motion": 0}
+    margins: dict[str, list[float]] = {"critic": [], "motion": []}
+    for item in inits:
+        if item is None:
+            skipped += 1
+            continue
+        rendered, mask = item
+        # the critic and the motion rule see the same frames, at the critic's input size
+        videos = [resize_crop_uint8(v, critic.image_size) for v in rendered]
+        scores = {"critic": _final_scores(critic, caption, videos, mask),
+                  "motion": np.array([motion_score(v, mask) for v in videos])}
+        used += 1
+        for name, s in scores.items():
+            correct[name] += int(s[0] > s[1:].max())
+            margins[name].append(float(s[0] - s[1:].max()))
     return (_row(col, used, skipped, correct["critic"], margins["critic"]),
             _row(col, used, skipped, correct["motion"], margins["motion"]))
+
+
+def evaluate_column(critic: Any, col: Column, *, inits: int, resolution: int, max_steps: int = 200,
+                    failures: int = 5, max_draws: int = 20, seed: int = 0,
+                    progress: Any = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Rows of the critic and of the motion rule for one column, over `inits` scene initialisations.
+
+    Inits whose expert fails (or with too few failing draws) are skipped. Both scorers judge the same
+    rendered videos; a scorer is right when the success scores strictly highest.
+    """
+    videos = column_videos(col, inits=inits, resolution=resolution, frames=critic.config.max_frames,
+                           max_steps=max_steps, failures=failures, max_draws=max_draws, seed=seed, progress=progress)
+    return score_column(critic, col, videos)
 
 
 def mean_accuracy(rows: list[dict[str, Any]]) -> float | None:
