@@ -31,6 +31,7 @@ from vlcmodel.model import FUSIONS
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
 from vlcmodel.precision import autocast_for, resolve_precision
+from vlcmodel.rewind import rewind_batch
 from vlcmodel.rundir import (
     METRICS_FILE,
     append_metrics,
@@ -293,9 +294,10 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         objective.alpha = cfg.alpha * (min(1.0, step / cfg.alpha_warmup) if cfg.alpha_warmup > 0 else 1.0)
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
+        inputs, mask = to_inputs(batch), batch["mask"].to(d.device, non_blocking=True)
+        inputs, mask, captions, success = rewind_batch(inputs, mask, batch["caption"], batch["success"], cfg.rewind)
         with autocast():
-            res = model(to_inputs(batch), batch["mask"].to(d.device, non_blocking=True), batch["caption"],
-                        batch["success"])
+            res = model(inputs, mask, captions, success)
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)

@@ -40,6 +40,9 @@ class TrainConfig:
     fusion: str = setting("early", "early: the caption is the temporal transformer's first token (the paper); late: "
                           "the transformer sees the frames alone and the caption gates each frame state at the "
                           "score (docs/critic-learning.md, levers).")
+    rewind: float = setting(0.0, "Video rewinding: each captioned success is also added, with this probability, "
+                            "played forward to a random frame and back, as an uncaptioned failure (vlcmodel.rewind).",
+                            min=0.0, max=1.0)
     objective: str = setting("vlc", "vlc (contrastive + ranking) or lorel.")
     alpha: float = setting(33.0, "Sequential ranking weight (0: the paper's ablation).")
     alpha_warmup: int = setting(0, "Ramp the ranking weight in linearly from 0 over these first steps.", min=0)

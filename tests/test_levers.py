@@ -1,0 +1,59 @@
+"""Levers of transfer (issue 22). Late fusion (`--fusion late`): the temporal transformer sees the frames alone
+and the caption gates each frame state at the score; it keeps the causal property the RL reward relies on, and
+the caption still decides. Video rewinding (`--rewind`): successes played forward and back become failures."""
+
+from __future__ import annotations
+
+import torch
+
+from vlcmodel.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.rewind import rewind_batch, rewind_indices
+
+
+def test_late_fusion_is_causal_caption_dependent_and_round_trips(tmp_path):
+    critic = build_critic("conv", image_size=32, embed_dim=32, temporal_heads=4, fusion="late", seed=0).eval()
+    g = torch.Generator().manual_seed(0)
+    text, frames = torch.randn(2, 32, generator=g), torch.randn(2, 6, 32, generator=g)
+    with torch.no_grad():
+        base = critic.score_features(text, frames)
+        later = frames.clone()
+        later[:, 4:] = torch.randn(2, 2, 32, generator=g)  # frames after t = 3 change
+        changed = critic.score_features(text, later)
+        other = critic.score_features(text.flip(0), frames)
+        mask = torch.ones(2, 6, dtype=torch.bool)
+        mask[1, 3:] = False  # padding never changes the valid prefix
+        masked = critic.score_features(text, frames, mask)
+    # the same float ops on the same prefix: the prefix scores agree to float32 rounding
+    torch.testing.assert_close(changed[:, :4], base[:, :4], rtol=1e-5, atol=1e-6)
+    assert (changed[:, 4:] - base[:, 4:]).abs().min() > 1e-6
+    assert (other - base).abs().min() > 1e-6  # the caption decides the score
+    torch.testing.assert_close(masked[1, :3], base[1, :3], rtol=1e-5, atol=1e-6)
+    save_critic(critic, tmp_path / "ck")
+    again = load_critic(tmp_path / "ck")
+    assert again.config.fusion == "late"
+    with torch.no_grad():
+        torch.testing.assert_close(again.score_features(text, frames), base, rtol=0, atol=0)
+
+
+def test_rewind_indices_go_forward_then_back_and_keep_padding():
+    assert rewind_indices(6, 3, 8) == [0, 1, 2, 3, 2, 1, 6, 7]
+    assert rewind_indices(6, 1, 6) == [0, 1, 0, 0, 0, 0]  # back at the start, held there
+    assert rewind_indices(3, 1, 3) == [0, 1, 0]
+
+
+def test_rewind_batch_appends_rewound_successes_as_uncaptioned_failures():
+    feats = torch.arange(4 * 5, dtype=torch.float32).view(4, 5, 1).expand(4, 5, 3).clone()
+    mask = torch.ones(4, 5, dtype=torch.bool)
+    mask[2, 2:] = False  # too short to rewind
+    captions = ["a", None, "c", "d"]
+    success = torch.tensor([True, False, True, False])
+    g = torch.Generator().manual_seed(0)
+    out, m, caps, ok = rewind_batch(feats, mask, captions, success, rate=1.0, generator=g)
+    assert out.shape == (5, 5, 3) and caps == ["a", None, "c", "d", None]
+    assert ok.tolist() == [True, False, True, False, False]
+    rewound = out[4, :, 0].tolist()
+    k = int(max(rewound))  # video 0 holds frames 0..4: the rewound copy peaks at its turning point
+    assert 1 <= k <= 3 and rewound == [float(i) for i in rewind_indices(5, k, 5)]
+    assert torch.equal(m[4], mask[0]) and torch.equal(out[:4], feats)
+    same = rewind_batch(feats, mask, captions, success, rate=0.0)
+    assert same[0] is feats
