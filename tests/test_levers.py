@@ -4,10 +4,15 @@ the caption still decides. Video rewinding (`--rewind`): successes played forwar
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from vlcmodel.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.paraphrase import load_paraphrases, paraphrase
 from vlcmodel.rewind import rewind_batch, rewind_indices
+
+PARAPHRASES = Path(__file__).resolve().parents[1] / "manifests" / "metaworld_paraphrases.json"
 
 
 def test_late_fusion_is_causal_caption_dependent_and_round_trips(tmp_path):
@@ -57,3 +62,16 @@ def test_rewind_batch_appends_rewound_successes_as_uncaptioned_failures():
     assert torch.equal(m[4], mask[0]) and torch.equal(out[:4], feats)
     same = rewind_batch(feats, mask, captions, success, rate=0.0)
     assert same[0] is feats
+
+
+def test_paraphrases_cover_mw40_only_never_an_mw10_caption_and_draw_from_the_task():
+    from vlcdata.sim.metaworld import caption, task_catalog
+
+    table = load_paraphrases(PARAPHRASES)
+    cat = task_catalog()
+    mw10 = {caption(t) for t in cat["splits"]["mw10"]}
+    assert set(table) == {caption(t) for t in cat["splits"]["mw40"]}
+    assert all(len(v) >= 4 and not mw10 & set(v) for v in table.values())
+    door = caption("door-close-v3")
+    drawn = paraphrase([door] * 200 + [None, "unlisted"], table, torch.Generator().manual_seed(0))
+    assert drawn[-2:] == [None, "unlisted"] and set(drawn[:-2]) == set(table[door])  # all 4 drawn in 200

@@ -30,6 +30,7 @@ from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features,
 from vlcmodel.model import FUSIONS
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
+from vlcmodel.paraphrase import load_paraphrases, paraphrase
 from vlcmodel.precision import autocast_for, resolve_precision
 from vlcmodel.rewind import rewind_batch
 from vlcmodel.rundir import (
@@ -284,6 +285,7 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     if start:
         _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
+    phrasings = load_paraphrases(cfg.paraphrases) if cfg.paraphrases else None
     to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
     while step < stop:
         batch = next_batch(it)
@@ -295,7 +297,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
         inputs, mask = to_inputs(batch), batch["mask"].to(d.device, non_blocking=True)
-        inputs, mask, captions, success = rewind_batch(inputs, mask, batch["caption"], batch["success"], cfg.rewind)
+        captions = paraphrase(batch["caption"], phrasings) if phrasings else batch["caption"]
+        inputs, mask, captions, success = rewind_batch(inputs, mask, captions, batch["success"], cfg.rewind)
         with autocast():
             res = model(inputs, mask, captions, success)
         opt.zero_grad(set_to_none=True)

@@ -40,6 +40,9 @@ class TrainConfig:
     fusion: str = setting("early", "early: the caption is the temporal transformer's first token (the paper); late: "
                           "the transformer sees the frames alone and the caption gates each frame state at the "
                           "score (docs/critic-learning.md, levers).")
+    paraphrases: str | None = setting(None, "A manifest of paraphrases per Meta-World task (e.g. "
+                                      "manifests/metaworld_paraphrases.json): each sample's caption is replaced by a "
+                                      "random one of its task's phrasings (vlcmodel.paraphrase).")
     rewind: float = setting(0.0, "Video rewinding: each captioned success is also added, with this probability, "
                             "played forward to a random frame and back, as an uncaptioned failure (vlcmodel.rewind).",
                             min=0.0, max=1.0)
