@@ -120,7 +120,7 @@ def _prepare(out: Path, fingerprint: dict[str, Any], critic: Any, rank: int) -> 
 
 def embed(shards: str, out: str | Path, *, critic_dir: str | None = None, clip: str | None = None, rank: int = 0,
           world_size: int = 1, batch_frames: int = 256, device: str = "cpu", seed: int = 0,
-          quiet: bool = False) -> dict[str, Any] | None:
+          quiet: bool = False, image_size: int | None = None) -> dict[str, Any] | None:
     """Encode this rank's units; returns the manifest once every unit is complete (else None)."""
     from vlcmodel.checkpoint import build_critic, load_critic
 
@@ -131,7 +131,11 @@ def embed(shards: str, out: str | Path, *, critic_dir: str | None = None, clip: 
     urls = expand_shards(shards)
     if not urls:
         raise UserError(f"--shards {shards}: no shard matched")
-    critic = load_critic(critic_dir, device=device) if critic_dir else build_critic(clip, seed=seed).to(device)
+    if critic_dir and image_size:
+        raise UserError("--image-size goes with --clip (a --critic has its own)")
+    sizes = {"image_size": image_size} if image_size else {}
+    critic = (load_critic(critic_dir, device=device) if critic_dir
+              else build_critic(clip, seed=seed, **sizes).to(device))
     critic.eval()
     out = Path(out)
     units = [WorkUnit(i, Path(url).name, {"source": url}) for i, url in enumerate(urls)]

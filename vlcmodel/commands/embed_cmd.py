@@ -14,7 +14,10 @@ def embed(
     shards: str = typer.Option(..., "--shards", help="Source shards: glob, brace list or URLs ('::' joins)."),
     out: str = typer.Option(..., "--out", help="Features directory (features.json, encoder/, units/)."),
     critic: str = typer.Option(None, "--critic", help="Encode with this critic's image tower (a checkpoint dir)."),
-    clip: str = typer.Option(None, "--clip", help="... or with a CLIP hub id / local dir (or a named architecture)."),
+    clip: str = typer.Option(None, "--clip", help="... or with a pretrained tower (efficientnet-lite0, an HF vision "
+                             "dir, a timm-style state dict), a CLIP hub id / local dir, or a named architecture."),
+    image_size: int = typer.Option(None, "--image-size", min=8, help="Input size of a --clip tower that takes any "
+                                   "(efficientnet-lite0; default: its own) or of a named architecture."),
     rank: int = typer.Option(None, "--rank", min=0, help="This process's share (default: torchrun's RANK, else 0)."),
     world_size: int = typer.Option(None, "--world-size", min=1, help="Processes sharing the shards (default: "
                                    "torchrun's WORLD_SIZE, else 1)."),
@@ -33,6 +36,8 @@ def embed(
         --clip openai/clip-vit-base-patch32 --device cuda --out features/openx
 
       vlcmodel embed --shards 'openx/*.tar' --clip openai/clip-vit-base-patch32 --rank 3 --world-size 16 --out f
+
+      vlcmodel embed --shards 'data/mw40/train-*.tar' --clip efficientnet-lite0 --image-size 128 --out f/mw40
     """
     from vlcmodel.embed import embed as run
 
@@ -41,7 +46,8 @@ def embed(
     if device == "cuda" and "LOCAL_RANK" in os.environ:
         device = f"cuda:{os.environ['LOCAL_RANK']}"
     manifest = run(shards, out, critic_dir=critic, clip=clip, rank=rank, world_size=world_size,
-                   batch_frames=batch_frames, device=device, seed=seed, quiet=quiet)
+                   batch_frames=batch_frames, device=device, seed=seed, quiet=quiet,
+                   image_size=image_size)
     if not quiet:
         if manifest is None:
             print(f"rank {rank}: done; other ranks still have units to encode (the last one writes features.json)")
