@@ -32,11 +32,12 @@ class TrainConfig:
     lerobot_camera: str | None = setting(None, "Camera key of the LeRobot dataset.")
     features: str | None = setting(None, "A `vlcmodel embed` directory: train the temporal and text sides on its "
                                    "frame features (the image tower stays frozen), sampled like --shards.")
-    clip: str = setting("tiny", "A named architecture trained from random weights (tiny, conv, vit-b32-random) "
-                        "or a CLIP hub id / local dir (pretrained).")
+    clip: str = setting("tiny", "A named architecture trained from random weights (tiny, conv, vit-b32-random), "
+                        "a pretrained image tower without the hub (efficientnet-lite0, an HF CLIP/SigLIP vision dir, "
+                        "a timm-style ViT .safetensors/.pt), or a CLIP hub id / local dir (pretrained).")
     text_tower: str | None = setting(None, "'minilm' or a HF text-encoder dir.")
-    image_size: int | None = setting(None, "Input resolution (named architectures; a pretrained CLIP fixes its "
-                                     "own).")
+    image_size: int | None = setting(None, "Input resolution (named architectures and efficientnet-lite; a "
+                                     "pretrained CLIP or ViT fixes its own).")
     fusion: str = setting("early", "early: the caption is the temporal transformer's first token (the paper); late: "
                           "the transformer sees the frames alone and the caption gates each frame state at the "
                           "score (docs/critic-learning.md, levers).")
