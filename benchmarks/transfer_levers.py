@@ -5,9 +5,9 @@
     python benchmarks/transfer_levers.py render --tasks mw10 --inits 10 --seed 1 --resolution 64 --out v.npz
         the rank evaluation's videos (`vlcmodel eval rank`'s, rendered once: rendering is most of its cost)
     python benchmarks/transfer_levers.py score --videos v.npz --shards 'mw10/test-*.tar' --critic A --critic B
-        per critic: 1-of-6 on those videos (what `eval rank --resolution 64 --seed 1` gives), offline AUROC on the
-        shards, and the neighbour test: the AUROC when each MW10 video is scored with its nearest MW40 caption
-        instead of its own; the motion rule and chance beside them
+        per critic: 1-of-6 on those videos (what `eval rank --resolution 64 --seed 1` gives; critics sharing a
+        frozen tower are encoded once), offline AUROC on the shards, and the neighbour test: the AUROC when each
+        MW10 video is scored with its nearest MW40 caption instead of its own; the motion rule and chance beside
 
 A critic whose MW10 scores are the same with its own caption and with the nearest MW40 one has not read the new
 caption: it scores the task it learned whose caption sits closest.
@@ -121,31 +121,103 @@ def neighbour_auroc(critic, videos: list[dict], near: dict[str, list[tuple[str, 
             "corr_own_nearest": float(np.corrcoef(out["own"], out["nearest"])[0, 1])}
 
 
+class StoredSide:
+    """A critic's frame side cut at what `vlcmodel embed` stores (a pretrained tower's own feature): critics that
+    share a frozen tower are scored from one encoding of the videos, their projections applied afterwards."""
+
+    def __init__(self, critic) -> None:
+        self.critic, self.config, self.image_size, self.device = critic, critic.config, critic.image_size, critic.device
+
+    @torch.inference_mode()
+    def encode_frames(self, pixels: torch.Tensor) -> torch.Tensor:
+        from vlcmodel.backbones import stored_features
+
+        b, t = pixels.shape[:2]
+        return stored_features(self.critic.vision, pixels.reshape(b * t, *pixels.shape[2:])).reshape(b, t, -1)
+
+
+@torch.inference_mode()
+def encode_rank(side, cols, per_col) -> list[list]:
+    """Per column and init: (stored features [6, n, F], motion scores [6], mask) or None."""
+    from vlcmodel.eval.baselines import motion_score
+    from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
+
+    out = []
+    for items in per_col:
+        rows = []
+        for item in items:
+            if item is None:
+                rows.append(None)
+                continue
+            videos = [resize_crop_uint8(v, side.image_size) for v in item[0]]
+            pixels = torch.stack([pixels_from_uint8(torch.from_numpy(v)) for v in videos])
+            rows.append((side.encode_frames(pixels), np.array([motion_score(v, item[1]) for v in videos]), item[1]))
+        out.append(rows)
+    return out
+
+
+@torch.inference_mode()
+def rank_rows(critic, cols, encoded) -> tuple[list, list]:
+    """`eval rank`'s rows of the critic and the motion rule, from stored features (as `rank._final_scores`)."""
+    from vlcmodel.backbones import project_stored
+
+    rows, motion = [], []
+    for col, items in zip(cols, encoded, strict=True):
+        caption = mw.caption(col.task)
+        used = skipped = hit = hit_m = 0
+        for item in items:
+            if item is None:
+                skipped += 1
+                continue
+            stored, mscore, mask = item
+            feats = project_stored(critic.vision, stored)
+            text = critic.encode_text([caption]).expand(len(feats), -1)
+            valid = torch.from_numpy(mask)[None].expand(len(feats), -1)
+            sc = critic.score_features(text, feats, valid)[:, int(mask.sum()) - 1].float().numpy()
+            used += 1
+            hit += int(sc[0] > sc[1:].max())
+            hit_m += int(mscore[0] > mscore[1:].max())
+        rows.append({"label": col.label, "inits": used, "skipped": skipped, "accuracy": hit / used if used else None})
+        motion.append({"label": col.label, "accuracy": hit_m / used if used else None})
+    return rows, motion
+
+
 def cmd_score(args: argparse.Namespace) -> None:
+    from vlcmodel.backbones import project_stored
     from vlcmodel.checkpoint import load_critic
+    from vlcmodel.embed import tower_digest
     from vlcmodel.eval.offline import encode_episodes, offline_metrics
-    from vlcmodel.eval.rank import mean_accuracy, score_column
+    from vlcmodel.eval.rank import mean_accuracy
     from vlcmodel.score import iter_shard_episodes
 
     torch.set_num_threads(args.threads)
     cols, per_col = load_videos(args.videos)
     near = neighbours(1)
     results = json.loads(Path(args.out).read_text()) if args.out and Path(args.out).is_file() else {}
+    cache: dict[str, tuple] = {}  # tower digest + size -> (rank encodings, offline episodes with stored features)
     for path in args.critic:
         critic = load_critic(path).eval()
-        pairs = [score_column(critic, col, items) for col, items in zip(cols, per_col, strict=True)]
-        rows, motion = [p[0] for p in pairs], [p[1] for p in pairs]
+        key = f"{tower_digest(critic)}/{critic.image_size}"
+        if key not in cache:
+            side = StoredSide(critic)
+            episodes = encode_episodes(side, iter_shard_episodes(args.shards)) if args.shards else []
+            cache[key] = (encode_rank(side, cols, per_col), episodes)
+        encoded, episodes = cache[key]
+        rows, motion = rank_rows(critic, cols, encoded)
         entry = {"rank_mw10": mean_accuracy(rows), "rank_motion": mean_accuracy(motion), "rank_chance": 1 / 6,
                  "rank_rows": {r["label"]: r["accuracy"] for r in rows}}
-        if args.shards:
-            videos = encode_episodes(critic, iter_shard_episodes(args.shards))
+        if episodes:
+            with torch.inference_mode():
+                videos = [{**e, "features": project_stored(critic.vision, e["features"])} for e in episodes]
             off = offline_metrics(critic, videos)
             entry.update({"auroc_mw10": off["auroc"], "auroc_motion": off["baselines"]["motion"]["auroc"],
                           "group_mw10": off["group_accuracy"],
                           "group_motion": off["baselines"]["motion"]["group_accuracy"],
+                          "per_task_auroc": {t: e["auroc"] for t, e in off["per_task"].items()},
                           **neighbour_auroc(critic, videos, near)})
         results[path] = entry
-        print(json.dumps({path: {k: v for k, v in entry.items() if k != "rank_rows"}}), flush=True)
+        print(json.dumps({path: {k: v for k, v in entry.items() if k not in ("rank_rows", "per_task_auroc")}}),
+              flush=True)
         if args.out:
             Path(args.out).write_text(json.dumps(results, indent=1))
 
