@@ -49,7 +49,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                  "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 1500, "batch_size": 16,
                  "train_lr": 1e-3, "text_lr_mult": 0.1, "alpha": 1.0, "ranking": "relative", "val_every": 250,
                  "threads": 1, "workers": 1, "data_workers": 2,
-                 "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
+                 "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1,
+                 # a pretrained tower without the hub, frozen (embed + train --features): an extra row, off by
+                 # default until it measures better than the conv critic (docs/critic-learning.md, issue 22)
+                 "tower": "", "tower_size": 128, "tower_fusion": "early"},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
 }
@@ -194,7 +197,26 @@ def _cpu_train(s: dict[str, Any], name: str, data: Path, out: Path, extra: list[
                                   "--resume", "--quiet"] + extra)
 
 
-def _cpu_evals(s: dict[str, Any], prefix: str, base: Path, critic: Path, data: Path) -> Iterator[Step]:
+def _cpu_tower(s: dict[str, Any], root: Path, data: Path) -> Iterator[Step]:
+    """The frozen-tower row: the tower encodes the MW40 training frames once (`vlcmodel embed`), the temporal and
+    text sides train on those features, and the critic is evaluated on pixels like the conv one (rendered at the
+    data's resolution, resized to the tower's)."""
+    feats, base = root / "tower" / "features", root / "tower"
+    yield Step("tower-embed", VLCMODEL + ["embed", "--shards", str(data / "mw40" / "train-*.tar"), "--clip",
+                                          str(s["tower"]), "--image-size", str(s["tower_size"]), "--out", str(feats),
+                                          "--quiet"])
+    yield Step("tower-train", VLCMODEL + ["train", "--features", str(feats), "--out", str(base / "critic"),
+                                          "--text-tower", "minilm", "--steps", str(s["train_steps"]),
+                                          "--batch-size", str(s["batch_size"]), "--lr", str(s["train_lr"]),
+                                          "--clip-lr-mult", str(s["text_lr_mult"]), "--alpha", str(s["alpha"]),
+                                          "--ranking", str(s["ranking"]), "--fusion", str(s["tower_fusion"]),
+                                          "--threads", str(s["threads"]), "--workers", str(s["workers"]),
+                                          "--save-every", str(s["val_every"]), "--resume", "--quiet"])
+    yield from _cpu_evals(s, "tower-", base, base / "critic" / "best", data, resolution=int(s["resolution"]))
+
+
+def _cpu_evals(s: dict[str, Any], prefix: str, base: Path, critic: Path, data: Path,
+               resolution: int | None = None) -> Iterator[Step]:
     for split, shards in (("mw40", data / "mw40" / "val-*.tar"), ("mw10", data / "mw10" / "test-*.tar")):
         yield Step(f"{prefix}offline-{split}", VLCMODEL + ["eval", "offline", "--critic", str(critic), "--shards",
                                                            str(shards), "--out", str(base / f"offline-{split}.json"),
@@ -204,7 +226,8 @@ def _cpu_evals(s: dict[str, Any], prefix: str, base: Path, critic: Path, data: P
         yield Step(f"{prefix}rank-{split}", VLCMODEL + ["eval", "rank", "--critic", str(critic), "--tasks", split,
                                                         "--inits", str(s[f"rank_inits_{split}"]),
                                                         "--seed", str(s["rank_seed"]),
-                                                        "--out", str(base / f"rank-{split}.json"), "--quiet"])
+                                                        "--out", str(base / f"rank-{split}.json"), "--quiet"]
+                   + (["--resolution", str(resolution)] if resolution else []))
 
 
 def _digest(paths: list[Path]) -> str:
@@ -228,7 +251,9 @@ def mw40_cpu(s: dict[str, Any]) -> Iterator[Step]:
     if int(s["lorel"]):
         yield _cpu_train(s, "train-lorel", data, root / "lorel" / "critic", ["--objective", "lorel"])
         yield from _cpu_evals(s, "lorel-", root / "lorel", root / "lorel" / "critic" / "best", data)
-    inputs = [base / f"{k}.json" for base in (root, root / "lorel")
+    if s["tower"]:
+        yield from _cpu_tower(s, root, data)
+    inputs = [base / f"{k}.json" for base in (root, root / "lorel", root / "tower")
               for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")]
     # the digest of its inputs is part of the command: a rerun rewrites the table only when an input changed
     yield Step("table", [sys.executable, "-m", "pipelines.results_table", "--root", str(root),

@@ -70,6 +70,9 @@ def _training(run: Path) -> str:
 def build_table(root: Path) -> str:
     """The markdown of ROOT/results.md."""
     runs = {"VLC (this recipe)": root, "LOReL objective (this recipe)": root / "lorel"}
+    tower = _get(_load(root / "tower" / "critic" / "best" / "config.json"), "critic", "clip")
+    if tower:  # the recipe's `tower` row (a frozen pretrained tower, issue 22)
+        runs[f"VLC, frozen {tower} features (this recipe)"] = root / "tower"
     docs = {name: {k: _load(base / f"{k}.json") for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")}
             for name, base in runs.items()}
     vlc = docs["VLC (this recipe)"]
@@ -78,6 +81,8 @@ def build_table(root: Path) -> str:
     lines.append("| --- | --- |")
     lines.append(f"| VLC | {_training(root / 'critic')} |")
     lines.append(f"| LOReL objective | {_training(root / 'lorel' / 'critic')} |")
+    if tower:
+        lines.append(f"| VLC, frozen {tower} | {_training(root / 'tower' / 'critic')} |")
     lines += ["", "## 1-of-6: pick the successful run out of 6 from the same initial state", "",
               "Per task: one expert success against 5 runs of the expert driven to wrong targets (`vlcmodel eval "
               "rank`). MW40: the training tasks at initial states not in the training data; MW10: held-out tasks.",

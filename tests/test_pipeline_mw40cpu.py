@@ -65,3 +65,19 @@ def test_results_table_arranges_the_evaluations_numbers(tmp_path):
     assert "| MW40 held-out episodes AUROC >= 0.95 | 0.961 | yes |" in text
     assert "| MW40 1-of-6 at new initial states >= 90% | 92.5 | yes |" in text
     assert "aiming for the paper's 80% | 55.0 | yes |" in text
+
+
+def test_the_tower_row_embeds_once_trains_on_features_and_joins_the_table(tmp_path):
+    settings = {**DEFAULTS["mw40-cpu"], "root": str(tmp_path / "r"), "tower": "efficientnet-lite0"}
+    steps = {s.name: s.argv for s in mw40_cpu(settings)}
+    assert [n for n in steps if n.startswith("tower-")] == ["tower-embed", "tower-train", "tower-offline-mw40",
+                                                            "tower-offline-mw10", "tower-rank-mw40", "tower-rank-mw10"]
+    assert steps["tower-train"][steps["tower-train"].index("--features") + 1] == f"{tmp_path}/r/tower/features"
+    rank = steps["tower-rank-mw10"]
+    assert rank[rank.index("--resolution") + 1] == "64"  # rendered at the data's resolution, resized to the tower's
+    assert "tower-embed" not in {s.name for s in mw40_cpu({**settings, "tower": ""})}
+    root = tmp_path / "t"
+    _write(root / "tower" / "critic" / "best" / "config.json", {"critic": {"clip": "efficientnet-lite0"}, "step": 9})
+    _write(root / "tower" / "rank-mw10.json", {"rows": [], "mean": 0.45})
+    text = build_table(root)
+    assert "| VLC, frozen efficientnet-lite0 features (this recipe) | - | 45.0 |" in text
