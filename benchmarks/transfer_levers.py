@@ -84,7 +84,7 @@ def cmd_render(args: argparse.Namespace) -> None:
     tmp.replace(args.out)
 
 
-def load_videos(path: str) -> tuple[list, list]:
+def load_videos(path: str, max_inits: int | None = None) -> tuple[list, list]:
     from vlcmodel.eval.rank import Column
 
     z = np.load(path)
@@ -93,7 +93,7 @@ def load_videos(path: str) -> tuple[list, list]:
     per_col = []
     for c in range(len(cols)):
         items = []
-        for i in range(meta["inits"]):
+        for i in range(min(meta["inits"], max_inits or meta["inits"])):
             key = f"{c}/{i}/videos"
             items.append((list(z[key]), z[f"{c}/{i}/mask"]) if key in z else None)
         per_col.append(items)
@@ -191,7 +191,7 @@ def cmd_score(args: argparse.Namespace) -> None:
     from vlcmodel.score import iter_shard_episodes
 
     torch.set_num_threads(args.threads)
-    cols, per_col = load_videos(args.videos)
+    cols, per_col = load_videos(args.videos, args.max_inits)
     near = neighbours(1)
     results = json.loads(Path(args.out).read_text()) if args.out and Path(args.out).is_file() else {}
     cache: dict[str, tuple] = {}  # tower digest + size -> (rank encodings, offline episodes with stored features)
@@ -239,6 +239,7 @@ def main() -> None:
     p.add_argument("--shards")
     p.add_argument("--critic", action="append", required=True)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--max-inits", type=int, help="score only the first N inits of each column (a quick check)")
     p.add_argument("--out")
     args = ap.parse_args()
     {"neighbours": cmd_neighbours, "render": cmd_render, "score": cmd_score}[args.cmd](args)
