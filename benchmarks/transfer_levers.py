@@ -117,6 +117,8 @@ def neighbour_auroc(critic, videos: list[dict], near: dict[str, list[tuple[str, 
         per_time = critic.score_features(text, feats, masks).float().cpu()
         out[which] = final_scores(per_time[None], masks.cpu())[0].numpy()
     labels = np.array([v["success"] for v in kept])
+    if labels.all() or not labels.any():
+        return {}
     return {"auroc_own": auroc(out["own"], labels), "auroc_nearest": auroc(out["nearest"], labels),
             "corr_own_nearest": float(np.corrcoef(out["own"], out["nearest"])[0, 1])}
 
@@ -182,13 +184,45 @@ def rank_rows(critic, cols, encoded) -> tuple[list, list]:
     return rows, motion
 
 
+def tower_digest(critic) -> str:
+    """sha256 of the pretrained part of the frame encoder (critics that share a frozen tower share it)."""
+    import hashlib
+
+    from vlcmodel.backbones import pretrained_part
+
+    h = hashlib.sha256()
+    for name, t in pretrained_part(critic.vision).state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().float().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def stored_encodings(critic, cols, per_col, args: argparse.Namespace, tag: str) -> tuple:
+    """(rank encodings, test episodes with stored features) of a tower, kept in --cache-dir as tensors only
+    (torch.load with weights_only=True reads them back)."""
+    from vlcmodel.eval.offline import encode_episodes
+    from vlcmodel.score import iter_shard_episodes
+
+    path = Path(args.cache_dir) / f"stored-{tag}-{args.max_inits or 'all'}.pt" if args.cache_dir else None
+    if path is not None and path.is_file():
+        doc = torch.load(path, weights_only=True)
+        rank = [[None if x is None else (x[0], x[1].numpy(), x[2].numpy()) for x in col] for col in doc["rank"]]
+        return rank, doc["episodes"]
+    side = StoredSide(critic)
+    episodes = encode_episodes(side, iter_shard_episodes(args.shards)) if args.shards else []
+    rank = encode_rank(side, cols, per_col)
+    if path is not None:
+        flat = [[None if x is None else (x[0], torch.from_numpy(x[1]), torch.from_numpy(x[2])) for x in col]
+                for col in rank]
+        torch.save({"rank": flat, "episodes": episodes}, path)
+    return rank, episodes
+
+
 def cmd_score(args: argparse.Namespace) -> None:
     from vlcmodel.backbones import project_stored
     from vlcmodel.checkpoint import load_critic
-    from vlcmodel.embed import tower_digest
-    from vlcmodel.eval.offline import encode_episodes, offline_metrics
+    from vlcmodel.eval.offline import offline_metrics
     from vlcmodel.eval.rank import mean_accuracy
-    from vlcmodel.score import iter_shard_episodes
 
     torch.set_num_threads(args.threads)
     cols, per_col = load_videos(args.videos, args.max_inits)
@@ -197,11 +231,9 @@ def cmd_score(args: argparse.Namespace) -> None:
     cache: dict[str, tuple] = {}  # tower digest + size -> (rank encodings, offline episodes with stored features)
     for path in args.critic:
         critic = load_critic(path).eval()
-        key = f"{tower_digest(critic)}/{critic.image_size}"
+        key = f"{tower_digest(critic)}-{critic.image_size}"
         if key not in cache:
-            side = StoredSide(critic)
-            episodes = encode_episodes(side, iter_shard_episodes(args.shards)) if args.shards else []
-            cache[key] = (encode_rank(side, cols, per_col), episodes)
+            cache[key] = stored_encodings(critic, cols, per_col, args, key[:16])
         encoded, episodes = cache[key]
         rows, motion = rank_rows(critic, cols, encoded)
         entry = {"rank_mw10": mean_accuracy(rows), "rank_motion": mean_accuracy(motion), "rank_chance": 1 / 6,
@@ -239,6 +271,7 @@ def main() -> None:
     p.add_argument("--shards")
     p.add_argument("--critic", action="append", required=True)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--cache-dir", help="keep each tower's stored features of the videos here, for later calls")
     p.add_argument("--max-inits", type=int, help="score only the first N inits of each column (a quick check)")
     p.add_argument("--out")
     args = ap.parse_args()
