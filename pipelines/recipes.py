@@ -8,7 +8,8 @@
 - openx:    ingest Open X-Embodiment, train, SAC on Meta-World with the Open X critic (cross-domain).
 - vlmbench: ingest VLMbench, train, offline metrics with group (1-of-N) accuracy on its test split.
 - mw40-cpu: MW40 -> MW10 on a 2-core CPU in under an hour: small-resolution data, the from-scratch conv critic
-            (+ the LOReL objective for a second row), offline metrics and 1-of-6 ranking, ROOT/results.md.
+            (+ the LOReL objective for a second row), offline metrics and 1-of-6 ranking, ROOT/results.md;
+            `--set tower=efficientnet-lite0` adds a frozen pretrained-tower row (off: not measured better).
 """
 
 from __future__ import annotations
