@@ -53,7 +53,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1,
                  # a pretrained tower without the hub, frozen (embed + train --features): an extra row, off by
                  # default until it measures better than the conv critic (docs/critic-learning.md, issue 22)
-                 "tower": "", "tower_size": 128, "tower_fusion": "early"},
+                 "tower": "", "tower_size": 64, "tower_fusion": "early"},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
 }
