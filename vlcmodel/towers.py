@@ -131,13 +131,14 @@ def _packaged(name: str, image_size: int | None) -> TowerSource:
                                   "mean": LITE_MEAN, "std": LITE_STD, "source": name}, sd)
 
 
-def _preprocessor(path: Path, default_size: int) -> tuple[list[float], list[float], int]:
-    """mean, std and input size from a preprocessor_config.json (CLIP's statistics when there is none)."""
+def _preprocessor(path: Path) -> tuple[list[float], list[float]]:
+    """mean and std from a preprocessor_config.json (CLIP's statistics when there is none); the input size is the
+    model config's image_size, which its position embeddings fix."""
     from vlcmodel.preprocess import CLIP_MEAN, CLIP_STD
 
     pp = _sidecar_file(path / "preprocessor_config.json")
     mean, std = pp.get("image_mean", list(CLIP_MEAN)), pp.get("image_std", list(CLIP_STD))
-    return [float(v) for v in mean], [float(v) for v in std], default_size
+    return [float(v) for v in mean], [float(v) for v in std]
 
 
 def _sidecar_file(path: Path) -> dict[str, Any]:
@@ -153,7 +154,7 @@ def _hf_dir(path: Path, doc: dict[str, Any]) -> TowerSource:
         raise UserError(f"--clip {path}: cannot load the vision model ({str(exc).splitlines()[0]})") from None
     cfg = model.config.to_dict()
     size = int(cfg.get("image_size", 224))
-    mean, std, size = _preprocessor(path, size)
+    mean, std = _preprocessor(path)
     out_dim = int(cfg["hidden_size"])
     sd = {k: v for k, v in model.state_dict().items() if not k.startswith("pooler.")}
     return TowerSource("hf", {"hf": cfg, "image_size": size, "out_dim": out_dim, "mean": mean, "std": std,
