@@ -70,6 +70,9 @@ def _training(run: Path) -> str:
 def build_table(root: Path) -> str:
     """The markdown of ROOT/results.md."""
     runs = {"VLC (this recipe)": root, "LOReL objective (this recipe)": root / "lorel"}
+    tower = _get(_load(root / "tower" / "critic" / "best" / "config.json"), "critic", "clip")
+    if tower:  # the recipe's `tower` row (a frozen pretrained tower, issue 22)
+        runs[f"VLC, frozen {tower} features (this recipe)"] = root / "tower"
     docs = {name: {k: _load(base / f"{k}.json") for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")}
             for name, base in runs.items()}
     vlc = docs["VLC (this recipe)"]

@@ -71,3 +71,19 @@ def test_results_table_arranges_the_evaluations_numbers(tmp_path):
     text = build_table(tmp_path)
     assert "LOReL objective" not in text and "?" not in text
     assert "| VLC (this recipe) | 92.5 | 55.0 |" in text
+
+
+def test_the_tower_row_embeds_once_trains_on_features_and_joins_the_table(tmp_path):
+    settings = {**DEFAULTS["mw40-cpu"], "root": str(tmp_path / "r"), "tower": "efficientnet-lite0"}
+    steps = {s.name: s.argv for s in mw40_cpu(settings)}
+    assert [n for n in steps if n.startswith("tower-")] == ["tower-embed", "tower-train", "tower-offline-mw40",
+                                                            "tower-offline-mw10", "tower-rank-mw40", "tower-rank-mw10"]
+    assert steps["tower-train"][steps["tower-train"].index("--features") + 1] == f"{tmp_path}/r/tower/features"
+    rank = steps["tower-rank-mw10"]
+    assert rank[rank.index("--resolution") + 1] == "64"  # rendered at the data's resolution, resized to the tower's
+    assert "tower-embed" not in {s.name for s in mw40_cpu({**settings, "tower": ""})}
+    root = tmp_path / "t"
+    _write(root / "tower" / "critic" / "best" / "config.json", {"critic": {"clip": "efficientnet-lite0"}, "step": 9})
+    _write(root / "tower" / "rank-mw10.json", {"rows": [], "mean": 0.45})
+    text = build_table(root)
+    assert "| VLC, frozen efficientnet-lite0 features (this recipe) | - | 45.0 |" in text

@@ -25,6 +25,7 @@ from vlcdata.core.fsutil import atomic_write_bytes, atomic_write_json, sha256_fi
 from vlcdata.core.owned import claim_dir
 from vlcdata.formats.webdataset.reader import frame_extensions
 from vlcdata.pipeline.units import WorkUnit
+from vlcmodel.backbones import ProjectedTower, stored_features
 from vlcmodel.data import _tar_samples, decode_jpeg_for, expand_shards
 from vlcmodel.features import ENCODER_DIR, FORMAT, MANIFEST, STATE_DIR, VERSION, unit_files
 from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
@@ -40,6 +41,12 @@ def tower_digest(critic: Any) -> str:
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().float().numpy().tobytes())
     return h.hexdigest()
+
+
+def feature_dim(critic: Any) -> int:
+    """Width of the stored features: a pretrained tower's own (its projection trains on them), else embed_dim."""
+    vision = critic.vision
+    return int(vision.projection.in_features) if isinstance(vision, ProjectedTower) else int(critic.config.embed_dim)
 
 
 def _record_path(out: Path, index: int) -> Path:
@@ -77,10 +84,12 @@ def embed_unit(critic: Any, unit: WorkUnit, out: Path, batch_frames: int) -> dic
         pixels = pixels_from_uint8(torch.from_numpy(np.ascontiguousarray(resize_crop_uint8(frames, size))))
         for i in range(0, len(pixels), batch_frames):
             chunk = pixels[i : i + batch_frames].to(critic.device)[None]
-            feats.append(critic.encode_frames(chunk)[0].float().cpu().numpy().astype(np.float16))
+            with critic._autocast():
+                stored = stored_features(critic.vision, chunk[0])
+            feats.append(stored.float().cpu().numpy().astype(np.float16))
         offsets.append(offsets[-1] + len(frames))
         metas.append(meta)
-    dim = int(critic.config.embed_dim)
+    dim = feature_dim(critic)
     tensors = {"features": np.concatenate(feats) if feats else np.zeros((0, dim), np.float16),
                "offsets": np.asarray(offsets, dtype=np.int64)}
     tensors_file, meta_file = unit_files(unit.index)
@@ -114,7 +123,7 @@ def _prepare(out: Path, fingerprint: dict[str, Any], critic: Any, rank: int) -> 
 
 def embed(shards: str, out: str | Path, *, critic_dir: str | None = None, clip: str | None = None, rank: int = 0,
           world_size: int = 1, batch_frames: int = 256, device: str = "cpu", seed: int = 0,
-          quiet: bool = False) -> dict[str, Any] | None:
+          quiet: bool = False, image_size: int | None = None) -> dict[str, Any] | None:
     """Encode this rank's units; returns the manifest once every unit is complete (else None)."""
     from vlcmodel.checkpoint import build_critic, load_critic
 
@@ -125,7 +134,11 @@ def embed(shards: str, out: str | Path, *, critic_dir: str | None = None, clip: 
     urls = expand_shards(shards)
     if not urls:
         raise UserError(f"--shards {shards}: no shard matched")
-    critic = load_critic(critic_dir, device=device) if critic_dir else build_critic(clip, seed=seed).to(device)
+    if critic_dir and image_size:
+        raise UserError("--image-size goes with --clip (a --critic has its own)")
+    sizes = {"image_size": image_size} if image_size else {}
+    critic = (load_critic(critic_dir, device=device) if critic_dir
+              else build_critic(clip, seed=seed, **sizes).to(device))
     critic.eval()
     out = Path(out)
     units = [WorkUnit(i, Path(url).name, {"source": url}) for i, url in enumerate(urls)]
@@ -143,7 +156,7 @@ def embed(shards: str, out: str | Path, *, critic_dir: str | None = None, clip: 
     records = [_intact(out, u) for u in units]
     if any(r is None for r in records) or not (out / ENCODER_DIR / "config.json").is_file():
         return None  # other ranks still have units to do; the last to finish writes the manifest
-    manifest = {**fingerprint, "dim": int(critic.config.embed_dim), "dtype": "float16",
+    manifest = {**fingerprint, "dim": feature_dim(critic), "dtype": "float16",
                 "episodes": sum(r["episodes"] for r in records), "frames": sum(r["frames"] for r in records),
                 "units": [{k: r[k] for k in ("index", "uid", "source", "files", "episodes", "frames")}
                           for r in records]}

@@ -28,9 +28,12 @@ from vlcmodel.data import DeviceInputs, LeRobotStream, ShardStream, StreamSettin
 from vlcmodel.data_check import ContrastCheck
 from vlcmodel.distributed import Dist, gather_objects, replica_difference, setup_distributed
 from vlcmodel.features import FeatureCritic, FeatureStream, critic_for_features, read_manifest
+from vlcmodel.model import FUSIONS
 from vlcmodel.objective import Objective
 from vlcmodel.optim import load_optimizer, lr_factor, param_groups
+from vlcmodel.paraphrase import load_paraphrases, paraphrase
 from vlcmodel.precision import autocast_for, resolve_precision
+from vlcmodel.rewind import rewind_batch
 from vlcmodel.rundir import (
     METRICS_FILE,
     append_metrics,
@@ -218,6 +221,10 @@ def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dic
         overrides.setdefault("frame_conditioning", "first_last")  # LOReL scores (first, current) frame pairs
     if cfg.image_size:
         overrides["image_size"] = cfg.image_size
+    if cfg.fusion not in FUSIONS:
+        raise UserError(f"unknown --fusion {cfg.fusion!r}; choose {' or '.join(FUSIONS)}")
+    if cfg.fusion != "early":
+        overrides["fusion"] = cfg.fusion
     if cfg.features:  # the encoder's frozen image tower, fresh temporal and text sides
         critic = critic_for_features(cfg.features, cfg.text_tower, cfg.seed, overrides).train()
     else:
@@ -294,6 +301,7 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     if start:
         _restore_rng(tensors, d)
     bad = BadSamples.from_state(state.get("bad_samples"), cfg.max_bad)
+    phrasings = load_paraphrases(cfg.paraphrases) if cfg.paraphrases else None
     to_inputs = DeviceInputs(d.device)  # augments + normalises pixels (or passes features) on the device
     contrast = ContrastCheck()
     while step < stop:
@@ -310,9 +318,11 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         objective.alpha = cfg.alpha * (min(1.0, step / cfg.alpha_warmup) if cfg.alpha_warmup > 0 else 1.0)
         for g in opt.param_groups:
             g["lr"] = g["base_lr"] * factor
+        inputs, mask = to_inputs(batch), batch["mask"].to(d.device, non_blocking=True)
+        captions = paraphrase(batch["caption"], phrasings) if phrasings else batch["caption"]
+        inputs, mask, captions, success = rewind_batch(inputs, mask, captions, batch["success"], cfg.rewind)
         with autocast():
-            res = model(to_inputs(batch), batch["mask"].to(d.device, non_blocking=True), batch["caption"],
-                        batch["success"])
+            res = model(inputs, mask, captions, success)
         opt.zero_grad(set_to_none=True)
         res["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(critic.parameters(), cfg.grad_clip)

@@ -35,11 +35,21 @@ class TrainConfig:
                                   "features:DIR); batches are drawn by weight, each from one dataset.")
     features: str | None = setting(None, "A `vlcmodel embed` directory: train the temporal and text sides on its "
                                    "frame features (the image tower stays frozen), sampled like --shards.")
-    clip: str = setting("tiny", "A named architecture trained from random weights (tiny, conv, vit-b32-random) "
-                        "or a CLIP hub id / local dir (pretrained).")
+    clip: str = setting("tiny", "A named architecture trained from random weights (tiny, conv, vit-b32-random), "
+                        "a pretrained image tower without the hub (efficientnet-lite0, an HF CLIP/SigLIP vision dir, "
+                        "a timm-style ViT .safetensors/.pt), or a CLIP hub id / local dir (pretrained).")
     text_tower: str | None = setting(None, "'minilm' or a HF text-encoder dir.")
-    image_size: int | None = setting(None, "Input resolution (named architectures; a pretrained CLIP fixes its "
-                                     "own).")
+    image_size: int | None = setting(None, "Input resolution (named architectures and efficientnet-lite; a "
+                                     "pretrained CLIP or ViT fixes its own).")
+    fusion: str = setting("early", "early: the caption is the temporal transformer's first token (the paper); late: "
+                          "the transformer sees the frames alone and the caption gates each frame state at the "
+                          "score (docs/critic-learning.md, levers).")
+    paraphrases: str | None = setting(None, "A manifest of paraphrases per Meta-World task (e.g. "
+                                      "manifests/metaworld_paraphrases.json): each sample's caption is replaced by a "
+                                      "random one of its task's phrasings (vlcmodel.paraphrase).")
+    rewind: float = setting(0.0, "Video rewinding: each captioned success is also added, with this probability, "
+                            "played forward to a random frame and back, as an uncaptioned failure (vlcmodel.rewind).",
+                            min=0.0, max=1.0)
     objective: str = setting("vlc", "vlc (contrastive + ranking) or lorel.")
     alpha: float = setting(33.0, "Sequential ranking weight (0: the paper's ablation).")
     alpha_warmup: int = setting(0, "Ramp the ranking weight in linearly from 0 over these first steps.", min=0)
