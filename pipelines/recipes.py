@@ -9,6 +9,9 @@
 - vlmbench: ingest VLMbench, train, offline metrics with group (1-of-N) accuracy on its test split.
 - mw40-cpu: MW40 -> MW10 on a 2-core CPU in under an hour: small-resolution data, the from-scratch conv critic
             (+ the LOReL objective for a second row), offline metrics and 1-of-6 ranking, ROOT/results.md.
+- mw40-cpu-rl: SAC from Meta-World state on 3 MW40 training tasks with sparse, vlc (the mw40-cpu critic)
+            and dense rewards, seeds in parallel on both cores; ROOT/rl/results.md + ROOT/rl/curves.png
+            (docs/rl.md: how the tasks and the CPU budget were chosen).
 """
 
 from __future__ import annotations
@@ -50,6 +53,14 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                  "train_lr": 1e-3, "text_lr_mult": 0.1, "alpha": 1.0, "ranking": "relative", "val_every": 250,
                  "threads": 1, "workers": 1, "data_workers": 2,
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
+    # SAC at CPU scale (docs/rl.md): the same settings for the three rewards; smaller networks and batch,
+    # fewer random steps, half an update per step and 150-step episodes than the paper (all listed in results.md)
+    "mw40-cpu-rl": {"root": "runs/mw40-cpu", "critic": "",
+                    "tasks": "button-press-topdown-v3,handle-press-v3,door-lock-v3",
+                    "seeds": "0,1,2", "steps": 20000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
+                    "batch_size": 128, "learning_starts": 1000, "updates_per_step": 0.5, "episode_steps": 150,
+                    "eval_every": 2000, "eval_episodes": 10, "checkpoint_every": 2000, "num_envs": 1,
+                    "jobs": 2, "threads": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
 }
@@ -235,4 +246,40 @@ def mw40_cpu(s: dict[str, Any]) -> Iterator[Step]:
                          "--inputs", _digest(inputs)])
 
 
-RECIPES = {"demo": demo, "mw50": mw50, "mw40": mw40, "openx": openx, "vlmbench": vlmbench, "mw40-cpu": mw40_cpu}
+RL_SAC_KEYS = ("steps", "hidden", "layers", "batch_size", "learning_starts", "updates_per_step", "episode_steps",
+               "eval_every", "eval_episodes", "checkpoint_every", "num_envs")
+
+
+def rl_sac_argv(s: dict[str, Any], task: str, reward: str, seed: str, out: Path, critic: Path) -> list[str]:
+    """One seed's `vlcmodel eval sac` of the mw40-cpu-rl recipe: the same SAC settings for every reward."""
+    argv = VLCMODEL + ["eval", "sac", "--task", task, "--reward", reward, "--seeds", seed, "--out", str(out),
+                       "--threads", str(s["threads"]), "--quiet"]
+    for key in RL_SAC_KEYS:
+        argv += ["--" + key.replace("_", "-"), str(s[key])]
+    return argv + (["--critic", str(critic)] if reward == "vlc" else [])
+
+
+def mw40_cpu_rl(s: dict[str, Any]) -> Iterator[Step]:
+    root = Path(s["root"])
+    if s["critic"]:
+        critic = Path(s["critic"])
+    else:  # the mw40-cpu recipe's critic in the same ROOT, trained first (its completed steps are skipped)
+        critic = root / "critic" / "best"
+        yield from mw40_cpu(dict(DEFAULTS["mw40-cpu"], root=str(root), lorel=0))
+    from vlcmodel.eval.envs import resolve_tasks
+
+    tasks, rewards, out = resolve_tasks(s["tasks"]), [r for r in str(s["rewards"]).split(",") if r], root / "rl"
+    runs = [(t, r, k) for r in sorted(rewards, key=lambda r: r != "vlc") for k in _seeds(s) for t in tasks]
+    # the slow runs (vlc renders every step) start first, so the last ones running are the short ones
+    commands = [rl_sac_argv(s, t, r, k, out / "sac" / t, critic) for t, r, k in runs]
+    yield Step("rl-sac", [sys.executable, "-m", "pipelines.parallel", "--jobs", str(s["jobs"]),
+                          "--commands", json.dumps(commands)])
+    curves = sorted((out / "sac").glob("*/*/seed*/curve.json"))
+    settings = {k: s[k] for k in RL_SAC_KEYS} | {"seeds": _seeds(s), "rewards": rewards, "critic": str(critic)}
+    yield Step("rl-report", [sys.executable, "-m", "pipelines.rl_report", "--out", str(out), "--tasks",
+                             ",".join(tasks), "--settings", json.dumps(settings, sort_keys=True),
+                             "--inputs", _digest(curves)])
+
+
+RECIPES = {"demo": demo, "mw50": mw50, "mw40": mw40, "openx": openx, "vlmbench": vlmbench, "mw40-cpu": mw40_cpu,
+           "mw40-cpu-rl": mw40_cpu_rl}

@@ -40,6 +40,32 @@ def plot_success_curves(curves: dict[str, dict[str, list[float]]], path: Path, *
     _save(fig, path)
 
 
+def plot_task_panels(per_task: dict[str, dict[str, dict[str, list[float]]]], path: Path, *,
+                     order: tuple[str, ...] = ("sparse", "vlc", "dense"), title: str = "") -> None:
+    """One panel per task: mean success over environment steps, a standard-error band per reward (same colour
+    per reward in every panel)."""
+    tasks = list(per_task)
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(4.5 * max(1, len(tasks)), 3.8), squeeze=False)
+    colours = {r: f"C{i}" for i, r in enumerate(order)}
+    for ax, task in zip(axes[0], tasks, strict=False):
+        for reward in order:
+            c = per_task[task].get(reward)
+            if not c or not c["steps"]:
+                continue
+            steps, mean, se = c["steps"], c["mean"], c["stderr"]
+            ax.plot(steps, mean, color=colours[reward], label=f"{reward} (n={len(c['seeds'])})")
+            ax.fill_between(steps, [m - s for m, s in zip(mean, se, strict=True)],
+                            [m + s for m, s in zip(mean, se, strict=True)], color=colours[reward], alpha=0.2)
+        ax.set_title(task)
+        ax.set_xlabel("environment steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("success rate")
+    if title:
+        fig.suptitle(title)
+    _save(fig, path)
+
+
 def plot_reward_curves(episodes: list[dict[str, Any]], path: Path, *, title: str = "") -> None:
     """Reward over time (offset so the first step is 0, divided by the success episode's peak) per episode."""
     fig, ax = plt.subplots(figsize=(6, 4))

@@ -1,0 +1,109 @@
+"""The mw40-cpu-rl recipe: the reward mix's known answers, the three arms end to end on a tiny budget (table
+and plot written), and a kill -9 of the recipe followed by a rerun gives the same curves as an unbroken run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vlcmodel.checkpoint import build_critic, save_critic
+from vlcmodel.reward import BatchedVLCReward
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--set", "tasks=reach-wall-v3", "--set", "seeds=0,1", "--set", "steps=300", "--set", "learning_starts=100",
+        "--set", "eval_every=100", "--set", "eval_episodes=2", "--set", "checkpoint_every=100",
+        "--set", "episode_steps=50", "--set", "hidden=32", "--set", "layers=1", "--set", "batch_size=16"]
+
+
+@pytest.fixture(scope="module")
+def critic_dir(tmp_path_factory):
+    torch.manual_seed(0)
+    critic = build_critic("tiny", image_size=32)
+    torch.nn.init.normal_(critic.head.weight, std=1.0)  # a new critic's score head is zero: make rewards vary
+    out = tmp_path_factory.mktemp("critic") / "critic"
+    save_critic(critic, out)
+    return out
+
+
+def test_reward_mix_known_answers(critic_dir):
+    """A success step adds exactly 50; the first step's critic term is exactly 0 (offset by S(v_1:1)); the
+    second step's is (S_2 - S_1) divided by the running std of the discounted return, by hand."""
+    from vlcmodel.checkpoint import load_critic
+
+    critic = load_critic(str(critic_dir), device="cpu").eval()
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, size=(3, 1, 32, 32, 3), dtype=np.uint8)
+
+    def episode(success: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The same one-env video, with every step a success or none: rewards and raw scores per step."""
+        reward = BatchedVLCReward(critic, "Reach the goal", 1, gamma=0.99)
+        reward.reset(frames[0])
+        steps = [reward.step(f, np.array([success]), np.zeros(1, dtype=bool)) for f in frames[1:]]
+        return [r for r, _, _ in steps], [s for _, s, _ in steps]
+
+    (fail1, fail2), (s1, s2) = episode(0.0)
+    (win1, win2), _ = episode(1.0)
+    assert fail1[0] == 0.0 and win1[0] == 50.0
+    assert win2[0] == fail2[0] + 50.0  # the same float sum: critic term + 50 x success, nothing else
+    # gymnasium NormalizeReward by hand: returns 0 then (S2 - S1); mean/var from (0, 1) with count 1e-4
+    shift = s2[0] - s1[0]
+    count, mean, var = 1e-4, 0.0, 1.0
+    for ret in (0.0, shift):
+        total = count + 1.0
+        delta = ret - mean
+        mean, var, count = mean + delta / total, (var * count + delta * delta * count / total) / total, total
+    assert abs(shift) > 1e-4  # the tiny critic's scores move: the check is not 0 == 0
+    assert fail2[0] == pytest.approx(shift / np.sqrt(var + 1e-8), rel=1e-12)  # float64, same formula reordered
+
+
+def _recipe(root: Path, critic: Path, extra: list[str] | None = None) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONPATH=str(REPO), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    argv = [sys.executable, "-m", "pipelines", "mw40-cpu-rl", "--set", f"root={root}", "--set", f"critic={critic}",
+            *TINY, *(extra or [])]
+    return subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True, text=True)
+
+
+def _curves(root: Path) -> dict[str, list]:
+    return {str(p.relative_to(root)): json.loads(p.read_text())["evaluations"]
+            for p in sorted((root / "rl" / "sac").glob("*/*/seed*/curve.json"))}
+
+
+def test_three_arms_end_to_end_and_kill9_resume(tmp_path, critic_dir):
+    whole = _recipe(tmp_path / "a", critic_dir)
+    out, _ = whole.communicate(timeout=600)
+    assert whole.returncode == 0, out
+    rl = tmp_path / "a" / "rl"
+    md = (rl / "results.md").read_text()
+    assert "| reach-wall-v3 |" in md and "sparse only" in md and "hidden units: 32 (paper: 400)" in md
+    assert (rl / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    results = json.loads((rl / "results.json").read_text())
+    row = results["rows"][0]
+    for reward in ("sparse", "vlc", "dense"):
+        mean, stderr, seeds = row["at_budget"][reward]  # every arm reached the budget with both seeds
+        assert seeds == 2 and 0.0 <= mean <= 1.0
+    curves = _curves(tmp_path / "a")
+    assert len(curves) == 6 and all([e["step"] for e in c] == [100, 200, 300] for c in curves.values())
+
+    # the same recipe killed (SIGKILL to its whole process group) once a run has checkpointed, then rerun
+    broken = _recipe(tmp_path / "b", critic_dir, ["--set", "jobs=1"])
+    deadline = time.time() + 300
+    while not list((tmp_path / "b").glob("rl/sac/*/*/seed*/checkpoint/state.json")):
+        assert broken.poll() is None and time.time() < deadline, "no checkpoint before the recipe ended"
+        time.sleep(0.2)
+    os.killpg(broken.pid, signal.SIGKILL)
+    broken.wait()
+    assert not (tmp_path / "b" / "rl" / "results.md").exists()
+    resumed = _recipe(tmp_path / "b", critic_dir, ["--set", "jobs=1"])
+    out, _ = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, out
+    assert _curves(tmp_path / "b") == curves  # same evaluations, step for step (same machine, same code)
