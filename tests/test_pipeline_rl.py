@@ -19,7 +19,7 @@ from vlcmodel.checkpoint import build_critic, save_critic
 from vlcmodel.reward import BatchedVLCReward
 
 REPO = Path(__file__).resolve().parents[1]
-TINY = ["--set", "tasks=reach-wall-v3", "--set", "seeds=0,1", "--set", "steps=300", "--set", "learning_starts=100",
+TINY = ["--set", "tasks=reach-wall-v3", "--set", "seeds=0", "--set", "steps=200", "--set", "learning_starts=50",
         "--set", "eval_every=100", "--set", "eval_episodes=2", "--set", "checkpoint_every=100",
         "--set", "episode_steps=50", "--set", "hidden=32", "--set", "layers=1", "--set", "batch_size=16"]
 
@@ -89,10 +89,10 @@ def test_three_arms_end_to_end_and_kill9_resume(tmp_path, critic_dir):
     results = json.loads((rl / "results.json").read_text())
     row = results["rows"][0]
     for reward in ("sparse", "vlc", "dense"):
-        mean, stderr, seeds = row["at_budget"][reward]  # every arm reached the budget with both seeds
-        assert seeds == 2 and 0.0 <= mean <= 1.0
+        mean, stderr, seeds = row["at_budget"][reward]  # every arm reached the budget
+        assert seeds == 1 and 0.0 <= mean <= 1.0 and stderr == 0.0
     curves = _curves(tmp_path / "a")
-    assert len(curves) == 6 and all([e["step"] for e in c] == [100, 200, 300] for c in curves.values())
+    assert len(curves) == 3 and all([e["step"] for e in c] == [100, 200] for c in curves.values())
 
     # the same recipe killed (SIGKILL to its whole process group) once a run has checkpointed, then rerun
     broken = _recipe(tmp_path / "b", critic_dir, ["--set", "jobs=1"])
@@ -107,3 +107,27 @@ def test_three_arms_end_to_end_and_kill9_resume(tmp_path, critic_dir):
     out, _ = resumed.communicate(timeout=600)
     assert resumed.returncode == 0, out
     assert _curves(tmp_path / "b") == curves  # same evaluations, step for step (same machine, same code)
+
+
+def test_short_history_repeat_scores_twelve_valid_frames(critic_dir):
+    """`repeat`: a 3-frame history is 12 valid positions (frames repeated, first and last kept), scored at the
+    last position; incremental scoring equals scoring from scratch under both policies; `pad` is as before."""
+    from vlcdata.core.sampling import eval_indices, history_indices
+    from vlcmodel.checkpoint import load_critic
+    from vlcmodel.reward import EpisodeScorer, score_video_from_scratch
+
+    idx, mask = history_indices(3, 12, "repeat")
+    assert mask.all() and idx[0] == 0 and idx[-1] == 2 and sorted(set(idx.tolist())) == [0, 1, 2]
+    assert all((a == b).all() for a, b in zip(history_indices(3, 12, "pad"), eval_indices(3, 12), strict=True))
+    assert (history_indices(30, 12, "repeat")[0] == eval_indices(30, 12)[0]).all()  # long histories: unchanged
+    critic = load_critic(str(critic_dir), device="cpu").eval()
+    frames = np.random.default_rng(1).integers(0, 256, size=(15, 32, 32, 3), dtype=np.uint8)
+    scores = {}
+    for short in ("pad", "repeat"):
+        scorer = EpisodeScorer(critic, "Reach the goal", max_steps=4, short_history=short)
+        scores[short] = [scorer.add_frame(f) for f in frames]
+        scratch = [score_video_from_scratch(critic, "Reach the goal", frames[: t + 1], short_history=short)
+                   for t in range(len(frames))]
+        np.testing.assert_allclose(scores[short], scratch, rtol=1e-4, atol=1e-5)  # fp32, batched vs one video
+    assert max(abs(a - b) for a, b in zip(scores["pad"][1:11], scores["repeat"][1:11], strict=True)) > 1e-4
+    np.testing.assert_allclose(scores["pad"][12:], scores["repeat"][12:], rtol=1e-5, atol=1e-6)

@@ -47,8 +47,10 @@ class BatchedEpisodeScorer:
     """
 
     def __init__(self, critic: Any, captions: str | Sequence[str], num_envs: int = 1, *,
-                 num_frames: int = NUM_FRAMES, max_steps: int = 1024, device: torch.device | str | None = None) -> None:
+                 num_frames: int = NUM_FRAMES, max_steps: int = 1024, device: torch.device | str | None = None,
+                 short_history: str = "pad") -> None:
         self.critic = critic
+        self.short_history = short_history
         self.num_envs = int(num_envs)
         self.num_frames = num_frames
         self.device = torch.device(device) if device is not None else next(critic.parameters()).device
@@ -69,7 +71,7 @@ class BatchedEpisodeScorer:
         """`history_indices(t)` for every t the feature store can hold, on the device (built once per size)."""
         size = self._features.shape[1]
         if self._history is None or self._history[0].shape[0] != size + 1:
-            picked = [history_indices(max(t, 1), self.num_frames) for t in range(size + 1)]
+            picked = [history_indices(max(t, 1), self.num_frames, self.short_history) for t in range(size + 1)]
             self._history = (torch.from_numpy(np.stack([p[0] for p in picked])).to(self.device),
                              torch.from_numpy(np.stack([p[1] for p in picked])).to(self.device))
         return self._history
@@ -144,9 +146,9 @@ class EpisodeScorer:
     """One growing video against one caption (a `BatchedEpisodeScorer` of one env); `add_frame` -> S(v_1:t, c)."""
 
     def __init__(self, critic: Any, caption: str, *, num_frames: int = NUM_FRAMES, max_steps: int = 1024,
-                 device: torch.device | str | None = None) -> None:
+                 device: torch.device | str | None = None, short_history: str = "pad") -> None:
         self.batched = BatchedEpisodeScorer(critic, caption, 1, num_frames=num_frames, max_steps=max_steps,
-                                            device=device)
+                                            device=device, short_history=short_history)
         self.critic, self.device, self.text = critic, self.batched.device, self.batched.text
 
     @property
@@ -169,12 +171,13 @@ class EpisodeScorer:
 
 
 @torch.inference_mode()
-def score_video_from_scratch(critic: Any, caption: str, frames: np.ndarray, num_frames: int = NUM_FRAMES) -> float:
+def score_video_from_scratch(critic: Any, caption: str, frames: np.ndarray, num_frames: int = NUM_FRAMES,
+                             short_history: str = "pad") -> float:
     """S(v_1:T, c) the way the reference implementation computes it: encode the 12 sampled frames now."""
     from vlcmodel.preprocess import frames_to_pixels
 
     device = next(critic.parameters()).device
-    idx, mask = history_indices(len(frames), num_frames)
+    idx, mask = history_indices(len(frames), num_frames, short_history)
     pixels = frames_to_pixels(frames[idx], critic.image_size).to(device)[None]  # [1, n, 3, S, S]
     feats = critic.encode_frames(pixels)
     text = critic.encode_text([caption]).to(device)
@@ -247,8 +250,10 @@ class BatchedVLCReward:
     """
 
     def __init__(self, critic: Any, captions: str | Sequence[str], num_envs: int = 1, *, w_vlc: float = 1.0,
-                 w_sparse: float = 50.0, gamma: float = 0.99, normalize: bool = True, max_steps: int = 1024) -> None:
-        self.scorer = BatchedEpisodeScorer(critic, captions, num_envs, max_steps=max_steps)
+                 w_sparse: float = 50.0, gamma: float = 0.99, normalize: bool = True, max_steps: int = 1024,
+                 short_history: str = "pad") -> None:
+        self.scorer = BatchedEpisodeScorer(critic, captions, num_envs, max_steps=max_steps,
+                                           short_history=short_history)
         self.w_vlc, self.w_sparse = w_vlc, w_sparse
         self.normalizer = VectorReturnNormalizer(num_envs, gamma) if normalize else None
         self._first = np.full(num_envs, np.nan)

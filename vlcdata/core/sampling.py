@@ -59,6 +59,18 @@ def train_indices(
     return rng.integers(edges[:-1], edges[1:]), np.ones(n, dtype=bool)
 
 
-def history_indices(num_seen: int, n: int = NUM_FRAMES) -> tuple[np.ndarray, np.ndarray]:
-    """Frames the RL reward scores after `num_seen` steps: linspace over the history so far."""
+SHORT_HISTORIES = ("pad", "repeat")
+
+
+def history_indices(num_seen: int, n: int = NUM_FRAMES, short: str = "pad") -> tuple[np.ndarray, np.ndarray]:
+    """Frames the RL reward scores after `num_seen` steps: linspace over the history so far.
+
+    A history shorter than n frames is either padded (`pad`: the critic scores it at position num_seen - 1,
+    a position that in training always meant "this far into the episode", so the score ramps with t alone)
+    or stretched by repeating frames (`repeat`: n valid positions, rounded linspace with repeats, scored at
+    the last position like every longer history; docs/rl.md, "the early ramp")."""
+    if short not in SHORT_HISTORIES:
+        raise ValueError(f"short history {short!r}: choose one of {', '.join(SHORT_HISTORIES)}")
+    if short == "repeat" and 1 <= num_seen < n:
+        return np.round(np.linspace(0, num_seen - 1, n)).astype(np.int64), np.ones(n, dtype=bool)
     return eval_indices(num_seen, n)

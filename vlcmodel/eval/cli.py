@@ -113,6 +113,10 @@ def sac(
         raise UserError("--update-mode graph needs a CUDA device (CUDA graphs); on the CPU use eager")
     if settings["steps"] % settings["num_envs"]:
         raise UserError(f"--steps {settings['steps']} is not a multiple of --num-envs {settings['num_envs']}")
+    from vlcdata.core.sampling import SHORT_HISTORIES
+
+    if settings["short_history"] not in SHORT_HISTORIES:
+        raise UserError(f"--short-history {settings['short_history']!r}: choose one of {', '.join(SHORT_HISTORIES)}")
     if threads:
         torch.set_num_threads(threads)
     resolution = settings["resolution"]
@@ -255,6 +259,8 @@ def curves(
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),
     precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
+    short_history: str = typer.Option("pad", "--short-history",
+                                      help="Histories under 12 frames: pad (as before) or repeat frames to 12."),
 ) -> None:
     """Reward over time of a successful and unsuccessful episode (offset so r_1 = 0, scaled to the success peak).
 
@@ -264,15 +270,20 @@ def curves(
 
       vlcmodel eval curves --critic runs/demo/critic/best --task reach-v3 --failures 2 --out reach.png
     """
+    from vlcdata.core.sampling import SHORT_HISTORIES
     from vlcmodel.eval.curves import reward_curves
     from vlcmodel.eval.envs import caption_for
     from vlcmodel.eval.plots import plot_reward_curves
 
     caption_for(task)
+    if short_history not in SHORT_HISTORIES:
+        raise UserError(f"--short-history {short_history!r}: choose one of {', '.join(SHORT_HISTORIES)}")
     model = _with_precision(_load_critic(critic, _device(device)), precision)
-    episodes = reward_curves(model, task, resolution=resolution or model.image_size, failures=failures, seed=seed)
+    episodes = reward_curves(model, task, resolution=resolution or model.image_size, failures=failures, seed=seed,
+                             short_history=short_history)
     plot_reward_curves(episodes, out, title=f"{task}: {caption_for(task)}")
     atomic_write_json(out.with_suffix(".json"), {"task": task, "critic": critic, "episodes": episodes,
+                                                  "short_history": short_history,
                                                   "device": str(model.device), "precision": _precision_of(model)})
     for ep in episodes:
         print(f"{ep['label']}: final reward {ep['normalized'][-1]:+.2f} (x success peak), {len(ep['rewards'])} steps")

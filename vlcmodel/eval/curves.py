@@ -18,7 +18,8 @@ from vlcmodel.reward import EpisodeScorer
 
 
 def reward_curves(critic: Any, task: str, *, resolution: int, failures: int = 1, seed: int = 0,
-                  max_steps: int = 200, max_draws: int = 20, caption: str | None = None) -> list[dict[str, Any]]:
+                  max_steps: int = 200, max_draws: int = 20, caption: str | None = None,
+                  short_history: str = "pad") -> list[dict[str, Any]]:
     env = mw.make_env(task, seed)
     policy = mw.expert_policy(task)
     caption = caption or mw.caption(task)
@@ -38,7 +39,7 @@ def reward_curves(critic: Any, task: str, *, resolution: int, failures: int = 1,
             if not fail_ok:
                 runs.append((f"failure {k + 1}", False, fail))
                 break
-    scorer = EpisodeScorer(critic, caption, max_steps=length + 1)
+    scorer = EpisodeScorer(critic, caption, max_steps=length + 1, short_history=short_history)
     episodes = []
     with mw.FrameRenderer(env, camera="corner", size=resolution) as renderer:
         for label, success, run in runs:

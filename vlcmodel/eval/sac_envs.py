@@ -118,7 +118,8 @@ class TrainEnvs:
             critic.set_precision(resolve_precision(cfg.precision, critic.device))
             caption = cfg.caption or caption_for(cfg.task)
             self.reward = BatchedVLCReward(critic, caption, self.num_envs, w_vlc=cfg.w_vlc, w_sparse=cfg.w_sparse,
-                                           gamma=cfg.sac.gamma, max_steps=cfg.episode_steps + 1)
+                                           gamma=cfg.sac.gamma, max_steps=cfg.episode_steps + 1,
+                                           short_history=cfg.short_history)
         self.action_space = self.scenes.action_space
         self.obs_dim = self.scenes.obs_dim
         self.t = np.zeros(self.num_envs, dtype=np.int64)
