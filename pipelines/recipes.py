@@ -57,10 +57,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # fewer random steps, half an update per step and 150-step episodes than the paper (all listed in results.md)
     "mw40-cpu-rl": {"root": "runs/mw40-cpu", "critic": "",
                     "tasks": "button-press-topdown-v3,handle-press-v3,door-lock-v3",
-                    "seeds": "0,1,2", "steps": 20000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
+                    "seeds": "0,1,2", "steps": 12000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
                     "batch_size": 128, "learning_starts": 1000, "updates_per_step": 0.5, "episode_steps": 150,
-                    "eval_every": 2000, "eval_episodes": 10, "checkpoint_every": 2000, "num_envs": 1,
-                    "jobs": 2, "threads": 1},
+                    "eval_every": 2000, "eval_episodes": 10, "checkpoint_every": 3000, "num_envs": 1,
+                    "short_history": "pad", "jobs": 2, "threads": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
 }
@@ -256,7 +256,8 @@ def rl_sac_argv(s: dict[str, Any], task: str, reward: str, seed: str, out: Path,
                        "--threads", str(s["threads"]), "--quiet"]
     for key in RL_SAC_KEYS:
         argv += ["--" + key.replace("_", "-"), str(s[key])]
-    return argv + (["--critic", str(critic)] if reward == "vlc" else [])
+    # the critic's own settings go to the vlc runs only (they do not change the state-reward runs)
+    return argv + (["--critic", str(critic), "--short-history", str(s["short_history"])] if reward == "vlc" else [])
 
 
 def mw40_cpu_rl(s: dict[str, Any]) -> Iterator[Step]:
@@ -275,7 +276,8 @@ def mw40_cpu_rl(s: dict[str, Any]) -> Iterator[Step]:
     yield Step("rl-sac", [sys.executable, "-m", "pipelines.parallel", "--jobs", str(s["jobs"]),
                           "--commands", json.dumps(commands)])
     curves = sorted((out / "sac").glob("*/*/seed*/curve.json"))
-    settings = {k: s[k] for k in RL_SAC_KEYS} | {"seeds": _seeds(s), "rewards": rewards, "critic": str(critic)}
+    settings = {k: s[k] for k in RL_SAC_KEYS} | {"seeds": _seeds(s), "rewards": rewards, "critic": str(critic),
+                                                 "short_history": s["short_history"]}
     yield Step("rl-report", [sys.executable, "-m", "pipelines.rl_report", "--out", str(out), "--tasks",
                              ",".join(tasks), "--settings", json.dumps(settings, sort_keys=True),
                              "--inputs", _digest(curves)])
