@@ -65,8 +65,10 @@ def differences(settings: dict[str, Any]) -> list[str]:
     for key, paper in PAPER.items():
         if key in settings and settings[key] != paper:
             out.append(f"{names[key]}: {settings[key]} (paper: {paper})")
-    out.append(f"critic: {settings.get('critic_note', settings.get('critic', '?'))} (paper: CLIP ViT-B/32 based, "
-               "trained on 40 successes + 32 failures per task at 224 px)")
+    out.append(f"critic: {settings.get('critic', '?')} (paper: CLIP ViT-B/32 based, trained on 40 successes + "
+               "32 failures per task at 224 px)")
+    if settings.get("short_history", "pad") != "pad":
+        out.append(f"critic histories under 12 frames: {settings['short_history']} (paper: padded, scored at t)")
     return out
 
 
