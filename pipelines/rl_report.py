@@ -68,7 +68,8 @@ def differences(settings: dict[str, Any]) -> list[str]:
     out.append(f"critic: {settings.get('critic', '?')} (paper: CLIP ViT-B/32 based, trained on 40 successes + "
                "32 failures per task at 224 px)")
     if settings.get("short_history", "pad") != "pad":
-        out.append(f"critic histories under 12 frames: {settings['short_history']} (paper: padded, scored at t)")
+        out.append(f"critic histories under 12 frames: {settings['short_history']} "
+                   "(this repo before: padded, scored at position t)")
     return out
 
 
