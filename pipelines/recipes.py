@@ -54,12 +54,15 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                  "threads": 1, "workers": 1, "data_workers": 2,
                  "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1},
     # SAC at CPU scale (docs/rl.md): the same settings for the three rewards; smaller networks and batch,
-    # fewer random steps, half an update per step and 150-step episodes than the paper (all listed in results.md)
+    # fewer random steps, half an update per step and 150-step episodes than the paper (all listed in results.md).
+    # Probes at 12k steps (seed 0): dense reached 50% on handle-press, 0-10% on door-lock and reach-wall (and 0%
+    # on button-press-topdown, dropped), sparse 10%, 10%, 0%: 40k steps is the estimate for dense to get there,
+    # ~6 core-hours for 3 tasks x 3 rewards x 3 seeds unloaded (not yet run in full)
     "mw40-cpu-rl": {"root": "runs/mw40-cpu", "critic": "",
-                    "tasks": "button-press-topdown-v3,handle-press-v3,door-lock-v3",
-                    "seeds": "0,1,2", "steps": 12000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
+                    "tasks": "handle-press-v3,door-lock-v3,reach-wall-v3",
+                    "seeds": "0,1,2", "steps": 40000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
                     "batch_size": 128, "learning_starts": 1000, "updates_per_step": 0.5, "episode_steps": 150,
-                    "eval_every": 2000, "eval_episodes": 10, "checkpoint_every": 3000, "num_envs": 1,
+                    "eval_every": 4000, "eval_episodes": 10, "checkpoint_every": 4000, "num_envs": 1,
                     "short_history": "pad", "jobs": 2, "threads": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
