@@ -63,7 +63,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
                     "seeds": "0,1,2", "steps": 40000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
                     "batch_size": 128, "learning_starts": 1000, "updates_per_step": 0.5, "episode_steps": 150,
                     "eval_every": 4000, "eval_episodes": 10, "checkpoint_every": 4000, "num_envs": 1,
-                    "short_history": "pad", "jobs": 2, "threads": 1},
+                    "short_history": "repeat", "jobs": 2, "threads": 1},
     "vlmbench": {"root": "runs/vlmbench", "data": "data/vlmbench", "vlmbench_root": "/data/vlmbench",
                  "clip": "openai/clip-vit-base-patch32", "train_steps": 20000, "batch_size": 64, "workers": 8},
 }
