@@ -108,10 +108,13 @@ def test_pickle_bombs_are_refused_quickly_and_change_nothing(bomb, reason):
     import numpy._core.numeric as numeric
 
     before = numeric._frombuffer.__defaults__
+    data = bomb()  # building the bomb is not the reader's time
     t0 = time.perf_counter()
     with pytest.raises(UnsafePickleError, match=re.escape(reason)):
-        loads_restricted(bomb())
-    assert time.perf_counter() - t0 < 2.0
+        loads_restricted(data)
+    # quickly: 0.06 s at most on a quiet 2-core machine; an unbounded read of these runs for minutes or GBs. The
+    # bound leaves room for a loaded one (5.7 s seen once at load average 20 with the bomb built inside the timing)
+    assert time.perf_counter() - t0 < 10.0
     assert numeric._frombuffer.__defaults__ == before
 
 
