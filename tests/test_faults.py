@@ -913,3 +913,31 @@ def test_a_unit_that_kills_its_worker_costs_that_unit_not_the_run(tmp_path, stor
         synthetic_episode(i, split="val" if i % 4 == 3 else "train", num_frames=8, size=64).key
         for u in (0, 3) for i in (3 * u, 3 * u + 1, 3 * u + 2))
     TALLY["round 2 attacks"].update(injected=2, survived=2)
+
+class HangingToy(Toy):
+    """Unit 1 never returns: its worker stops itself (SIGSTOP), as a C decoder stuck in a loop would, where the
+    per-item timer (a Python signal handler) never gets to run."""
+
+    def read_unit(self, unit: WorkUnit, writer) -> None:
+        import signal
+
+        if unit.index == 1:
+            os.kill(os.getpid(), signal.SIGSTOP)
+        super().read_unit(unit, writer)
+
+
+def test_a_unit_that_hangs_its_worker_costs_that_unit_not_the_run(tmp_path):
+    units = [WorkUnit(u, f"u{u}", {"ids": [3 * u, 3 * u + 1, 3 * u + 2]}) for u in range(3)]
+    job = toy_job(tmp_path / "out", "webdataset")
+    job.units, job.source, job.workers = units, HangingToy(units), 2
+    job.limits = Limits(unit_seconds=3.0)
+    t0 = time.monotonic()
+    write_dataset(job)
+    assert time.monotonic() - t0 < 300  # three hung pools of 3 s each, plus their start-ups: not forever
+    m = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    rejected = {r["item"]: r["reason"] for r in m["rejected"]}
+    assert set(rejected) == {"u1 (whole unit)"} and "no result within unit_seconds" in rejected["u1 (whole unit)"]
+    assert sorted(episode_keys(tmp_path / "out")) == sorted(
+        synthetic_episode(i, split="val" if i % 4 == 3 else "train", num_frames=8, size=64).key
+        for u in (0, 2) for i in (3 * u, 3 * u + 1, 3 * u + 2))
+    TALLY["round 2 attacks"].update(injected=1, survived=1)

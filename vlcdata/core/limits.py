@@ -38,6 +38,7 @@ class Limits:
     episodes_listed: int = 1_000_000  # episodes (or shards) one dataset's metadata may list
     shards_listed: int = 100_000  # shards (TFRecord files) one dataset's metadata may list
     worker_memory: int = 32 << 30  # address space (RLIMIT_AS) of one pool worker; 0 turns the cap off
+    unit_seconds: float = 3600.0  # a pool with no unit finished this long is hung (C code that never returns)
     record_bytes: int = 1 << 30  # one TFRecord record (one Open X episode; real ones are a few MB to ~100 MB)
 
     def as_dict(self) -> dict[str, Any]:

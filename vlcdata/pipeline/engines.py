@@ -55,7 +55,10 @@ class PoolEngine:
     every unit in flight with it; those units are retried in a fresh pool, and a unit in flight during two
     breaks is run alone in a pool of its own. A unit that kills even its lone worker is recorded as one
     rejected item with the reason (`task.crashed`), so one hostile file costs its unit, never the run, and a
-    rerun does not trip over it again. Nothing changes on the normal path: the same pool, the same tasks."""
+    rerun does not trip over it again. A hang inside C code (a decoder that never returns, which the per-item
+    timer cannot interrupt) is the same case: when no unit finishes for `unit_seconds`, the pool's workers are
+    killed and its units in flight retried the same way. Nothing changes on the normal path: the same pool, the
+    same tasks."""
 
     def __init__(self, workers: int) -> None:
         self.workers = workers
@@ -81,7 +84,8 @@ class PoolEngine:
 
     @staticmethod
     def _crashed(unit: WorkUnit, task: UnitFn) -> UnitRecord | UnitFailure:
-        reason = "its worker process died while reading it (a crash, or over worker_memory), twice, alone"
+        reason = ("its worker process died while reading it (a crash, over worker_memory, or no result within "
+                  "unit_seconds), twice, alone")
         record_crash = getattr(task, "crashed", None)
         if record_crash is None:
             return UnitFailure(unit.index, unit.uid, f"WorkerDied: {reason}")
@@ -98,12 +102,17 @@ class PoolEngine:
         from vlcdata.core import limits
 
         ctx = mp.get_context("spawn")
-        memory = getattr(getattr(task, "limits", None), "worker_memory", limits.current().worker_memory)
+        lim = getattr(task, "limits", None) or limits.current()
+        memory, seconds = lim.worker_memory, getattr(lim, "unit_seconds", 0.0)
         with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_limit_worker,
                                  initargs=(memory,)) as pool:
             pending: dict[Future, WorkUnit] = {pool.submit(task, u): u for u in units}
             while pending:
-                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                finished, _ = wait(pending, timeout=seconds if seconds > 0 else None, return_when=FIRST_COMPLETED)
+                if not finished:  # hung: end the workers; their units then fail as a broken pool's do
+                    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                        proc.kill()
+                    continue
                 for fut in finished:
                     unit = pending.pop(fut)
                     try:
