@@ -47,6 +47,8 @@ def test_a_truncated_weights_file_is_one_error_line(critic_dir, tmp_path):
     ({"temporal_layers": 10**6}, "temporal_layers = 1000000 is over the bound 1024"),
     ({"vision_config": {"hidden_size": 4096}}, "shape"),  # plausible, but not what the weights hold
     ({"max_frames": 500}, "position_embedding of shape [501, "),
+    ({"embed_dim": -64}, "critic config: embed_dim -64 is not an integer in "),  # issue 24: were tracebacks
+    ({"vision_config": {"hidden_size": 2**31 - 1}}, "vision_config.hidden_size 2147483647 is not a size"),
 ])
 def test_config_sizes_are_checked_before_memory_is_spent(critic_dir, tmp_path, change, message):
     copy = tmp_path / "c"
@@ -139,3 +141,16 @@ def test_every_vlcmodel_command_with_quiet_takes_q():
     with_quiet = {name: opts for name, opts in quiet.items() if opts}
     assert {"train", "eval sac", "eval rank", "eval offline"} <= set(with_quiet), quiet
     assert all("-q" in opts for opts in with_quiet.values()), with_quiet
+
+
+def test_a_failed_checkpoint_write_is_one_line_and_says_resume(tmp_path):
+    """safetensors reports a failed write (ENOSPC included) as its own SafetensorError, not an OSError."""
+    import torch
+    from safetensors.torch import save_file
+
+    from vlcdata.core.errors import DataError
+    from vlcmodel.rundir import writing
+
+    with pytest.raises(DataError, match=r"^cannot write .*model.safetensors \(Error while serializing.*--resume$"):
+        with writing(tmp_path / "gone" / "model.safetensors"):
+            save_file({"w": torch.zeros(2)}, str(tmp_path / "gone" / "model.safetensors"))
