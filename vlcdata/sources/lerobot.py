@@ -111,14 +111,15 @@ def episode_at(eps: LeRobotEpisodes, i: int, p: dict[str, Any]) -> Episode:
     n = eps.length(i)
     positions = storage_indices(n, p["frames"])
     unique, inverse = np.unique(positions, return_inverse=True)
-    frames = eps.frames(i, unique)[inverse]  # short episodes repeat steps: decode each once
+    # each frame resized as it is decoded (one full-size frame held at a time); short episodes repeat steps:
+    # decode each once
+    frames = eps.frames(i, unique, transform=lambda f: resize(f[None], p["resolution"], p["aspect"])[0])[inverse]
     if not frames.any():  # `vlcdata validate` fails a dataset holding an all-black episode: never store one
         others = eps.cameras_with_content(i, unique)
         raise DataError(f"camera {eps.camera} is all black in the {len(unique)} frames read (validate rejects "
                         "all-black episodes); " + (f"cameras with content in this episode: {', '.join(others)} "
                                                    "(choose one with --camera)" if others else
                                                    "no other camera of this episode has content"))
-    frames = resize(frames, p["resolution"], p["aspect"])
     steps = [meta["frame_steps"][int(j)] for j in positions]
     vectors = eps.vectors(i, positions)  # action / state at the stored steps, where the dataset has them
     if eps.ours:  # our own output: keep its records as they are

@@ -364,24 +364,26 @@ class LeRobotEpisodes:
             out[field] = values
         return out
 
-    def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None,
-               camera: str | None = None) -> np.ndarray:
+    def frames(self, i: int, positions: Sequence[int] | np.ndarray | None = None, camera: str | None = None,
+               transform: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
         """uint8 [n, H, W, 3] frames of episode i at these frame positions (all if None) of `camera` (the
-        chosen one by default); decodes only those."""
+        chosen one by default); decodes only those, each passed through `transform` (a resize) as it is
+        decoded, so a large source never holds more than one full-size frame."""
         camera = camera or self.camera
         n = self.length(i)
         pos = np.arange(n) if positions is None else np.asarray(positions, dtype=np.int64).reshape(-1)
         if len(pos) and (pos.min() < 0 or pos.max() >= n):
             raise IndexError(f"episode {i} has {n} frames; asked for positions {pos.min()}..{pos.max()}")
+        keep = transform if transform is not None else (lambda frame: frame)
         if self.info["features"][camera]["dtype"] != "video":
             images = self.column(i, camera)
-            return np.stack([_decode_image(images[int(p)]) for p in pos])
+            return np.stack([keep(_decode_image(images[int(p)])) for p in pos])
         path, start = self._video_file(i, camera)
         video = self._videos.get(guard.check_file(self.root, path))
         ctx = video.stream.codec_context
         guard.check_video_size(path.name, int(ctx.width), int(ctx.height),
                                self.info["features"][camera].get("shape"))
-        return video.frames_at([start + int(p) / self.fps for p in pos])
+        return video.frames_at([start + int(p) / self.fps for p in pos], transform)
 
     def cameras_with_content(self, i: int, positions: Sequence[int] | np.ndarray) -> list[str]:
         """The other declared cameras whose frames at these positions of episode i are not all black."""

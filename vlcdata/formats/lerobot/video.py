@@ -12,7 +12,7 @@ from __future__ import annotations
 import bisect
 import os
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from fractions import Fraction
 from pathlib import Path
 
@@ -173,8 +173,10 @@ class VideoFile:
         open_gap = self._frame - self._keys[j - 1] + 1 if j else 0
         return target - self._frame > max(self._spacing, open_gap)
 
-    def frames_at(self, seconds: Sequence[float]) -> np.ndarray:
-        """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame)."""
+    def frames_at(self, seconds: Sequence[float],
+                  transform: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+        """uint8 N x H x W x 3 RGB frames at these times (nearest frame within half a frame); `transform` (a
+        resize) is applied to each frame as it is decoded, so at most one full-size frame is held at a time."""
         targets = [round(s / self.time_base) for s in seconds]
         half = self.frame_ticks / 2
         found: dict[int, np.ndarray] = {}
@@ -192,7 +194,8 @@ class VideoFile:
                 if abs(frame.pts - t) > half:
                     raise DataError(f"{self.path.name}: no frame at {t * self.time_base:.4f} s "
                                     f"(nearest decoded at {frame.pts * self.time_base:.4f} s)")
-                found[t] = frame.to_ndarray(format="rgb24")
+                rgb = frame.to_ndarray(format="rgb24")
+                found[t] = transform(rgb) if transform is not None else rgb
         except av.error.FFmpegError as exc:
             self._iter = None
             raise DataError(f"{self.path.name}: undecodable video ({exc})") from None
