@@ -5,12 +5,11 @@ item 1). Runs only where the reader's venv exists (see tests/test_lerobot_real.p
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import pytest
 from lerobot_fixtures import build_v3
-from test_lerobot_real import VENV, _env
+from test_lerobot_real import VENV, run_reader_script
 from test_lerobot_wild import RED, YELLOW
 from typer.testing import CliRunner
 
@@ -34,11 +33,7 @@ json.dump({"num_episodes": ds.num_episodes, "tasks": tasks}, open(sys.argv[2], "
 
 def _read_with_lerobot(root: Path, tmp_path: Path) -> dict:
     """What the real LeRobot reader (its own venv) says of the dataset at root."""
-    script = tmp_path / "read.py"
-    script.write_text(READ)
-    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real.json")],
-                         capture_output=True, text=True, env=_env(), timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+    run_reader_script(READ, root, tmp_path / "real.json", tmp_path)
     return json.loads((tmp_path / "real.json").read_text())
 
 

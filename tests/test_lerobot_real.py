@@ -54,13 +54,18 @@ def _env() -> dict[str, str]:
         "HF_DATASETS_CACHE", "/tmp/vlc-hf-datasets-cache")}
 
 
-def _read_with_real_reader(root: Path, tmp_path: Path) -> dict:
-    """Run the real LeRobot reader (its own venv) on `root`; its summary JSON (frames in tmp_path/real.npy)."""
+def run_reader_script(code: str, root: Path, out: Path, tmp_path: Path) -> None:
+    """Run `code` (argv: root, out) in the real LeRobot reader's own venv; it must exit 0."""
     script = tmp_path / "read.py"
-    script.write_text(READ)
-    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(tmp_path / "real")],
+    script.write_text(code)
+    res = subprocess.run([str(VENV / "bin/python"), str(script), str(root), str(out)],
                          capture_output=True, text=True, env=_env(), timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
+
+
+def _read_with_real_reader(root: Path, tmp_path: Path) -> dict:
+    """Run the real LeRobot reader (its own venv) on `root`; its summary JSON (frames in tmp_path/real.npy)."""
+    run_reader_script(READ, root, tmp_path / "real", tmp_path)
     return json.loads((tmp_path / "real.json").read_text())
 
 

@@ -103,7 +103,7 @@ class PoolEngine:
 
         ctx = mp.get_context("spawn")
         lim = getattr(task, "limits", None) or limits.current()
-        memory, seconds = lim.worker_memory, getattr(lim, "unit_seconds", 0.0)
+        memory, seconds = lim.worker_memory, lim.unit_seconds
         with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx, initializer=_limit_worker,
                                  initargs=(memory,)) as pool:
             pending: dict[Future, WorkUnit] = {pool.submit(task, u): u for u in units}
