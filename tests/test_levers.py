@@ -40,6 +40,36 @@ def test_late_fusion_is_causal_caption_dependent_and_round_trips(tmp_path):
         torch.testing.assert_close(again.score_features(text, frames), base, rtol=0, atol=0)
 
 
+def test_text_words_start_as_the_sentence_feature_learn_per_word_and_round_trip(tmp_path):
+    plain = build_critic("conv", image_size=32, embed_dim=32, temporal_heads=4, text_tower="minilm", seed=0).eval()
+    words = build_critic("conv", image_size=32, embed_dim=32, temporal_heads=4, text_tower="minilm", text_words=True,
+                         seed=0).eval()
+    captions = ["Open a door with a revolving joint", "Close a door with a revolving joint"]
+    with torch.no_grad():  # zero word vectors at the start: the same seed gives the same feature, bit for bit
+        torch.testing.assert_close(words.encode_text(captions), plain.encode_text(captions), rtol=0, atol=0)
+    # one word's vector moves only the captions that contain that word, by its share of the caption's words
+    (open_id,) = words.tokenizer("open", add_special_tokens=False)["input_ids"]
+    with torch.no_grad():
+        words.words.weight[open_id] = 7.0
+        moved = words.encode_text(captions) - plain.encode_text(captions)
+    n_words = len(words.tokenizer(captions[0], add_special_tokens=False)["input_ids"])
+    torch.testing.assert_close(moved[0], torch.full((32,), 7.0 / n_words), rtol=1e-6, atol=1e-6)
+    assert moved[1].abs().max() == 0
+    # the frozen-text path (cached sentence features) adds the same word vectors
+    words.freeze_text_encoder()
+    with torch.no_grad():
+        torch.testing.assert_close(words.encode_text(captions) - plain.encode_text(captions), moved,
+                                   rtol=1e-6, atol=1e-6)
+    loss = words.encode_text(captions).sum()
+    loss.backward()
+    assert words.words.weight.grad[open_id].abs().min() > 0  # the word vectors train while the encoder is frozen
+    save_critic(words, tmp_path / "ck")
+    again = load_critic(tmp_path / "ck").eval()
+    assert again.config.text_words
+    with torch.no_grad():
+        torch.testing.assert_close(again.encode_text(captions), words.encode_text(captions), rtol=0, atol=0)
+
+
 def test_rewind_indices_go_forward_then_back_and_keep_padding():
     assert rewind_indices(6, 3, 8) == [0, 1, 2, 3, 2, 1, 6, 7]
     assert rewind_indices(6, 1, 6) == [0, 1, 0, 0, 0, 0]  # back at the start, held there

@@ -50,6 +50,11 @@ class CriticConfig:
     # "early": the caption is the first token of the temporal transformer (CLIP4Clip's tight design); "late": the
     # transformer sees the frames alone and the caption meets each frame state at the score (a gated bilinear head)
     fusion: str = "early"
+    # True: a trainable vector per token of the tokenizer's vocabulary (zero at the start), their mean over the
+    # caption's words added to the text feature. A sentence embedding weighs the objects over the verb ("open the
+    # door" sits at 0.93 from "close the door"); a word's own vector lets "open" learned on drawers and windows
+    # differ from "close" on a new object (docs/critic-learning.md, levers)
+    text_words: bool = False
 
     def __post_init__(self) -> None:
         """A config is data (a checkpoint's, or --model overrides): sizes that make no sense, or that would
@@ -164,6 +169,12 @@ class VideoLanguageCritic(nn.Module):
         self.logit_scale = nn.Parameter(torch.tensor(float(config.init_logit_scale)))
         self.compute_dtype: torch.dtype | None = None  # set_precision; None: fp32, or whatever autocast is active
         self._text_cache: dict[str, Tensor] | None = None  # freeze_text_encoder: caption -> frozen encoder output
+        self.words: nn.Embedding | None = None
+        if config.text_words:
+            self.words = nn.Embedding(len(tokenizer), d)
+            nn.init.zeros_(self.words.weight)  # starts as the plain sentence feature; unseen words stay at zero
+            self.register_buffer("_special_ids", torch.tensor(sorted(set(tokenizer.all_special_ids)), dtype=torch.long),
+                                 persistent=False)
 
     def set_precision(self, precision: str) -> VideoLanguageCritic:
         """"bf16": every forward runs under bf16 autocast (the head stays fp32); "fp32": no autocast of its own.
@@ -236,12 +247,22 @@ class VideoLanguageCritic(nn.Module):
     def encode_text(self, captions: list[str]) -> Tensor:
         """[C] captions -> [C, D] caption features."""
         if self._text_cache is not None:
-            return self._frozen_text(captions)
+            return self._with_words(self._frozen_text(captions), captions)
         tok = self.tokenize(captions)
         with self._autocast():
-            if self.config.text_kind == "clip":
-                return self.text(**tok).text_embeds
-            return self.text(**tok)
+            out = self.text(**tok).text_embeds if self.config.text_kind == "clip" else self.text(**tok)
+        return self._with_words(out, captions, tok)
+
+    def _with_words(self, sentence: Tensor, captions: list[str], tok: dict[str, Tensor] | None = None) -> Tensor:
+        """The sentence feature plus the mean of the caption's word vectors (`CriticConfig.text_words`)."""
+        if self.words is None:
+            return sentence
+        tok = tok if tok is not None else self.tokenize(captions)
+        ids = tok["input_ids"]
+        keep = tok["attention_mask"].bool() & ~torch.isin(ids, self._special_ids)
+        vectors = self.words(ids) * keep.unsqueeze(-1)
+        bag = vectors.sum(1) / keep.sum(1, keepdim=True).clamp(min=1)
+        return sentence + bag.to(sentence.dtype)
 
     def encode_frames(self, pixels: Tensor) -> Tensor:
         """[B, T, 3, S, S] normalised pixels -> [B, T, D] frame features (frames are independent)."""

@@ -225,6 +225,8 @@ def _resume_point(cfg: TrainConfig, out: Path) -> tuple[dict[str, Any], Any, dic
         raise UserError(f"unknown --fusion {cfg.fusion!r}; choose {' or '.join(FUSIONS)}")
     if cfg.fusion != "early":
         overrides["fusion"] = cfg.fusion
+    if cfg.text_words:
+        overrides["text_words"] = True
     if cfg.features:  # the encoder's frozen image tower, fresh temporal and text sides
         critic = critic_for_features(cfg.features, cfg.text_tower, cfg.seed, overrides).train()
     else:

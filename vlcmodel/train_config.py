@@ -44,6 +44,8 @@ class TrainConfig:
     fusion: str = setting("early", "early: the caption is the temporal transformer's first token (the paper); late: "
                           "the transformer sees the frames alone and the caption gates each frame state at the "
                           "score (docs/critic-learning.md, levers).")
+    text_words: bool = setting(False, "Add a trainable vector per word to the caption's feature (zero at the "
+                               "start): lets the verb count apart from the sentence embedding (docs/critic-learning.md).")
     paraphrases: str | None = setting(None, "A manifest of paraphrases per Meta-World task (e.g. "
                                       "manifests/metaworld_paraphrases.json): each sample's caption is replaced by a "
                                       "random one of its task's phrasings (vlcmodel.paraphrase).")

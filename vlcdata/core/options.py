@@ -8,6 +8,8 @@ and its reproduction command are all read from them.
         frames: int = option(48, "Stored frames per episode.", min=1)
         split_rule: str | None = derived()            # filled in by the command; fingerprint only
 
+Built on `vlcdata.core.settings` (the trainer's and SAC's mechanism): an `option` is a `setting` whose
+metadata also says how it enters the fingerprint and the command, and how it is checked.
 `data_command(ToySettings, JobSettings)` gives the Typer command one option per CLI field; `check(s)`
 refuses out-of-range values with one `error:` line naming the option; `identity(s, job)` is the
 fingerprint (every identity field, in declaration order, under its `key`); `render(s, job, out=...)` is
@@ -18,16 +20,20 @@ a `derived` field carries), and in the command unless `command=False`.
 
 from __future__ import annotations
 
-import inspect
-import typing
-from collections.abc import Callable, Iterator
-from dataclasses import MISSING, Field, field, fields
+from collections.abc import Iterator
+from dataclasses import MISSING, Field, fields
 from pathlib import Path
 from typing import Any, TypeVar
 
 from vlcdata.core.errors import UserError
+from vlcdata.core.settings import flag_of, setting, settings_command
 
 C = TypeVar("C")
+
+data_command = settings_command  # one decorator for every command's declared settings
+
+__all__ = ["check", "cli_fields", "command_names", "data_command", "derived", "flag_of", "from_values",
+           "identity", "option", "render"]
 
 
 def option(default: Any = MISSING, help: str = "", *, flag: str | None = None, short: str | None = None,
@@ -35,10 +41,9 @@ def option(default: Any = MISSING, help: str = "", *, flag: str | None = None, s
            max: float | None = None, below: float | None = None, choices: tuple[str, ...] | None = None,
            cli: bool = True) -> Any:
     """A setting: a CLI option `--field-name` (unless `flag`), checked against min/max/below/choices."""
-    metadata = {"help": help, "cli": cli, "flag": flag, "short": short, "identity": identity,
-                "command": command and cli, "key": key, "min": min, "max": max, "below": below,
-                "choices": choices}
-    return field(default=default, metadata=metadata)
+    extra = {"identity": identity, "command": command and cli, "key": key, "min": min, "max": max,
+             "below": below, "choices": choices}
+    return setting(default, help, cli=cli, flag=flag, short=short, extra=extra)
 
 
 def derived(key: str | None = None) -> Any:
@@ -46,51 +51,8 @@ def derived(key: str | None = None) -> Any:
     return option(None, cli=False, command=False, key=key)
 
 
-def flag_of(f: Field) -> str:
-    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
-
-
 def cli_fields(cls: type) -> list[Field]:
     return [f for f in fields(cls) if f.metadata.get("cli")]
-
-
-def _parameters(cls: type) -> list[inspect.Parameter]:
-    import typer
-
-    hints = typing.get_type_hints(cls)
-    params = []
-    for f in cli_fields(cls):
-        decls = [flag_of(f)] + ([f.metadata["short"]] if f.metadata["short"] else [])
-        option_ = typer.Option(... if f.default is MISSING else f.default, *decls, help=f.metadata["help"])
-        params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=option_,
-                                        annotation=hints[f.name]))
-    return params
-
-
-def data_command(*classes: type) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Decorator for `fn(own options..., **values)`: `**values` becomes the options of `classes`."""
-
-    def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
-        signature = inspect.signature(fn, eval_str=True)
-        own = [p for p in signature.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
-        generated = [p for cls in classes for p in _parameters(cls)]
-        names = [p.name for p in own + generated]
-        twice = sorted({n for n in names if names.count(n) > 1})
-        if twice:
-            raise TypeError(f"{fn.__name__}: options declared twice: {twice}")
-
-        def command(**kwargs: Any) -> Any:
-            return fn(**kwargs)
-
-        for attr in ("__name__", "__qualname__", "__doc__", "__module__"):
-            setattr(command, attr, getattr(fn, attr))
-        params = own + generated
-        command.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
-        command.__annotations__ = {p.name: p.annotation for p in params}
-        command.settings_classes = classes  # type: ignore[attr-defined]
-        return command
-
-    return decorate
 
 
 def from_values(cls: type[C], values: dict[str, Any]) -> C:

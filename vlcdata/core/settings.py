@@ -25,13 +25,22 @@ C = TypeVar("C")
 
 
 def setting(default: Any = MISSING, help: str = "", *, default_factory: Any = MISSING, cli: bool = True,
-            cli_default: Any = MISSING, flag: str | None = None, **typer_kwargs: Any) -> Any:
-    """A dataclass field that is also a CLI option (`--field-name` unless `flag`). `cli_default` is the
-    option's default where the CLI means something else by leaving it out (e.g. "ask the critic")."""
-    metadata = {"help": help, "cli": cli, "cli_default": cli_default, "flag": flag, "typer": typer_kwargs}
+            cli_default: Any = MISSING, flag: str | None = None, short: str | None = None,
+            extra: dict[str, Any] | None = None, **typer_kwargs: Any) -> Any:
+    """A dataclass field that is also a CLI option (`--field-name` unless `flag`, plus `short`). `cli_default`
+    is the option's default where the CLI means something else by leaving it out (e.g. "ask the critic");
+    `extra` is metadata of a layer built on this one (a data command's fingerprint and checks:
+    `vlcdata.core.options`)."""
+    metadata = {"help": help, "cli": cli, "cli_default": cli_default, "flag": flag, "short": short,
+                "typer": typer_kwargs, **(extra or {})}
     if default_factory is not MISSING:
         return field(default_factory=default_factory, metadata=metadata)
     return field(default=default, metadata=metadata)
+
+
+def flag_of(f: Any) -> str:
+    """A setting field's long option."""
+    return f.metadata["flag"] or "--" + f.name.replace("_", "-")
 
 
 def cli_parameters(cls: type) -> list[inspect.Parameter]:
@@ -47,34 +56,38 @@ def cli_parameters(cls: type) -> list[inspect.Parameter]:
         default = meta["cli_default"]
         if default is MISSING:
             default = f.default if f.default is not MISSING else ...
-        flag = meta["flag"] or "--" + f.name.replace("_", "-")
-        if hints[f.name] is bool and "/" not in flag:
+        flag = flag_of(f)
+        if hints[f.name] is bool and "/" not in flag and default is True:
             flag = f"{flag}/--no-{flag[2:]}"  # a default of True must be switchable off
-        option = typer.Option(default, flag, help=meta["help"], **meta["typer"])
+        decls = [flag] + ([meta["short"]] if meta.get("short") else [])
+        option = typer.Option(default, *decls, help=meta["help"], **meta["typer"])
         params.append(inspect.Parameter(f.name, inspect.Parameter.KEYWORD_ONLY, default=option,
                                         annotation=hints[f.name]))
     return params
 
 
 def settings_command(*classes: type) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Decorator for a command `fn(own options..., **settings)`: `**settings` becomes the options of `classes`."""
+    """Decorator for a command `fn(own options..., **settings)`: `**settings` becomes the options of `classes`
+    (kept as the command's `settings_classes`)."""
 
     def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
         signature = inspect.signature(fn, eval_str=True)
         own = [p for p in signature.parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
         generated = [p for cls in classes for p in cli_parameters(cls)]
-        clash = {p.name for p in own} & {p.name for p in generated}
-        if clash:
-            raise TypeError(f"{fn.__name__}: options declared twice: {sorted(clash)}")
+        names = [p.name for p in own + generated]
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise TypeError(f"{fn.__name__}: options declared twice: {twice}")
 
         def command(**kwargs: Any) -> Any:
             return fn(**kwargs)
 
-        command.__name__, command.__qualname__, command.__doc__ = fn.__name__, fn.__qualname__, fn.__doc__
-        command.__module__ = fn.__module__
+        for attr in ("__name__", "__qualname__", "__doc__", "__module__"):
+            setattr(command, attr, getattr(fn, attr))
         params = own + generated
         command.__signature__ = signature.replace(parameters=params)  # type: ignore[attr-defined]
         command.__annotations__ = {p.name: p.annotation for p in params}
+        command.settings_classes = classes  # type: ignore[attr-defined]
         return command
 
     return decorate
