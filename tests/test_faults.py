@@ -79,7 +79,7 @@ def digest(out: Path) -> dict[str, str]:
 def episode_keys(out: Path) -> list[str]:
     m = json.loads((out / "manifest.json").read_text())
     if m["storage"] == "lerobot":
-        from vlcdata.formats.lerobot.reader import iter_stored_lerobot
+        from vlcdata.formats.lerobot.stored import iter_stored_lerobot
         return [ep.key for ep in iter_stored_lerobot(out)]
     return [ep.key for f in m["shards"] for ep in iter_stored(out / f["file"])]
 

@@ -18,7 +18,8 @@ from vlcdata.core.fsutil import sha256_file
 from vlcdata.dataset.card import write_card
 from vlcdata.dataset.manifest import read_manifest
 from vlcdata.dataset.validate import validate_dataset
-from vlcdata.formats.lerobot.reader import LeRobotEpisodes, iter_stored_lerobot
+from vlcdata.formats.lerobot.reader import LeRobotEpisodes
+from vlcdata.formats.lerobot.stored import iter_stored_lerobot
 from vlcdata.formats.lerobot.video import VideoEncoder
 from vlcdata.formats.webdataset.reader import iter_stored
 from vlcdata.pipeline.job import DatasetJob, RunFailed, write_dataset

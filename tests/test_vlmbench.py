@@ -34,7 +34,8 @@ from vlcdata.core.frames import to_square
 from vlcdata.dataset.manifest import read_manifest
 from vlcdata.dataset.validate import validate_dataset
 from vlcdata.formats.webdataset.reader import iter_stored
-from vlcdata.sources.vlmbench.safe_pickle import Demo, Observation, UnsafePickleError, load_demo, loads_restricted
+from vlcdata.sources.vlmbench.safe_pickle import Demo, UnsafePickleError, load_demo, loads_restricted
+from vlcdata.sources.vlmbench.stand_ins import Observation
 
 RES = 16
 K = 6

@@ -24,8 +24,9 @@ from vlcdata.core.frames import to_square
 from vlcdata.core.sampling import storage_indices
 from vlcdata.core.splits import hash_split
 from vlcdata.formats.lerobot import layout as fmt
+from vlcdata.formats.lerobot.cameras import choose_camera
 from vlcdata.formats.lerobot.metadata import read_info
-from vlcdata.formats.lerobot.reader import LeRobotEpisodes, choose_camera
+from vlcdata.formats.lerobot.reader import LeRobotEpisodes
 from vlcdata.pipeline.units import UnitWriter, WorkUnit, file_signature
 
 SOURCE_INFO_BASE = {

@@ -148,7 +148,8 @@ def _webdataset(directory: Path, manifest: dict[str, Any], limit: int) -> tuple[
 
 
 def _lerobot(directory: Path, limit: int, camera: str | None) -> tuple[list[ViewEpisode], list, int, Any, list]:
-    from vlcdata.formats.lerobot.reader import LeRobotEpisodes, LeRobotStoredEpisode
+    from vlcdata.formats.lerobot.reader import LeRobotEpisodes
+    from vlcdata.formats.lerobot.stored import LeRobotStoredEpisode
 
     eps = LeRobotEpisodes(directory, camera=camera)
     stored = [LeRobotStoredEpisode(eps, i) for i in range(len(eps))]

@@ -27,7 +27,7 @@ def _sink(**options: Any) -> Any:
 
 
 def _sample(directory: Path, manifest: dict[str, Any], n: int) -> Any:
-    from vlcdata.formats.lerobot.reader import iter_stored_lerobot
+    from vlcdata.formats.lerobot.stored import iter_stored_lerobot
 
     return iter_stored_lerobot(directory, limit=n)
 

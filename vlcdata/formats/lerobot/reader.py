@@ -23,7 +23,7 @@ task lists may hold annotations beside the instruction ("valid"); `splits` may n
 from __future__ import annotations
 
 import io
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.lerobot import guard
 from vlcdata.formats.lerobot import layout as fmt
 from vlcdata.formats.lerobot import metadata as meta_io
+from vlcdata.formats.lerobot.cameras import choose_camera, declared_cameras, instruction_of
 from vlcdata.formats.lerobot.frames_meta import FrameFacts
 from vlcdata.formats.lerobot.video import VideoCache
 
@@ -47,52 +48,6 @@ NUMERIC_DTYPES = ("float32", "float64", "float16", "int64", "int32", "int16", "i
 SUCCESS_EPISODE_FIELDS = ("success", "is_success", "episode_success")
 EPISODES_TABLE = "meta/episodes/*.parquet"
 UPFRONT_V2_EPISODES = 5000  # v2.x: one data file per episode; above this the up-front label check is skipped
-CAMERA_DTYPES = ("video", "image")
-LABEL_TASKS = {"valid", "invalid", "success", "failure", "successful", "unsuccessful"}  # annotations, not tasks
-
-
-def declared_cameras(info: dict[str, Any]) -> list[str]:
-    """Video features first (in declared order), then image features: the order a default is taken in."""
-    features = info.get("features", {})
-    cams = [k for k, ft in features.items() if ft.get("dtype") in CAMERA_DTYPES]
-    return [k for k in cams if features[k]["dtype"] == "video"] + [k for k in cams if features[k]["dtype"] == "image"]
-
-
-def choose_camera(info: dict[str, Any], camera: str | None, where: str,
-                  has_files: Callable[[str], bool] | None = None) -> str:
-    """`camera` if the dataset declares it; else the first declared camera whose files exist (`has_files`;
-    the first declared one if none has, so its episodes are rejected with the missing file named)."""
-    cams = declared_cameras(info)
-    if not cams:
-        raise UserError(f"{where}: the dataset has no video or image feature")
-    if camera is not None and camera not in cams:
-        camera = _unique_suffix(camera, cams) or camera
-    if camera is not None and camera not in cams:
-        present = [c for c in cams if has_files is None or has_files(c)]
-        hint = f" (with files on disk: {', '.join(present) or 'none'})" if has_files is not None else ""
-        raise UserError(f"{where}: no camera {camera!r}; choose one of {', '.join(cams)}{hint}")
-    chosen = camera or next((c for c in cams if has_files is None or has_files(c)), cams[0])
-    shape = info["features"][chosen].get("shape")
-    if not isinstance(shape, list) or len(shape) < 2 or not all(isinstance(v, int) and v > 0 for v in shape[:2]):
-        raise UserError(f"{where}: camera {chosen!r} declares no [height, width, ...] shape (got {shape!r})")
-    return chosen
-
-
-def _unique_suffix(camera: str, cams: list[str]) -> str | None:
-    """The one declared camera whose dotted name ends in `camera` (`cam1` -> `observation.images.cam1`)."""
-    matches = [c for c in cams if c.endswith("." + camera.lstrip("."))]
-    return matches[0] if len(matches) == 1 else None
-
-
-def instruction_of(tasks: list[str]) -> str:
-    """The episode's instruction among its task strings: real datasets list annotations beside it (GR00T:
-    ["pick the pear ...", "valid"]). The first with several words, else the first that is not a label."""
-    tasks = [t for t in tasks if t.strip()]
-    sentences = [t for t in tasks if len(t.split()) > 1]
-    words = [t for t in tasks if t.strip().lower() not in LABEL_TASKS]
-    return (sentences or words or [""])[0]
-
-
 class LeRobotEpisodes:
     """Episodes of one LeRobot dataset; `meta(i)` is like a WebDataset sample's KEY.json."""
 
@@ -437,33 +392,3 @@ def _decode_image(value: Any) -> np.ndarray:
         raise
     except Exception as exc:  # PIL raises many types on bad data
         raise DataError(f"undecodable image ({type(exc).__name__})") from None
-
-
-class LeRobotStoredEpisode:
-    """One episode with the `StoredEpisode` shape (`.meta`, `.key`, `.num_frames`, `.frames(positions)`)."""
-
-    def __init__(self, episodes: LeRobotEpisodes, i: int) -> None:
-        self._episodes, self.index = episodes, i
-        self.meta = episodes.meta(i)
-
-    @property
-    def key(self) -> str:
-        return self.meta["key"]
-
-    @property
-    def num_frames(self) -> int:
-        return self._episodes.length(self.index)
-
-    def frames(self, positions: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
-        return self._episodes.frames(self.index, positions)
-
-
-def iter_stored_lerobot(
-    root: Path, limit: int | None = None, camera: str | None = None
-) -> Iterator[LeRobotStoredEpisode]:
-    """Episodes of a LeRobot dataset; with `limit`, that many spread evenly over the dataset."""
-    episodes = LeRobotEpisodes(root, camera=camera)
-    n = len(episodes)
-    order = range(n) if limit is None or limit >= n else np.unique(np.linspace(0, n - 1, limit).round().astype(int))
-    for i in order:
-        yield LeRobotStoredEpisode(episodes, int(i))
