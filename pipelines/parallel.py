@@ -3,28 +3,20 @@
 Why: the runner runs one step after another, and one SAC run keeps one core busy; a recipe step made of
 this command keeps N cores busy with the runs of several seeds/rewards. Each command resumes its own work
 (SAC checkpoints), so a killed fan-out continues where each run stopped. Children get SIGKILL when this
-process dies (Linux `PR_SET_PDEATHSIG`), so a kill -9 of the recipe never leaves a run writing behind a
-resumed copy of itself. Exit status: 0 when every command exited 0, else 1 (after the others finished).
+process dies (Linux `PR_SET_PDEATHSIG`), as this process gets it from the recipe's runner, so a kill -9 of the
+recipe never leaves a run writing behind a resumed copy of itself.
+Exit status: 0 when every command exited 0, else 1 (after the others finished).
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
-import signal
 import subprocess
 import sys
 import time
 
-_PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):  # not Linux: the children outlive a killed parent
-        pass
+from pipelines.runner import die_with_parent
 
 
 def run_all(commands: list[list[str]], jobs: int) -> int:
@@ -33,7 +25,7 @@ def run_all(commands: list[list[str]], jobs: int) -> int:
     while pending or running:
         while pending and len(running) < jobs:
             argv = pending.pop(0)
-            running.append((argv, subprocess.Popen(argv, preexec_fn=_die_with_parent)))
+            running.append((argv, subprocess.Popen(argv, preexec_fn=die_with_parent)))
         time.sleep(0.2)
         for item in list(running):
             rc = item[1].poll()

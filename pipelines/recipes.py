@@ -66,7 +66,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # ~6 core-hours for 3 tasks x 3 rewards x 3 seeds unloaded (not yet run in full)
     "mw40-cpu-rl": {"root": "runs/mw40-cpu", "critic": "",
                     "tasks": "handle-press-v3,door-lock-v3,reach-wall-v3",
-                    "seeds": "0,1,2", "steps": 40000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
+                    "seeds": "0,1,2", "steps": 24000, "rewards": "sparse,vlc,dense", "hidden": 256, "layers": 2,
                     "batch_size": 128, "learning_starts": 1000, "updates_per_step": 0.5, "episode_steps": 150,
                     "eval_every": 4000, "eval_episodes": 10, "checkpoint_every": 4000, "num_envs": 1,
                     "short_history": "repeat", "jobs": 2, "threads": 1},
@@ -307,8 +307,9 @@ def mw40_cpu_rl(s: dict[str, Any]) -> Iterator[Step]:
     from vlcmodel.eval.envs import resolve_tasks
 
     tasks, rewards, out = resolve_tasks(s["tasks"]), [r for r in str(s["rewards"]).split(",") if r], root / "rl"
-    runs = [(t, r, k) for r in sorted(rewards, key=lambda r: r != "vlc") for k in _seeds(s) for t in tasks]
-    # the slow runs (vlc renders every step) start first, so the last ones running are the short ones
+    # seed by seed, so a recipe cut short has every (task, reward) for the same first seeds; within a seed the
+    # slow runs (vlc renders every step) start first, so the last ones running are the short ones
+    runs = [(t, r, k) for k in _seeds(s) for r in sorted(rewards, key=lambda r: r != "vlc") for t in tasks]
     commands = [rl_sac_argv(s, t, r, k, out / "sac" / t, critic) for t, r, k in runs]
     yield Step("rl-sac", [sys.executable, "-m", "pipelines.parallel", "--jobs", str(s["jobs"]),
                           "--commands", json.dumps(commands)])

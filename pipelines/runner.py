@@ -9,9 +9,11 @@ earlier steps wrote (e.g. which tasks the dense reward solves).
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -30,6 +32,19 @@ class Step:
 
 class StepFailed(RuntimeError):
     pass
+
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGKILL when its parent dies, so a kill -9 of a recipe (not only of its
+    process group) stops its steps too, and a rerun never runs beside a step still writing."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):  # not Linux: the children outlive a killed parent
+        pass
 
 
 def marker(root: Path, step: Step) -> Path:
@@ -62,7 +77,7 @@ def run(recipe: str, root: Path, steps: Iterator[Step], *, dry_run: bool = False
         if dry_run:
             continue
         t0 = time.time()
-        rc = subprocess.call(step.argv, env=env)
+        rc = subprocess.call(step.argv, env=env, preexec_fn=die_with_parent)
         if rc != 0:
             raise StepFailed(f"step {step.name} failed (exit {rc}): {shown}")
         atomic_write_json(marker(root, step), {"argv": step.argv, "seconds": round(time.time() - t0, 1)})

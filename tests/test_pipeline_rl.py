@@ -109,6 +109,40 @@ def test_three_arms_end_to_end_and_kill9_resume(tmp_path, critic_dir):
     assert _curves(tmp_path / "b") == curves  # same evaluations, step for step (same machine, same code)
 
 
+def test_kill9_of_the_recipe_process_alone_stops_its_runs(tmp_path):
+    """A kill -9 of the runner's pid (not of its process group, as `kill -9 PID` does) also ends the fan-out
+    and the runs under it, so a rerun never runs beside an old run still writing the same files."""
+    marker = tmp_path / "started"
+    sleeper = [sys.executable, "-c", f"import pathlib, time; pathlib.Path({str(marker)!r}).touch(); time.sleep(120)"]
+    script = ("import sys; from pathlib import Path; from pipelines.runner import Step, run; "
+              f"run('t', Path({str(tmp_path)!r}), iter([Step('fan', [sys.executable, '-m', 'pipelines.parallel', "
+              f"'--jobs', '1', '--commands', {json.dumps(json.dumps([sleeper]))}])]))")
+    runner = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)),
+                              start_new_session=True)
+    deadline = time.time() + 60
+    while not marker.exists():
+        assert runner.poll() is None and time.time() < deadline, "the run under the fan-out never started"
+        time.sleep(0.1)
+    os.kill(runner.pid, signal.SIGKILL)  # the runner alone: its children are not signalled by us
+    runner.wait()
+    deadline = time.time() + 20
+    while _group_alive(runner.pid):
+        assert time.time() < deadline, "a process of the killed recipe is still running"
+        time.sleep(0.1)
+
+
+def _group_alive(pgid: int) -> bool:
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and os.getpgid(int(proc.name)) == pgid:
+                state = (proc / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                if state != "Z":
+                    return True
+        except (OSError, ProcessLookupError):
+            continue
+    return False
+
+
 def test_short_history_repeat_scores_twelve_valid_frames(critic_dir):
     """`repeat`: a 3-frame history is 12 valid positions (frames repeated, first and last kept), scored at the
     last position; incremental scoring equals scoring from scratch under both policies; `pad` is as before."""

@@ -161,4 +161,5 @@ def train_run(cfg: RunConfig, out: Path, device: torch.device,
     state.step = cfg.steps
     write_curve()
     atomic_write_json(done_file, {"config": cfg.identity(), "steps": cfg.steps, "evaluations": state.evaluations})
-    return state.evaluations
+    # a run resumed from a checkpoint past a smaller budget reports the budget's evaluations, as a done run does
+    return [e for e in state.evaluations if e["step"] <= cfg.steps]
