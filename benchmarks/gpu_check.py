@@ -68,13 +68,13 @@ def synthetic_batch(batch: int, frames: int, size: int) -> dict[str, Any]:
 def cmd_train_bench(args: argparse.Namespace) -> int:
     import torch
 
-    from vlcmodel.checkpoint import build_critic
-    from vlcmodel.distributed import resolve_device
-    from vlcmodel.objective import Objective
-    from vlcmodel.precision import autocast_for, resolve_precision
-    from vlcmodel.preprocess import pixels_from_uint8
-    from vlcmodel.train import _make_optimizer
-    from vlcmodel.train_config import TrainConfig
+    from vlcmodel.data.preprocess import pixels_from_uint8
+    from vlcmodel.model.checkpoint import build_critic
+    from vlcmodel.model.device import autocast_for, resolve_precision
+    from vlcmodel.train.config import TrainConfig
+    from vlcmodel.train.distributed import resolve_device
+    from vlcmodel.train.loop import _make_optimizer
+    from vlcmodel.train.objective import Objective
 
     dev = resolve_device(args.device)
     precision = resolve_precision(args.precision, dev)
@@ -232,8 +232,8 @@ def _norm(name: str) -> str:
     return name.lower().replace("_", "-").replace(".", "-")
 
 
-AUDITED = ("vlcmodel.train", "vlcmodel.checkpoint", "vlcmodel.reward", "vlcmodel.reward_wrapper", "vlcmodel.cli",
-           "vlcmodel.eval.sac", "vlcmodel.eval.sac_graph", "vlcmodel.eval.sac_loop", "vlcmodel.eval.sac_envs",
+AUDITED = ("vlcmodel.train.loop", "vlcmodel.model.checkpoint", "vlcmodel.reward.online", "vlcmodel.reward.gym_wrapper",
+           "vlcmodel.cli", "vlcmodel.eval.sac.agent", "vlcmodel.eval.sac.run", "vlcmodel.eval.sac.envs",
            "vlcdata.sources.toy", "vlcdata.sim.metaworld", "reward_step", "sac_update", "sac_envsteps")
 
 
@@ -241,7 +241,7 @@ def _import_chains() -> tuple[list[list[str]], str | None]:
     """Every module the audited imports load, each with its chain of importers (python -X importtime)."""
     code = (f"import sys, importlib; sys.path.insert(0, {str(ROOT / 'benchmarks')!r}); "
             f"[importlib.import_module(m) for m in {AUDITED!r}]; "
-            "from vlcmodel.checkpoint import build_critic; build_critic('tiny', image_size=32)")
+            "from vlcmodel.model.checkpoint import build_critic; build_critic('tiny', image_size=32)")
     proc = subprocess.run([sys.executable, "-X", "importtime", "-c", code], cwd=ROOT, capture_output=True, text=True)
     err = proc.stderr
     failure = None

@@ -5,11 +5,11 @@ loader's samples/s counts everything until a batch is augmented and CLIP-normali
 
 (a) ours: WebDataset shards with 48 stored JPEG frames per episode; 12 positions are chosen first and only those
     JPEGs are decoded in the workers; the batch is augmented (one parameter set per video) and normalised by
-    `vlcmodel.data.device_inputs` in the training process, which on this CPU-only machine is the CPU: its cost
+    `vlcmodel.data.augment.device_inputs` in the training process, which on this CPU-only machine is the CPU: its cost
     is inside ours (the main process runs 1 torch thread, as the CPU recipe's trainer does).
 (b) the reference style, at episode lengths 200 and 500 steps (a Meta-World failure runs 200 steps, a success up
     to 500): every item decodes the WHOLE episode video (h264 MP4, one frame per step) with OpenCV in a worker,
-    then picks 12 frames, then the same augmentation and normalisation (`vlcmodel.augment`) in the worker.
+    then picks 12 frames, then the same augmentation and normalisation (`vlcmodel.data.augment`) in the worker.
 (c) the ceiling: the same workers decode 12 JPEGs of the same episodes held in memory, and nothing else.
 Also printed, for information only: (a') ours without the trainer-side step, what the workers alone deliver (on a
 GPU node the augmentation is the GPU's work; the targets are judged on (a)).
@@ -36,8 +36,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from vlcdata.core import sampling
 from vlcdata.formats.webdataset.reader import iter_stored
-from vlcmodel.augment import augment_pixels, draw_params
-from vlcmodel.data import DeviceInputs, ShardStream, StreamSettings, decode_jpeg_for, make_loader
+from vlcdata.formats.webdataset.training import decode_jpeg_for
+from vlcmodel.data.augment import DeviceInputs, augment_pixels, draw_params
+from vlcmodel.data.streams import StreamSettings, make_loader, training_stream
 
 STORED, IMAGE, LENGTHS = 48, 224, (200, 500)
 
@@ -151,8 +152,8 @@ def rate(loader, samples: int, batch: int, trainer_side: bool = True) -> float:
 
 
 def step_time(clip: str, batch: int, repeats: int = 2) -> float:
-    from vlcmodel.checkpoint import build_critic
-    from vlcmodel.objective import Objective
+    from vlcmodel.model.checkpoint import build_critic
+    from vlcmodel.train.objective import Objective
 
     critic = build_critic(clip).train()
     obj = Objective(critic, "vlc", 33.0)
@@ -187,11 +188,13 @@ def main() -> None:
         shards = generate_metaworld(root / "shards", STORED, per_task)
         every_step = generate_metaworld(root / "every-step", 500, per_task)  # >= any episode's length
         print(f"{episodes} Meta-World episodes, {IMAGE}px, {args.workers} workers, batch {batch}, {samples} samples")
-        stream = ShardStream([str(p) for p in shards], StreamSettings(image_size=IMAGE), batch, shuffle_buffer=16)
+        stream = training_stream("shards", [str(p) for p in shards], StreamSettings(image_size=IMAGE), batch,
+                                 shuffle_buffer=16)
         ours = rate(make_loader(stream, args.workers), samples, batch)
         print(f"(a) ours (decode 12 of {STORED} stored JPEGs in the workers; augment + normalise in the trainer's "
               f"process): {ours:.1f} samples/s")
-        stream = ShardStream([str(p) for p in shards], StreamSettings(image_size=IMAGE), batch, shuffle_buffer=16)
+        stream = training_stream("shards", [str(p) for p in shards], StreamSettings(image_size=IMAGE), batch,
+                                 shuffle_buffer=16)
         workers_only = rate(make_loader(stream, args.workers), samples, batch, trainer_side=False)
         print(f"(a') ours, the workers' side alone (on a GPU node the augmentation is the device's): "
               f"{workers_only:.1f} samples/s")

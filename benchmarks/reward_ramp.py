@@ -27,9 +27,9 @@ import numpy as np
 import torch
 from bench_common import add_threads_option, apply_threads
 
-from vlcmodel.checkpoint import load_critic
 from vlcmodel.eval.envs import SceneEnv, caption_for, frame_renderer
-from vlcmodel.reward import EpisodeScorer, VectorReturnNormalizer
+from vlcmodel.model.checkpoint import load_critic
+from vlcmodel.reward.online import EpisodeScorer, VectorReturnNormalizer
 
 
 def episodes_frames(task: str, episodes: int, steps: int, size: int, seed: int) -> list[np.ndarray]:

@@ -1,13 +1,13 @@
 """Reward latency per environment step: incremental features vs re-encoding the 12 sampled frames each step.
 
-Ours (`vlcmodel.reward.EpisodeScorer`): encode only the new frame, keep every frame's features, run the
+Ours (`vlcmodel.reward.online.EpisodeScorer`): encode only the new frame, keep every frame's features, run the
 temporal transformer on the 12-frame linspace of the history. Baseline (what the reference implementation
 does): at every step, pick the same 12 frames of the history and push all 12 through the image encoder
 again, then the temporal transformer. Same critic (random-weight ViT-B/32 shapes, CLIPConfig defaults),
 same frames, one run; the scores of the two are checked to agree. Rendering is left out (equal in both).
 
 `--batch B` scores B envs' histories per step the way `vlcmodel eval sac --num-envs B` does (one encoder call
-for the B new frames, one temporal call for the B histories; `vlcmodel.reward.BatchedEpisodeScorer`), against
+for the B new frames, one temporal call for the B histories; `vlcmodel.reward.online.BatchedEpisodeScorer`), against
 the baseline run once per env; times are per step of all B envs (latency) and per env step (throughput).
 `--critic DIR` times a trained critic instead of `--clip`.
 
@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from bench_common import add_threads_option, apply_threads
 
-from vlcmodel.checkpoint import build_critic, load_critic
-from vlcmodel.reward import BatchedEpisodeScorer, score_video_from_scratch
+from vlcmodel.model.checkpoint import build_critic, load_critic
+from vlcmodel.reward.online import BatchedEpisodeScorer, score_video_from_scratch
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """SAC collection env steps/s with the vlc reward: N envs stepped together vs one env, same critic, same run.
 
 Collection is what `vlcmodel eval sac` does per transition besides updating: a Meta-World physics step, a
-render of the corner camera and the critic reward (`vlcmodel.eval.sac_envs.TrainEnvs`, the product code;
+render of the corner camera and the critic reward (`vlcmodel.eval.sac.envs.TrainEnvs`, the product code;
 random actions, as in the run's first `learning_starts` steps). Ours: `--num-envs N` (default 8) envs in
 lockstep, one batched critic call per step. Baseline: the same with one env (the single-env loop). Rounds
 alternate the two and each side keeps its best round (robust to load on a shared machine). Also printed:
@@ -31,11 +31,10 @@ import numpy as np
 import torch
 from bench_common import add_threads_option, apply_threads
 
-from vlcmodel.checkpoint import build_critic, load_critic, save_critic
-from vlcmodel.eval.sac_config import RunConfig, SACConfig
-from vlcmodel.eval.sac_envs import TrainEnvs
-from vlcmodel.eval.sac_loop import train_run
-from vlcmodel.eval.sac_metrics import read_metrics
+from vlcmodel.eval.sac.config import RunConfig, SACConfig
+from vlcmodel.eval.sac.envs import TrainEnvs
+from vlcmodel.eval.sac.run import read_metrics, train_run
+from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
 
 
 def run_config(args: argparse.Namespace, critic_dir: str, num_envs: int, **kw) -> RunConfig:

@@ -1,4 +1,4 @@
-"""SAC updates per second: `vlcmodel.eval.sac.SACAgent.update` vs a CleanRL-style update, same sizes and batch.
+"""SAC updates per second: `vlcmodel.eval.sac.agent.SACAgent.update` vs a CleanRL-style update, same sizes and batch.
 
 The baseline is CleanRL's `sac_continuous_action.py` training step written out here (two separate Q
 MLPs, `torch.distributions.Normal`, `alpha = log_alpha.exp().item()` after every alpha step, a Python loop
@@ -8,7 +8,7 @@ paper's sizes: 3 hidden layers of 400 for actor and critics, batch 256, Meta-Wor
 2nd step, target update every step) on the same batches.
 
 `--update-mode` picks how ours runs: eager, compile (`torch.compile` of the losses) or graph (CUDA: the
-whole update replayed as CUDA graphs with capturable Adam, `vlcmodel.eval.sac_graph`).
+whole update replayed as CUDA graphs with capturable Adam, `vlcmodel.eval.sac.agent`).
 
   python benchmarks/sac_update.py           # CPU: a few hundred updates each
   python benchmarks/sac_update.py --full    # more updates; uses CUDA when present
@@ -26,7 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from bench_common import add_threads_option, apply_threads
 
-from vlcmodel.eval.sac import SACAgent, SACConfig
+from vlcmodel.eval.sac.agent import SACAgent, SACConfig
 
 OBS, ACT, HIDDEN, LAYERS = 39, 4, 400, 3
 LOG_STD_MIN, LOG_STD_MAX = -5, 2

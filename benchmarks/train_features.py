@@ -1,6 +1,6 @@
 """Training throughput on stored frame features (`vlcmodel train --features`) against pixels, same model, same run.
 
-Both go through `vlcmodel.train.train` on the same real Meta-World episodes, same critic, batch, sampler,
+Both go through `vlcmodel.train.loop.train` on the same real Meta-World episodes, same critic, batch, sampler,
 workers (1) and torch threads (1, as the CPU recipe): pixels decode 12 JPEGs per video, augment, normalise and
 run the image tower forward and backward; features read 12 stored vectors and skip the tower. The rate is
 samples/s between the logged training-time stamps of steps `warm` and `steps` (worker start-up excluded).
@@ -27,9 +27,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from vlcmodel.checkpoint import build_critic, save_critic
-from vlcmodel.embed import embed
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.data.embed import embed
+from vlcmodel.model.checkpoint import build_critic, save_critic
+from vlcmodel.train.loop import TrainConfig, train
 
 
 def generate(out: Path, resolution: int) -> str:

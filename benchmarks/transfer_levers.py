@@ -32,7 +32,7 @@ def minilm_embeddings(captions: list[str]) -> np.ndarray:
     """Unit-norm mean-pooled MiniLM embeddings (how sentence-transformers' all-MiniLM-L6-v2 compares sentences)."""
     from transformers import AutoModel, AutoTokenizer
 
-    from vlcmodel.checkpoint import minilm_dir
+    from vlcmodel.model.text import minilm_dir
 
     tok, model = AutoTokenizer.from_pretrained(str(minilm_dir())), AutoModel.from_pretrained(str(minilm_dir()))
     with torch.no_grad():
@@ -104,8 +104,8 @@ def load_videos(path: str, max_inits: int | None = None) -> tuple[list, list]:
 def neighbour_auroc(critic, videos: list[dict], near: dict[str, list[tuple[str, float]]]) -> dict[str, float | None]:
     """AUROC of the MW10 test episodes scored with their own caption and with their nearest MW40 task's caption,
     and the correlation of the two scores over the episodes."""
-    from vlcmodel.losses import final_scores
-    from vlcmodel.metrics import auroc
+    from vlcmodel.train.losses import final_scores
+    from vlcmodel.train.metrics import auroc
 
     kept = [v for v in videos if v["task"] in near]
     feats = torch.stack([v["features"] for v in kept])
@@ -132,7 +132,7 @@ class StoredSide:
 
     @torch.inference_mode()
     def encode_frames(self, pixels: torch.Tensor) -> torch.Tensor:
-        from vlcmodel.backbones import stored_features
+        from vlcmodel.model.backbones import stored_features
 
         b, t = pixels.shape[:2]
         return stored_features(self.critic.vision, pixels.reshape(b * t, *pixels.shape[2:])).reshape(b, t, -1)
@@ -141,8 +141,8 @@ class StoredSide:
 @torch.inference_mode()
 def encode_rank(side, cols, per_col) -> list[list]:
     """Per column and init: (stored features [6, n, F], motion scores [6], mask) or None."""
+    from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
     from vlcmodel.eval.baselines import motion_score
-    from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
 
     out = []
     for items in per_col:
@@ -161,7 +161,7 @@ def encode_rank(side, cols, per_col) -> list[list]:
 @torch.inference_mode()
 def rank_rows(critic, cols, encoded) -> tuple[list, list]:
     """`eval rank`'s rows of the critic and the motion rule, from stored features (as `rank._final_scores`)."""
-    from vlcmodel.backbones import project_stored
+    from vlcmodel.model.backbones import project_stored
 
     rows, motion = [], []
     for col, items in zip(cols, encoded, strict=True):
@@ -188,7 +188,7 @@ def tower_digest(critic) -> str:
     """sha256 of the pretrained part of the frame encoder (critics that share a frozen tower share it)."""
     import hashlib
 
-    from vlcmodel.backbones import pretrained_part
+    from vlcmodel.model.backbones import pretrained_part
 
     h = hashlib.sha256()
     for name, t in pretrained_part(critic.vision).state_dict().items():
@@ -201,7 +201,7 @@ def stored_encodings(critic, cols, per_col, args: argparse.Namespace, tag: str) 
     """(rank encodings, test episodes with stored features) of a tower, kept in --cache-dir as tensors only
     (torch.load with weights_only=True reads them back)."""
     from vlcmodel.eval.offline import encode_episodes
-    from vlcmodel.score import iter_shard_episodes
+    from vlcmodel.reward.score import iter_shard_episodes
 
     path = Path(args.cache_dir) / f"stored-{tag}-{args.max_inits or 'all'}.pt" if args.cache_dir else None
     if path is not None and path.is_file():
@@ -219,10 +219,10 @@ def stored_encodings(critic, cols, per_col, args: argparse.Namespace, tag: str) 
 
 
 def cmd_score(args: argparse.Namespace) -> None:
-    from vlcmodel.backbones import project_stored
-    from vlcmodel.checkpoint import load_critic
     from vlcmodel.eval.offline import offline_metrics
     from vlcmodel.eval.rank import mean_accuracy
+    from vlcmodel.model.backbones import project_stored
+    from vlcmodel.model.checkpoint import load_critic
 
     torch.set_num_threads(args.threads)
     cols, per_col = load_videos(args.videos, args.max_inits)

@@ -29,7 +29,7 @@ PAPER_TEXT = {"steps": "until dense converges (>= 98%), at most 800k per task",
 
 def curves_of(task_dir: Path) -> dict[str, dict[str, Any]]:
     """{reward: mean/stderr curve over seeds} for one task's runs (the steps every seed reached)."""
-    from vlcmodel.eval.sac_report import aggregate, load_curves
+    from vlcmodel.eval.sac.report import aggregate, load_curves
 
     return {reward: aggregate(runs) for reward, runs in load_curves(task_dir).items()}
 

@@ -27,8 +27,8 @@ def global_batch() -> dict:
 
 
 def make_objective(ranking: str) -> nn.Module:
-    from vlcmodel.checkpoint import build_critic
-    from vlcmodel.objective import Objective
+    from vlcmodel.model.checkpoint import build_critic
+    from vlcmodel.train.objective import Objective
 
     critic = build_critic("tiny", image_size=32, seed=0, max_frames=4).train()
     return Objective(critic, "vlc", alpha=5.0, ranking=ranking)
@@ -36,7 +36,7 @@ def make_objective(ranking: str) -> nn.Module:
 
 def run_rank(rank: int, world: int, out: str) -> None:
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
-    from vlcmodel.distributed import setup_distributed
+    from vlcmodel.train.distributed import setup_distributed
 
     d = setup_distributed("cpu")
     batch = global_batch()

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.batching import BatchSettings, GroupedBatcher, consecutive_batches, group_of
-from vlcmodel.data import ShardStream, StreamSettings
+from vlcmodel.data.batching import BatchSettings, GroupedBatcher, consecutive_batches, group_of
+from vlcmodel.data.streams import StreamSettings, training_stream
 
 
 def _items(tasks: int, successes: int, failures: int, seed: int = 0, group: bool = False) -> list:
@@ -90,8 +90,8 @@ def shards(tmp_path_factory):
 
 
 def _stream_keys(urls, start, n, **kw):
-    stream = ShardStream(urls, StreamSettings(image_size=32, train=True, augment=False), 8, shuffle_buffer=16,
-                         start_batches=start, batching=BatchSettings(buffer=32), **kw)
+    stream = training_stream("shards", urls, StreamSettings(image_size=32, train=True, augment=False), 8,
+                             shuffle_buffer=16, start_batches=start, batching=BatchSettings(buffer=32), **kw)
     out = []
     for batch in stream:
         out.append(batch["key"])

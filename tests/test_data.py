@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 import torch
 
-import vlcmodel.data as data
+import vlcdata.formats.webdataset.training as data
+from vlcdata.core import sampling
 from vlcdata.core.errors import DataError
 from vlcdata.pipeline.job import DatasetJob, write_dataset
 from vlcdata.pipeline.units import WorkUnit
 from vlcdata.sources.toy import toy_episode, write_toy_dataset
-from vlcmodel.data import ShardStream, StreamSettings, device_inputs, expand_shards, make_loader
-from vlcmodel.preprocess import pixels_from_uint8
+from vlcmodel.data.augment import device_inputs
+from vlcmodel.data.preprocess import pixels_from_uint8
+from vlcmodel.data.streams import StreamSettings, make_loader, training_stream
 
 
 class StaticEpisodes:
@@ -40,19 +42,19 @@ def shards(tmp_path_factory):
 
 def test_expand_shards_globs_and_brace_lists(shards):
     root = shards[0].rsplit("/", 1)[0]
-    assert expand_shards(f"{root}/train-*.tar") == shards
-    assert expand_shards(f"{root}/train-{{000000..000003}}.tar") == shards
-    assert expand_shards(f"{root}/train-000000.tar::{root}/train-000003.tar") == [shards[0], shards[3]]
+    assert data.expand_shards(f"{root}/train-*.tar") == shards
+    assert data.expand_shards(f"{root}/train-{{000000..000003}}.tar") == shards
+    assert data.expand_shards(f"{root}/train-000000.tar::{root}/train-000003.tar") == [shards[0], shards[3]]
 
 
 def test_short_episodes_are_masked_by_distinct_stored_frames(tmp_path):
     # 7 original steps stored as 16 frames (steps repeat): only 7 distinct frames, so 5 padded positions
     paths = write_toy_dataset(tmp_path / "short", episodes=2, shards=1, num_steps=7, stored=16, failures=False)
-    batch = next(iter(ShardStream([str(p) for p in paths], StreamSettings(image_size=32), 2)))
+    batch = next(iter(training_stream("shards", [str(p) for p in paths], StreamSettings(image_size=32), 2)))
     assert batch["frames"].shape == (2, 12, 32, 32, 3) and batch["frames"].dtype == torch.uint8
     assert batch["mask"].sum(1).tolist() == [7, 7]
     assert batch["steps"][0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6]
-    val = next(iter(ShardStream([str(p) for p in paths], StreamSettings(image_size=32, train=False), 2,
+    val = next(iter(training_stream("shards", [str(p) for p in paths], StreamSettings(image_size=32, train=False), 2,
                                 repeat=False)))
     assert val["steps"][0].tolist() == [0, 1, 2, 3, 4, 5, 6, 6, 6, 6, 6, 6]
 
@@ -61,16 +63,16 @@ def test_only_selected_jpegs_are_decoded(shards, monkeypatch):
     calls = []
     real = data.decode_jpeg_for
     monkeypatch.setattr(data, "decode_jpeg_for", lambda b, size: calls.append(1) or real(b, size))
-    batch = next(iter(ShardStream(shards, StreamSettings(image_size=32), 4)))
+    batch = next(iter(training_stream("shards", shards, StreamSettings(image_size=32), 4)))
     assert batch["mask"].all()  # 16 distinct stored frames -> 12 picked
     assert len(calls) == 4 * 12  # of 4 x 16 stored JPEGs
 
 
 def test_train_sampling_is_random_per_epoch_but_deterministic_per_seed(shards):
     s = StreamSettings(image_size=32, seed=3)
-    a = [next(iter(ShardStream(shards, s, 4, shuffle_buffer=8))) for _ in range(2)]
+    a = [next(iter(training_stream("shards", shards, s, 4, shuffle_buffer=8))) for _ in range(2)]
     assert a[0]["key"] == a[1]["key"] and torch.equal(a[0]["frames"], a[1]["frames"])
-    other = next(iter(ShardStream(shards, StreamSettings(image_size=32, seed=4), 4, shuffle_buffer=8)))
+    other = next(iter(training_stream("shards", shards, StreamSettings(image_size=32, seed=4), 4, shuffle_buffer=8)))
     assert other["key"] != a[0]["key"] or not torch.equal(other["steps"], a[0]["steps"])
     steps = a[0]["steps"][0]
     assert (steps[1:] > steps[:-1]).all()  # one frame per interval, in order
@@ -81,13 +83,13 @@ def test_augmentation_shares_parameters_across_frames_of_a_video(tmp_path):
     write_dataset(DatasetJob(out_dir=tmp_path / "static", source=source, units=source.plan(),
                              fingerprint={"static": 1}, command="test", workers=0, quiet=True))
     paths = sorted(str(p) for p in (tmp_path / "static").glob("train-*.tar"))
-    batch = next(iter(ShardStream(paths, StreamSettings(image_size=32), 2)))
+    batch = next(iter(training_stream("shards", paths, StreamSettings(image_size=32), 2)))
     assert batch["augment"].shape == (2, 8)  # workers only decode: the parameters travel with the batch
     px = device_inputs(batch, torch.device("cpu"))  # what the trainer feeds the critic, augmented on its device
     assert px.shape == (2, 12, 3, 32, 32)
     for v in range(2):  # identical stored frames stay identical after augmentation
         assert torch.equal(px[v], px[v, :1].expand_as(px[v]))
-    plain_batch = next(iter(ShardStream(paths, StreamSettings(image_size=32, augment=False), 2)))
+    plain_batch = next(iter(training_stream("shards", paths, StreamSettings(image_size=32, augment=False), 2)))
     assert plain_batch["augment"] is None and torch.equal(plain_batch["frames"], batch["frames"])
     plain = device_inputs(plain_batch, torch.device("cpu"))
     assert torch.allclose(plain, pixels_from_uint8(batch["frames"]), atol=1e-6)
@@ -99,7 +101,7 @@ def test_ranks_read_disjoint_shards(shards, monkeypatch):
     for rank in range(2):
         monkeypatch.setenv("RANK", str(rank))
         monkeypatch.setenv("WORLD_SIZE", "2")
-        stream = ShardStream(shards, StreamSettings(image_size=32, augment=False), 4, repeat=False)
+        stream = training_stream("shards", shards, StreamSettings(image_size=32, augment=False), 4, repeat=False)
         seen.append({k for b in stream for k in b["key"]})
     assert seen[0] and seen[1] and not seen[0] & seen[1]
     assert len(seen[0] | seen[1]) == 16
@@ -112,21 +114,21 @@ def test_shuffle_buffer_gives_webdataset_shuffle_orders():
 
     for size, initial, seed, n in [(16, 16, 3, 100), (256, 64, 7, 1000), (8, 2, 0, 5), (4, 4, 1, 0)]:
         theirs = list(wds.shuffle(size, initial, seed=seed)(iter(range(n))))
-        assert list(data.shuffle_buffer(range(n), size, initial, seed)) == theirs
+        assert list(sampling.shuffle_buffer(range(n), size, initial, seed)) == theirs
 
 
 def test_pipe_urls_stream_through_the_same_reader(shards):
     settings = StreamSettings(image_size=32, train=False)
-    local = [b["key"] for b in ShardStream(shards, settings, 4, repeat=False)]
-    piped = [b["key"] for b in ShardStream([f"pipe:cat {s}" for s in shards], settings, 4, repeat=False)]
+    local = [b["key"] for b in training_stream("shards", shards, settings, 4, repeat=False)]
+    piped = [b["key"] for b in training_stream("shards", [f"pipe:cat {s}" for s in shards], settings, 4, repeat=False)]
     assert piped == local and sum(len(k) for k in local) == 16
 
 
 def test_spawned_workers_resume_exactly_where_a_run_stopped(shards):
     settings = StreamSettings(image_size=32)
-    it = iter(make_loader(ShardStream(shards, settings, 2), 2))
+    it = iter(make_loader(training_stream("shards", shards, settings, 2), 2))
     first = [next(it)["key"] for _ in range(7)]
-    resumed = iter(make_loader(ShardStream(shards, settings, 2, start_batches=3), 2))
+    resumed = iter(make_loader(training_stream("shards", shards, settings, 2, start_batches=3), 2))
     assert [next(resumed)["key"] for _ in range(4)] == first[3:]
 
 
@@ -147,7 +149,7 @@ def test_lerobot_stream_reads_episodes_through_the_reader(tmp_path):
     source = FourEpisodes()
     write_dataset(DatasetJob(out_dir=tmp_path / "lr", source=source, units=source.plan(), fingerprint={"lr": 1},
                              command="test", storage="lerobot", workers=0, quiet=True))
-    stream = data.LeRobotStream(str(tmp_path / "lr"), StreamSettings(image_size=32), 2, repeat=False)
+    stream = training_stream("lerobot", str(tmp_path / "lr"), StreamSettings(image_size=32), 2, repeat=False)
     batches = list(stream)
     assert sum(len(b["key"]) for b in batches) == 4
     assert batches[0]["frames"].shape == (2, 12, 32, 32, 3)
@@ -200,7 +202,7 @@ def test_the_tar_scanner_gives_the_readers_samples_and_falls_back_on_unusual_tar
     import tarfile
 
     from vlcdata.formats.webdataset.reader import iter_tar_samples
-    from vlcmodel.tarscan import iter_local_samples
+    from vlcdata.formats.webdataset.tarscan import iter_local_samples
 
     for shard in shards:
         assert list(iter_local_samples(shard)) == list(iter_tar_samples(shard))

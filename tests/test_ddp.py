@@ -21,8 +21,8 @@ from safetensors.torch import load_file
 
 from vlcdata.core.errors import UserError
 from vlcmodel import distributed
-from vlcmodel.rundir import checkpoint_dirs
-from vlcmodel.train import TrainConfig, _workers_for, train
+from vlcmodel.train.loop import TrainConfig, _workers_for, train
+from vlcmodel.train.rundir import checkpoint_dirs
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).parent))
@@ -91,8 +91,8 @@ def test_minilm_tower_has_no_pooler_and_every_parameter_gets_a_gradient():
 
 
 def make_objective_minilm():
-    from vlcmodel.checkpoint import build_critic
-    from vlcmodel.objective import Objective
+    from vlcmodel.model.checkpoint import build_critic
+    from vlcmodel.train.objective import Objective
 
     return Objective(build_critic("tiny", text_tower="minilm", image_size=32, max_frames=4).train(), "vlc", 5.0)
 
@@ -100,7 +100,7 @@ def make_objective_minilm():
 def test_checkpoint_written_with_a_pooler_still_loads(tmp_path):
     from safetensors.torch import save_file
 
-    from vlcmodel.checkpoint import build_critic, load_critic, save_critic
+    from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
 
     critic = build_critic("tiny", text_tower="minilm", image_size=32)
     save_critic(critic, tmp_path / "c")
@@ -135,7 +135,7 @@ def test_two_process_ddp_with_the_minilm_tower_trains_and_keeps_per_rank_rng_sta
     state = json.loads((ckpt / "trainer_state.json").read_text())
     assert state["runtime"] == {"device": "cpu", "precision": "fp32", "world": 2, "workers": 0}
     if text == "frozen":  # under DDP too the frozen encoder is exactly the pretrained one; the projection trained
-        from vlcmodel.checkpoint import build_critic, load_critic
+        from vlcmodel.model.checkpoint import build_critic, load_critic
 
         trained, fresh = load_critic(ckpt / "critic"), build_critic("tiny", text_tower="minilm", image_size=32)
         assert all(torch.equal(t, fresh.text.encoder.state_dict()[k])
@@ -175,7 +175,7 @@ def test_device_names():
 
 
 def test_bf16_training_keeps_scores_fp32_and_records_its_precision(toy, tmp_path):
-    from vlcmodel.checkpoint import build_critic
+    from vlcmodel.model.checkpoint import build_critic
 
     critic = build_critic("tiny", image_size=32, max_frames=4)
     text, frames = torch.randn(3, 64), torch.randn(3, 4, 64)
@@ -213,8 +213,8 @@ def test_default_workers_follow_the_cores_within_the_shards(toy, tmp_path, monke
 def test_rng_states_round_trip(tmp_path):
     from safetensors.torch import load_file, save_file
 
-    from vlcmodel.distributed import Dist
-    from vlcmodel.train import _restore_rng, _rng_states
+    from vlcmodel.train.distributed import Dist
+    from vlcmodel.train.loop import _restore_rng, _rng_states
 
     d = Dist()
     torch.manual_seed(5)
@@ -226,9 +226,9 @@ def test_rng_states_round_trip(tmp_path):
 
 
 def test_reward_scorers_import_no_gymnasium():
-    code = ("import sys; sys.path.insert(0, 'benchmarks'); import vlcmodel.reward, reward_step; "
+    code = ("import sys; sys.path.insert(0, 'benchmarks'); import vlcmodel.reward.online, reward_step; "
             "assert 'gymnasium' not in sys.modules, 'gymnasium imported'; "
-            "from vlcmodel.reward_wrapper import VLCRewardWrapper; assert 'gymnasium' in sys.modules")
+            "from vlcmodel.reward.gym_wrapper import VLCRewardWrapper; assert 'gymnasium' in sys.modules")
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_cpu_env(), capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -244,9 +244,9 @@ def test_gpu_check_without_cuda_says_so_and_exits_non_zero(tmp_path):
 @pytest.mark.gpu
 def test_loss_and_temporal_pass_on_cuda_need_no_host_sync():
     """Targets built on the host and sent once: the scores and the loss of a step run without a device->host wait."""
-    from vlcmodel import losses
-    from vlcmodel.checkpoint import build_critic
-    from vlcmodel.targets import batch_targets
+    from vlcmodel.model.checkpoint import build_critic
+    from vlcmodel.train import losses
+    from vlcmodel.train.targets import batch_targets
 
     critic = build_critic("tiny", image_size=32, max_frames=4).cuda()
     batch = global_batch()
@@ -271,7 +271,7 @@ def test_loss_and_temporal_pass_on_cuda_need_no_host_sync():
 
 @pytest.mark.gpu
 def test_saving_a_cuda_critic_leaves_it_on_the_gpu(tmp_path):
-    from vlcmodel.checkpoint import build_critic, load_critic, save_critic
+    from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
 
     critic = build_critic("tiny", image_size=32).cuda()
     before = {n: p.data_ptr() for n, p in critic.named_parameters()}
@@ -284,8 +284,8 @@ def test_saving_a_cuda_critic_leaves_it_on_the_gpu(tmp_path):
 
 @pytest.mark.gpu
 def test_fused_adamw_on_cuda():
-    from vlcmodel.checkpoint import build_critic
-    from vlcmodel.train import _make_optimizer
+    from vlcmodel.model.checkpoint import build_critic
+    from vlcmodel.train.loop import _make_optimizer
 
     critic = build_critic("tiny", image_size=32).cuda()
     opt = _make_optimizer(critic, TrainConfig(out="x"), torch.device("cuda"))

@@ -22,7 +22,7 @@ from conftest import ListedUnits
 from typer.testing import CliRunner
 
 from vlcmodel.cli import app
-from vlcmodel.preprocess import CLIP_MEAN, CLIP_STD
+from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD
 
 runner = CliRunner()
 REPO = Path(__file__).resolve().parents[1]
@@ -124,7 +124,7 @@ def pairwise_auroc(pos: list[float], neg: list[float]) -> float:
 
 
 def stored_episodes(spec: str):
-    from vlcmodel.score import iter_shard_episodes
+    from vlcmodel.reward.score import iter_shard_episodes
 
     return list(iter_shard_episodes(spec))
 
@@ -224,8 +224,8 @@ def test_offline_group_accuracy_with_oracle_and_motion(trained):
 
 def test_offline_real_critic_matches_hand_computation(trained):
     """The trained tiny critic through the CLI: AUROC and group accuracy equal scores computed by hand."""
-    from vlcmodel.checkpoint import load_critic
     from vlcmodel.eval.offline import encode_episodes, offline_metrics
+    from vlcmodel.model.checkpoint import load_critic
 
     root, critic_dir = trained
     spec = str(root / "test" / "test-*.tar")
@@ -292,7 +292,7 @@ def _vlmbench_like_shards(out: Path, source: str) -> str:
 
 
 def test_failure_captions_come_from_the_shards(tmp_path):
-    from vlcmodel.captions import ScoringCaptions
+    from vlcmodel.reward.captions import ScoringCaptions
 
     metas = {ep.meta["key"]: ep.meta for ep in stored_episodes(_vlmbench_like_shards(tmp_path / "v", "vlmbench"))}
     captions = ScoringCaptions(metas.values())
@@ -311,8 +311,8 @@ def test_failure_captions_come_from_the_shards(tmp_path):
 def test_score_uses_the_same_caption_rule(trained, tmp_path):
     """`vlcmodel score`'s episodes get the captions `eval offline` uses; a failure with none is an error."""
     from vlcdata.core.errors import UserError
-    from vlcmodel.checkpoint import load_critic
-    from vlcmodel.score import iter_shard_episodes, score_stored
+    from vlcmodel.model.checkpoint import load_critic
+    from vlcmodel.reward.score import iter_shard_episodes, score_stored
 
     critic = load_critic(trained[1]).eval()
     spec = _vlmbench_like_shards(tmp_path / "v", "vlmbench")

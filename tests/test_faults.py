@@ -762,7 +762,7 @@ def _bound_nan(case: Path, src: Path):
 
 
 def _critic_dir(case: Path) -> Path:
-    from vlcmodel.checkpoint import build_critic, save_critic
+    from vlcmodel.model.checkpoint import build_critic, save_critic
 
     critic = case / "critic"
     save_critic(build_critic("tiny"), critic)

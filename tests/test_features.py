@@ -13,14 +13,14 @@ from typer.testing import CliRunner
 
 from vlcdata.formats.webdataset.reader import iter_stored
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.batching import BatchSettings
-from vlcmodel.checkpoint import build_critic, load_critic, save_critic
 from vlcmodel.cli import app
-from vlcmodel.data import ShardStream, StreamSettings
-from vlcmodel.embed import embed
-from vlcmodel.features import FeatureStream, load_unit, read_manifest
-from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.data.batching import BatchSettings
+from vlcmodel.data.embed import embed
+from vlcmodel.data.features import load_unit, read_manifest
+from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
+from vlcmodel.data.streams import StreamSettings, training_stream
+from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.train.loop import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
@@ -79,8 +79,8 @@ def test_feature_batches_are_the_pixel_batches_without_the_pixels(toy, tmp_path)
     out = tmp_path / "f"
     embed(f"{root}/train/train-*.tar", out, critic_dir=str(root / "encoder"), quiet=True)
     settings, batching = StreamSettings(image_size=32, seed=5), BatchSettings(successes=1, failures=1)
-    pixel = iter(ShardStream(shards, settings, 4, shuffle_buffer=8, batching=batching))
-    feature = iter(FeatureStream(out, settings, 4, shuffle_buffer=8, batching=batching))
+    pixel = iter(training_stream("shards", shards, settings, 4, shuffle_buffer=8, batching=batching))
+    feature = iter(training_stream("features", out, settings, 4, shuffle_buffer=8, batching=batching))
     encoder = load_critic(root / "encoder")
     for _ in range(8):  # two epochs' worth
         a, b = next(pixel), next(feature)

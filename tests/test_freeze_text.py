@@ -7,8 +7,8 @@ import torch
 from numerics import assert_fp32_close
 
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.checkpoint import build_critic, load_critic
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.model.checkpoint import build_critic, load_critic
+from vlcmodel.train.loop import TrainConfig, train
 
 CAPTIONS = ["push the puck left", "open the drawer", "push the puck left"]
 

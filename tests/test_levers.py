@@ -8,9 +8,9 @@ from pathlib import Path
 
 import torch
 
-from vlcmodel.checkpoint import build_critic, load_critic, save_critic
-from vlcmodel.paraphrase import load_paraphrases, paraphrase
-from vlcmodel.rewind import rewind_batch, rewind_indices
+from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.train.paraphrase import load_paraphrases, paraphrase
+from vlcmodel.train.rewind import rewind_batch, rewind_indices
 
 PARAPHRASES = Path(__file__).resolve().parents[1] / "manifests" / "metaworld_paraphrases.json"
 

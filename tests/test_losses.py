@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from vlcmodel import losses
-from vlcmodel.metrics import auroc
+from vlcmodel.train import losses
+from vlcmodel.train.metrics import auroc
 
 
 def lse(*xs: float) -> float:

@@ -1,4 +1,4 @@
-"""Weighted mixtures (`vlcmodel.mixture`): proportions follow the weights, not the sizes; batches stay from one
+"""Weighted mixtures (`vlcmodel.data.mixture`): proportions follow the weights, not the sizes; batches stay from one
 dataset and grouped; a resumed stream gives the same batches; the YAML and short forms parse."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import torch
 
 from vlcdata.core.errors import UserError
 from vlcdata.sources.toy import ToySource, write_toy_dataset
-from vlcmodel.batching import BatchSettings
-from vlcmodel.data import StreamSettings
-from vlcmodel.mixture import MixtureCounts, MixtureStream, parse_mixture, smooth_round_robin
+from vlcmodel.data.batching import BatchSettings
+from vlcmodel.data.mixture import MixtureCounts, MixtureStream, parse_mixture, smooth_round_robin
+from vlcmodel.data.streams import StreamSettings
 
 
 @pytest.fixture(scope="module")
@@ -113,8 +113,8 @@ def test_short_form_and_errors(parts: Path) -> None:
 def test_a_mixture_run_trains_resumes_exactly_and_records_its_proportions(parts: Path, tmp_path: Path) -> None:
     from safetensors.torch import load_file
 
-    from vlcmodel.rundir import checkpoint_dirs
-    from vlcmodel.train import TrainConfig, train
+    from vlcmodel.train.loop import TrainConfig, train
+    from vlcmodel.train.rundir import checkpoint_dirs
 
     def cfg(out: Path, **kw) -> TrainConfig:  # equal weights: big, small, lr, big (smooth round-robin)
         mix = f"{parts}/big/train-*.tar@1,{parts}/small/train-*.tar@1,lerobot:{parts}/lr@1"

@@ -9,10 +9,10 @@ import pytest
 import torch
 from numerics import assert_fp32_close, temporal_reductions
 
-from vlcmodel.checkpoint import build_critic, load_critic, save_critic
-from vlcmodel.optim import param_groups
-from vlcmodel.preprocess import CLIP_MEAN, frames_to_pixels
-from vlcmodel.train_config import TrainConfig
+from vlcmodel.data.preprocess import CLIP_MEAN, frames_to_pixels
+from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.train.config import TrainConfig
+from vlcmodel.train.optim import param_groups
 
 CAPTIONS = ["Open the drawer", "Push the block to the left target"]
 
@@ -103,7 +103,7 @@ def test_pretrained_clip_directory_initialises_temporal_blocks_from_text_blocks(
     """The real `--clip DIR` path, offline: a small CLIP saved with save_pretrained plays the hub checkpoint."""
     from transformers import AutoTokenizer, CLIPConfig, CLIPModel
 
-    from vlcmodel.checkpoint import minilm_dir
+    from vlcmodel.model.text import minilm_dir
 
     tok = AutoTokenizer.from_pretrained(str(minilm_dir()))
     cfg = CLIPConfig(

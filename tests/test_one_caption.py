@@ -11,9 +11,9 @@ from typer.testing import CliRunner
 from vlcdata.cli import app as data_app
 from vlcdata.pipeline.job import DatasetJob, write_dataset
 from vlcdata.pipeline.units import WorkUnit
-from vlcmodel.data import ShardStream, StreamSettings
-from vlcmodel.data_check import ContrastCheck
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.data.streams import StreamSettings, training_stream
+from vlcmodel.train.data_check import ContrastCheck
+from vlcmodel.train.loop import TrainConfig, train
 
 WARNING = ("warning: one {} and no failures: the contrastive loss has nothing to contrast, so loss, CE and rank "
            "fall to 0 within a few steps and the critic learns nothing. What would help: episodes of more tasks or "
@@ -53,6 +53,6 @@ def test_data_with_captions_and_failures_gets_no_such_warning(tmp_path: Path) ->
     res = CliRunner().invoke(data_app, ["stats", str(toy / "train")])
     assert res.exit_code == 0 and "nothing to contrast" not in res.output, res.output
     check = ContrastCheck(window=2)  # the trainer's check over the toy's real batches (captions and failures)
-    stream = ShardStream([str(p) for p in sorted((toy / "train").glob("*.tar"))],
+    stream = training_stream("shards", [str(p) for p in sorted((toy / "train").glob("*.tar"))],
                          StreamSettings(image_size=32, train=False, seed=0), 8, repeat=False)
     assert [check.update(b) for b in stream] == [None, None] and check.done

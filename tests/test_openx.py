@@ -481,9 +481,9 @@ def test_the_recipe_mixture_takes_each_dataset_by_its_magic_soup_weight(ingested
 
     sys.path.insert(0, str(REPO))
     from pipelines.openx_mixture import main as mixture_main
-    from vlcmodel.batching import BatchSettings
-    from vlcmodel.data import StreamSettings
-    from vlcmodel.mixture import MixtureStream, parse_mixture
+    from vlcmodel.data.batching import BatchSettings
+    from vlcmodel.data.mixture import MixtureStream, parse_mixture
+    from vlcmodel.data.streams import StreamSettings
 
     out = tmp_path / "mixture.yaml"
     assert mixture_main(["--data", str(ingested), "--out", str(out)]) == 0

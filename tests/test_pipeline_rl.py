@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from vlcmodel.checkpoint import build_critic, save_critic
-from vlcmodel.reward import BatchedVLCReward
+from vlcmodel.model.checkpoint import build_critic, save_critic
+from vlcmodel.reward.online import BatchedVLCReward
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--set", "tasks=reach-wall-v3", "--set", "seeds=0", "--set", "steps=200", "--set", "learning_starts=50",
@@ -37,7 +37,7 @@ def critic_dir(tmp_path_factory):
 def test_reward_mix_known_answers(critic_dir):
     """A success step adds exactly 50; the first step's critic term is exactly 0 (offset by S(v_1:1)); the
     second step's is (S_2 - S_1) divided by the running std of the discounted return, by hand."""
-    from vlcmodel.checkpoint import load_critic
+    from vlcmodel.model.checkpoint import load_critic
 
     critic = load_critic(str(critic_dir), device="cpu").eval()
     rng = np.random.default_rng(0)
@@ -113,8 +113,8 @@ def test_short_history_repeat_scores_twelve_valid_frames(critic_dir):
     """`repeat`: a 3-frame history is 12 valid positions (frames repeated, first and last kept), scored at the
     last position; incremental scoring equals scoring from scratch under both policies; `pad` is as before."""
     from vlcdata.core.sampling import eval_indices, history_indices
-    from vlcmodel.checkpoint import load_critic
-    from vlcmodel.reward import EpisodeScorer, score_video_from_scratch
+    from vlcmodel.model.checkpoint import load_critic
+    from vlcmodel.reward.online import EpisodeScorer, score_video_from_scratch
 
     idx, mask = history_indices(3, 12, "repeat")
     assert mask.all() and idx[0] == 0 and idx[-1] == 2 and sorted(set(idx.tolist())) == [0, 1, 2]

@@ -11,8 +11,8 @@ import torch
 from typer.testing import CliRunner
 
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.checkpoint import build_critic, save_critic
 from vlcmodel.cli import app
+from vlcmodel.model.checkpoint import build_critic, save_critic
 
 
 @pytest.fixture(scope="module")

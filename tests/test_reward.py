@@ -8,9 +8,9 @@ import pytest
 import torch
 from numerics import assert_fp32_close, critic_reductions
 
-from vlcmodel.checkpoint import build_critic
-from vlcmodel.reward import EpisodeScorer, ReturnNormalizer, score_video_from_scratch
-from vlcmodel.reward_wrapper import VLCRewardWrapper
+from vlcmodel.model.checkpoint import build_critic
+from vlcmodel.reward.gym_wrapper import VLCRewardWrapper
+from vlcmodel.reward.online import EpisodeScorer, ReturnNormalizer, score_video_from_scratch
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,7 @@ def test_wrapper_shifts_normalises_and_adds_sparse(critic):
 def test_batched_scorer_equals_one_scorer_per_env(critic):
     """N envs with their own captions, resetting at different times: each env's scores are the ones a
     scorer of its own gives (one encoder call and one temporal call per step for all of them)."""
-    from vlcmodel.reward import BatchedEpisodeScorer
+    from vlcmodel.reward.online import BatchedEpisodeScorer
 
     captions = ["Open the drawer", "Close the drawer", "Open the drawer"]
     frames = _frames(3 * 20, seed=3).reshape(20, 3, 40, 40, 3)
@@ -144,7 +144,7 @@ def test_batched_scorer_equals_one_scorer_per_env(critic):
 
 @pytest.mark.numerics
 def test_vector_normalizer_equals_one_normalizer_per_env():
-    from vlcmodel.reward import VectorReturnNormalizer
+    from vlcmodel.reward.online import VectorReturnNormalizer
 
     rng = np.random.default_rng(2)
     vec, singles = VectorReturnNormalizer(3, 0.99), [ReturnNormalizer(0.99) for _ in range(3)]
@@ -163,7 +163,7 @@ def test_vector_normalizer_equals_one_normalizer_per_env():
 @pytest.mark.numerics
 def test_batched_reward_equals_one_wrapper_per_env(critic):
     """`BatchedVLCReward` over 2 envs gives each env what the single-env wrapper gives it."""
-    from vlcmodel.reward import BatchedVLCReward
+    from vlcmodel.reward.online import BatchedVLCReward
 
     class Brighter(_ToyEnv):
         def frame(self):
@@ -195,7 +195,7 @@ def test_batched_scorer_on_cuda_equals_cpu(critic):
     """uint8 frames go to the GPU (pinned, non-blocking) and are normalised there: same scores as on the CPU."""
     import copy
 
-    from vlcmodel.reward import BatchedEpisodeScorer
+    from vlcmodel.reward.online import BatchedEpisodeScorer
 
     gpu_critic = copy.deepcopy(critic).cuda()
     frames = _frames(2 * 15, seed=4).reshape(15, 2, 40, 40, 3)

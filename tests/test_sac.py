@@ -10,9 +10,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from vlcmodel.eval.sac import Actor, QEnsemble, SACAgent, SACConfig
-from vlcmodel.eval.sac_loop import RunConfig, train_run
-from vlcmodel.eval.sac_metrics import read_metrics
+from vlcmodel.eval.sac.agent import Actor, QEnsemble, SACAgent, SACConfig
+from vlcmodel.eval.sac.run import RunConfig, read_metrics, train_run
 
 
 @pytest.mark.numerics
@@ -118,7 +117,7 @@ class _Scripted:
 @pytest.mark.parametrize("expert,rate", [(True, 1.0), (False, 0.0)])
 def test_evaluator_gives_the_success_rate_of_a_known_policy(expert, rate):
     """The scripted expert reaches every goal in 150 steps; a robot that never moves reaches none of them."""
-    from vlcmodel.eval.sac_loop import Evaluator
+    from vlcmodel.eval.sac.run import Evaluator
 
     cfg = _cfg("sparse", episode_steps=150, eval_episodes=4)
     assert Evaluator(cfg, parallel=2)(_Scripted("reach-v3", expert)) == rate
@@ -126,7 +125,7 @@ def test_evaluator_gives_the_success_rate_of_a_known_policy(expert, rate):
 
 @pytest.mark.numerics
 def test_sac_smoke_vlc_reward_and_resume(tmp_path, one_thread):
-    from vlcmodel.checkpoint import build_critic, save_critic
+    from vlcmodel.model.checkpoint import build_critic, save_critic
 
     critic = build_critic("tiny", image_size=32)
     torch.nn.init.normal_(critic.head.weight, std=1.0)  # a new critic's score head is zero: make rewards vary

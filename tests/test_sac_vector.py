@@ -9,10 +9,8 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from vlcmodel.eval.sac import ReplayBuffer, SACAgent, SACConfig
-from vlcmodel.eval.sac_graph import GraphedUpdate
-from vlcmodel.eval.sac_loop import RunConfig, train_run, updates_due
-from vlcmodel.eval.sac_metrics import read_metrics
+from vlcmodel.eval.sac.agent import GraphedUpdate, SACAgent, SACConfig
+from vlcmodel.eval.sac.run import ReplayBuffer, RunConfig, read_metrics, train_run, updates_due
 
 
 def _transitions(k: int, seed: int = 0):
@@ -110,7 +108,7 @@ def test_replay_buffer_on_cuda_equals_cpu():
 
 
 def _critic(tmp_path):
-    from vlcmodel.checkpoint import build_critic, save_critic
+    from vlcmodel.model.checkpoint import build_critic, save_critic
 
     critic = build_critic("tiny", image_size=32)
     torch.nn.init.normal_(critic.head.weight, std=1.0)
@@ -156,7 +154,7 @@ def test_two_envs_vlc_run_and_resume(tmp_path, one_thread):
 @pytest.mark.numerics
 def test_async_envs_step_like_in_process(tmp_path, one_thread):
     """`--async-envs` (gymnasium AsyncVectorEnv, one process per env) gives the same observations and rewards."""
-    from vlcmodel.eval.sac_envs import TrainEnvs
+    from vlcmodel.eval.sac.envs import TrainEnvs
 
     critic = _critic(tmp_path)
     out = {}

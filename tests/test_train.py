@@ -17,8 +17,8 @@ from typer.testing import CliRunner
 
 from vlcdata.sources.toy import toy_episode
 from vlcmodel.cli import app
-from vlcmodel.rundir import checkpoint_dirs
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.train.loop import TrainConfig, train
+from vlcmodel.train.rundir import checkpoint_dirs
 
 ROOT = Path(__file__).resolve().parents[1]
 

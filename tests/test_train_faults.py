@@ -32,8 +32,8 @@ from vlcdata.core import fsutil
 from vlcdata.core.errors import DataError
 from vlcmodel import rundir
 from vlcmodel.cli import app
-from vlcmodel.rundir import checkpoint_dirs
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.train.loop import TrainConfig, train
+from vlcmodel.train.rundir import checkpoint_dirs
 
 REPO = Path(__file__).resolve().parents[1]
 TALLY: dict[str, Counter] = defaultdict(Counter)  # campaign -> injected, survived, lost (steps), redone (steps)
@@ -113,7 +113,7 @@ def check_same(campaign: str, injected: int, out: Path, clean: Path, redone: int
 
 def test_the_cli_builds_the_same_config_as_the_dataclass_defaults(monkeypatch, tmp_path):
     seen = []
-    monkeypatch.setattr("vlcmodel.train.train", lambda cfg: seen.append(cfg) or {})
+    monkeypatch.setattr("vlcmodel.train.loop.train", lambda cfg: seen.append(cfg) or {})
     res = CliRunner().invoke(app, ["train", "--out", str(tmp_path), "--shards", "x.tar", "-q"])
     assert res.exit_code == 0, res.output
     assert seen == [TrainConfig(out=str(tmp_path), shards="x.tar", quiet=True)]
@@ -206,7 +206,7 @@ def write_site_campaign(toy: Path, tmp_path: Path, monkeypatch, clean: Path, onl
     with monkeypatch.context() as m:
         m.setattr(fsutil, "replace_dir", staged)
         m.setattr(rundir, "shutil", Shutil)
-        m.setattr("vlcmodel.train.append_metrics", append)
+        m.setattr("vlcmodel.train.loop.append_metrics", append)
         train(TrainConfig(**settings(toy, live)))
     tags = [t for t, _ in frozen]
     assert {"checkpoints/step-0000006/optimizer.safetensors", "checkpoints/step-0000006/trainer_state.json",
@@ -255,10 +255,10 @@ def test_a_torn_last_metrics_line_is_dropped_with_a_note(toy, tmp_path, clean, c
 # ---- a full disk --------------------------------------------------------------------------------------------------
 
 SITES = {  # where a write fails: (module attribute patched, the path its calls write, which such call fails)
-    "optimizer.safetensors": ("vlcmodel.rundir.save_file", "/checkpoints/", 2),
-    "critic weights (checkpoint)": ("vlcmodel.checkpoint.save_model", "/checkpoints/", 2),
-    "critic weights (best/)": ("vlcmodel.checkpoint.save_model", "/run/.tmp-", 1),
-    "metrics.jsonl": ("vlcmodel.rundir.open", "metrics.jsonl", 5),
+    "optimizer.safetensors": ("vlcmodel.train.rundir.save_file", "/checkpoints/", 2),
+    "critic weights (checkpoint)": ("vlcmodel.model.checkpoint.save_model", "/checkpoints/", 2),
+    "critic weights (best/)": ("vlcmodel.model.checkpoint.save_model", "/run/.tmp-", 1),
+    "metrics.jsonl": ("vlcmodel.train.rundir.open", "metrics.jsonl", 5),
 }
 
 

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from vlcmodel.train import TrainConfig, train
-from vlcmodel.validation import COLLAPSE_THRESHOLD
+from vlcmodel.train.loop import TrainConfig, train
+from vlcmodel.train.validation import COLLAPSE_THRESHOLD
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = "reach-v3,button-press-v3,drawer-open-v3,door-lock-v3,window-open-v3,plate-slide-v3"

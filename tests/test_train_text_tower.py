@@ -16,11 +16,12 @@ from contextlib import nullcontext
 import pytest
 import torch
 
+from vlcdata.formats.webdataset.training import expand_shards
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.checkpoint import load_critic
-from vlcmodel.data import ShardStream, StreamSettings, expand_shards, make_loader
-from vlcmodel.train import TrainConfig, train
-from vlcmodel.validation import validate
+from vlcmodel.data.streams import StreamSettings, make_loader, training_stream
+from vlcmodel.model.checkpoint import load_critic
+from vlcmodel.train.loop import TrainConfig, train
+from vlcmodel.train.validation import validate
 
 SEEN, HELD_OUT = ["push-left", "push-right", "push-up"], ["push-down"]
 
@@ -38,8 +39,8 @@ def test_minilm_text_tower_on_held_out_task_captions(tmp_path):
         held = train(TrainConfig(out=str(tmp_path / f"run-{tower}"), val_shards=f"{tmp_path}/held/val-*.tar",
                                  **common))
         critic = load_critic(tmp_path / f"run-{tower}" / "checkpoints" / "step-0000060" / "critic")
-        stream = ShardStream(expand_shards(f"{tmp_path}/all/val-*.tar"), StreamSettings(32, train=False), 16,
-                             repeat=False, split_nodes=False)
+        stream = training_stream("shards", expand_shards(f"{tmp_path}/all/val-*.tar"), StreamSettings(32, train=False),
+                                 16, repeat=False, split_nodes=False)
         every = validate(critic, make_loader(stream, 0), torch.device("cpu"), None, nullcontext)
         results[tower or "random-clip-text"] = {
             "held_out_auroc": held.get("val_auroc"), "all_tasks_v2t_acc": every["val_v2t_acc"],

@@ -13,10 +13,10 @@ import pytest
 from typer.testing import CliRunner
 
 from vlcdata.core import sampling
-from vlcmodel.checkpoint import build_critic, save_critic
 from vlcmodel.cli import app
-from vlcmodel.rundir import RUN_MARKER, RunLock, checkpoint_dirs
-from vlcmodel.score import read_video_frames
+from vlcmodel.model.checkpoint import build_critic, save_critic
+from vlcmodel.reward.score import read_video_frames
+from vlcmodel.train.rundir import RUN_MARKER, RunLock, checkpoint_dirs
 
 
 @pytest.fixture(scope="module")
@@ -104,7 +104,7 @@ def _write_video(path: Path, n: int) -> np.ndarray:
 
 
 def test_score_video_keeps_only_the_sampled_frames(tmp_path, monkeypatch):
-    import vlcmodel.score as score
+    import vlcmodel.reward.score as score
 
     frames = _write_video(tmp_path / "v.mp4", 50)
     converted = []
@@ -149,7 +149,7 @@ def test_a_failed_checkpoint_write_is_one_line_and_says_resume(tmp_path):
     from safetensors.torch import save_file
 
     from vlcdata.core.errors import DataError
-    from vlcmodel.rundir import writing
+    from vlcmodel.train.rundir import writing
 
     with pytest.raises(DataError, match=r"^cannot write .*model.safetensors \(Error while serializing.*--resume$"):
         with writing(tmp_path / "gone" / "model.safetensors"):

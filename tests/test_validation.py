@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.train import TrainConfig, train
-from vlcmodel.validation import COLLAPSE_THRESHOLD, collapse_warning, score_spreads
+from vlcmodel.train.loop import TrainConfig, train
+from vlcmodel.train.validation import COLLAPSE_THRESHOLD, collapse_warning, score_spreads
 
 
 def test_spreads_hand_values():

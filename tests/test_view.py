@@ -50,7 +50,7 @@ def lerobot_toy(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def critic_dir(tmp_path_factory) -> Path:
-    from vlcmodel.checkpoint import build_critic, save_critic
+    from vlcmodel.model.checkpoint import build_critic, save_critic
 
     out = tmp_path_factory.mktemp("view") / "critic"
     save_critic(build_critic("tiny", image_size=32), out)
@@ -85,9 +85,8 @@ def near(image: np.ndarray, rgb: tuple[int, int, int], tol: int = 30) -> int:
 
 
 def test_the_strip_is_the_stored_jpegs_at_the_scorers_positions(toy: Path, critic_report: Path) -> None:
-    from vlcdata.core.sampling import eval_indices
+    from vlcdata.core.sampling import distinct_positions, eval_indices
     from vlcdata.formats.webdataset.reader import iter_stored
-    from vlcmodel.data import distinct_positions
 
     ep = next(iter_stored(sorted(toy.glob("train-*.tar"))[0]))
     distinct = distinct_positions(ep.meta, ep.num_frames)
@@ -100,8 +99,8 @@ def test_the_strip_is_the_stored_jpegs_at_the_scorers_positions(toy: Path, criti
 
 
 def test_scores_are_vlcmodels_scores(toy: Path, critic_dir: Path, critic_report: Path) -> None:
-    from vlcmodel.checkpoint import load_critic
-    from vlcmodel.score import iter_shard_episodes, score_stored
+    from vlcmodel.model.checkpoint import load_critic
+    from vlcmodel.reward.score import iter_shard_episodes, score_stored
 
     report = json.loads((critic_report / "scores.json").read_text())
     ref = score_stored(load_critic(critic_dir), iter_shard_episodes(str(sorted(toy.glob("train-*.tar"))[0])), 3)

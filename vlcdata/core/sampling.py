@@ -7,12 +7,24 @@ Three policies:
 - `train_indices`: the critic's 12 frames at training (one random frame from each of 12 equal intervals).
 
 Videos with fewer frames than requested are padded by repeating their last frame; the returned
-mask is False at padded positions so losses and scores can ignore them.
+mask is False at padded positions so losses and scores can ignore them. They count the DISTINCT stored
+frames (`distinct_positions`: short episodes store repeated steps).
+
+The training streams' order is seeded here too: `sample_seed` (one per sample, epoch and seed) and
+`shuffle_buffer` (webdataset's shuffle stage), so every format's stream shuffles alike.
 """
 
 from __future__ import annotations
 
+import hashlib
+import itertools
+import random
+from collections.abc import Iterable, Iterator
+from typing import Any, TypeVar
+
 import numpy as np
+
+T = TypeVar("T")
 
 NUM_FRAMES = 12
 DEFAULT_STORED_FRAMES = 48
@@ -74,3 +86,52 @@ def history_indices(num_seen: int, n: int = NUM_FRAMES, short: str = "pad") -> t
     if short == "repeat" and 1 <= num_seen < n:
         return np.round(np.linspace(0, num_seen - 1, n)).astype(np.int64), np.ones(n, dtype=bool)
     return eval_indices(num_seen, n)
+
+
+def distinct_positions(meta: dict[str, Any], num_stored: int) -> np.ndarray:
+    """Stored positions that hold distinct original steps (short episodes store repeated steps)."""
+    steps = meta.get("frame_steps")
+    if not steps or len(steps) != num_stored:
+        return np.arange(num_stored, dtype=np.int64)
+    _, first = np.unique(np.asarray(steps, dtype=np.int64), return_index=True)
+    return np.sort(first).astype(np.int64)
+
+
+def eval_positions(meta: dict[str, Any], num_stored: int, n: int = NUM_FRAMES) -> tuple[np.ndarray, np.ndarray]:
+    """(stored positions [n], mask [n]) a stored episode is evaluated at: `eval_indices` over its distinct frames
+    (padded positions repeat the last one and are False in the mask)."""
+    distinct = distinct_positions(meta, num_stored)
+    idx, mask = eval_indices(len(distinct), n)
+    return distinct[idx], mask
+
+
+def sample_seed(seed: int, epoch: int, key: str) -> int:
+    digest = hashlib.blake2b(f"{seed}/{epoch}/{key}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & 0x7FFFFFFF
+
+
+def shuffle_buffer(items: Iterable[T], size: int, initial: int, seed: int) -> Iterator[T]:
+    """Items in a seeded random order, holding at most `size` of them.
+
+    The buffer starts giving items out once it holds `initial` (at most `size`); until it is full, two
+    items are read for each one given out; each one given out is a seeded random pick (random.Random).
+    These are the semantics of webdataset's `shuffle` stage, so a run's sample order is the one it was.
+    """
+    rng = random.Random(seed)
+    initial = min(initial, size)
+    buf: list[T] = []
+
+    def pick() -> T:
+        k = rng.randint(0, len(buf) - 1)
+        buf[k], buf[-1] = buf[-1], buf[k]
+        return buf.pop()
+
+    stream = iter(items)
+    for item in stream:
+        buf.append(item)
+        if len(buf) < size:
+            buf.extend(itertools.islice(stream, 1))
+        if len(buf) >= initial:
+            yield pick()
+    while buf:
+        yield pick()

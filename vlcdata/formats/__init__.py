@@ -1,9 +1,10 @@
-"""Storage formats, one package each (writer, reader, validator side by side), behind one registry.
+"""Storage formats, one package each (writer, reader, validator, training episodes side by side), behind one registry.
 
 Everything that differs between formats is a field of `StorageFormat`; code that handles "a dataset"
 (the pipeline, `validate`, the card) asks `get_format(manifest["storage"])` and never branches on the name.
 A format's package is imported only when it is used (`--help` stays fast; PyAV and pyarrow load only for
-LeRobot). A new format is a new package with a `FORMAT` and its name in `FORMATS`.
+LeRobot). A new format is a new package with a `FORMAT` and its name in `FORMATS`; its `training` entry is what
+the critic's trainer streams (`vlcmodel.data.streams` asks the registry for it and never branches on the name).
 """
 
 from __future__ import annotations
@@ -29,6 +30,11 @@ class StorageFormat:
     card_header: Callable[[dict[str, Any]], dict[str, Any]]  # the card's `configs` (+ `dataset_info`) entries
     card_note: str | None = None  # a sentence for the card about the files
     even_sides: bool = False  # frames need even height and width (yuv420p video)
+    # (source, *, train, seed, split_nodes, shuffle_buffer, camera, option) -> the training episodes: `units` (how
+    # many pieces processes and workers split, None for random access), `check_world(world)`, `stored_features`
+    # and `items(epoch, rank, world, worker, workers, reject)` yielding (metadata, stored frames,
+    # fetch(positions, size)); torch-free
+    training: Callable[..., Any] | None = None
 
 
 def get_format(name: str) -> StorageFormat:

@@ -14,9 +14,9 @@ def score_view(view: DatasetView, critic_dir: Path, device: str = "cpu") -> dict
     """{episode key: {caption, steps, scores}} with S(v_1:t, c) at each of the critic's evaluation frames;
     the caption is the one `vlcmodel` evaluation picks (`ScoringCaptions` over every episode read). Episodes
     with no known caption are left out (the report says how many)."""
-    from vlcmodel.captions import ScoringCaptions
-    from vlcmodel.checkpoint import load_critic
-    from vlcmodel.score import score_frames
+    from vlcmodel.model.checkpoint import load_critic
+    from vlcmodel.reward.captions import ScoringCaptions
+    from vlcmodel.reward.score import score_frames
 
     if not Path(critic_dir).is_dir():
         raise UserError(f"--critic {critic_dir}: no such checkpoint directory")

@@ -39,7 +39,7 @@ def embed(
 
       vlcmodel embed --shards 'data/mw40/train-*.tar' --clip efficientnet-lite0 --image-size 128 --out f/mw40
     """
-    from vlcmodel.embed import embed as run
+    from vlcmodel.data.embed import embed as run
 
     rank = int(os.environ.get("RANK", 0)) if rank is None else rank
     world_size = int(os.environ.get("WORLD_SIZE", 1)) if world_size is None else world_size

@@ -1,4 +1,4 @@
-"""`vlcmodel train`: the options are TrainConfig's settings (vlcmodel.train_config); runs vlcmodel.train."""
+"""`vlcmodel train`: the options are TrainConfig's settings (vlcmodel.train.config); runs vlcmodel.train.loop."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import typer
 
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.core.settings import from_settings, settings_command
-from vlcmodel.train_config import TrainConfig
+from vlcmodel.train.config import TrainConfig
 
 QUIET = typer.Option(False, "--quiet", "-q", help="No progress bar or summary line.")
 
@@ -20,7 +20,7 @@ def train(quiet: bool = QUIET, **settings: Any) -> None:
 
     --resume continues from the last checkpoint in --out and refuses changed settings (it names them), except
     --steps, --workers, --threads, --device, --max-bad and what is only logged or checkpointed (--log-every,
-    --log-keys, --save-every, --keep). Every setting's default is in vlcmodel/train_config.py.
+    --log-keys, --save-every, --keep). Every setting's default is in vlcmodel/train/config.py.
 
     Examples:
 
@@ -36,7 +36,7 @@ def train(quiet: bool = QUIET, **settings: Any) -> None:
       torchrun --nproc-per-node 8 -m vlcmodel train --shards 'openx/train-{000000..000999}.tar' \\
         --clip openai/clip-vit-base-patch32 --out runs/openx
     """
-    from vlcmodel.train import train as run
+    from vlcmodel.train.loop import train as run
 
     if sum(bool(settings[k]) for k in ("shards", "lerobot", "features", "mixture")) != 1:
         raise UserError("give exactly one of --shards, --lerobot, --features and --mixture")

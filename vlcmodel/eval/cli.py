@@ -11,7 +11,7 @@ from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.core.fsutil import atomic_write_json, atomic_write_text
 from vlcdata.core.owned import SIGNATURE, check_file_target, claim_dir, signed
 from vlcdata.core.settings import from_settings, settings_command
-from vlcmodel.eval.sac_config import UPDATE_MODES, RunConfig, SACConfig
+from vlcmodel.eval.sac.config import RunConfig, SACConfig, check_run
 
 EVAL_MARKER = ".vlcmodel-eval.json"  # eval sac --out: only an empty directory or one carrying it is written into
 
@@ -22,13 +22,9 @@ eval_app = typer.Typer(
 
 
 def _device(name: str) -> str:
-    import torch
+    from vlcmodel.model.device import resolve_device
 
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"--device {name}: no CUDA device here")
-    return name
+    return str(resolve_device(name))
 
 
 def _precision_of(model: Any) -> str:
@@ -39,20 +35,32 @@ def _with_precision(model: Any, precision: str) -> Any:
     """--precision on a loaded critic (`VideoLanguageCritic.set_precision`; auto: bf16 on CUDA)."""
     import torch
 
-    from vlcmodel.precision import resolve_precision
+    from vlcmodel.model.device import resolve_precision
 
     resolved = resolve_precision(precision, getattr(model, "device", None) or torch.device("cpu"))
     return model.set_precision(resolved) if hasattr(model, "set_precision") else model
 
 
-def _load_critic(path: str | None, device: str):
-    from vlcmodel.checkpoint import load_critic
-
+def _critic_dir(path: str | None) -> str:
     if not path:
         raise UserError("--critic DIR is required")
     if not (Path(path) / "config.json").is_file():
         raise UserError(f"--critic {path}: not a critic directory (no config.json; e.g. runs/x/best)")
-    return load_critic(path, device=device).eval()
+    return path
+
+
+def _load_critic(path: str | None, device: str):
+    from vlcmodel.model.checkpoint import load_critic
+
+    return load_critic(_critic_dir(path), device=device).eval()
+
+
+def _image_size(path: str | None) -> int:
+    """The input size of a critic, from its config (nothing is built)."""
+    from vlcmodel.model.checkpoint import read_config
+    from vlcmodel.model.critic import CriticConfig
+
+    return CriticConfig.from_dict(read_config(_critic_dir(path))["critic"]).image_size
 
 
 def _seeds(spec: str) -> list[int]:
@@ -63,6 +71,30 @@ def _seeds(spec: str) -> list[int]:
     if not seeds:
         raise UserError("--seeds is empty")
     return seeds
+
+
+def _run_seeds(out: Path, seeds: list[int], settings: dict[str, Any], sac_cfg: SACConfig, critic: str | None,
+               resolution: int | None, device: Any, quiet: bool) -> None:
+    """One SAC run per seed, one after another, each with its progress bar and last success rate."""
+    from tqdm import tqdm
+
+    from vlcmodel.eval.sac.run import train_run
+
+    reward = settings["reward"]
+    for seed in seeds:
+        cfg = from_settings(RunConfig, settings, seed=seed, critic=critic, resolution=resolution or 224, sac=sac_cfg)
+        bar = tqdm(total=cfg.steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
+
+        def progress(done: int, total: int, info: dict, bar=bar) -> None:
+            bar.n = done
+            if done % 200 == 0 or done == total:
+                bar.refresh()
+
+        evals = train_run(cfg, out, device, progress=progress)
+        bar.close()
+        if not quiet and evals:
+            last = evals[-1]
+            print(f"{reward} seed {seed}: success {100 * last['success_rate']:.0f}% at step {last['step']}")
 
 
 @eval_app.command("sac")
@@ -83,7 +115,7 @@ def sac(
     error; with dense runs present, the success of each reward at the step where dense first reaches 98%).
     A rerun resumes from the last checkpoint; finished seeds are skipped. --num-envs N steps N envs together
     (one policy call and one batched critic call per step; N=1 is the single-env run, bit for bit), with
-    --updates-per-step updates per transition. Every setting's default is in vlcmodel/eval/sac_config.py.
+    --updates-per-step updates per transition. Every setting's default is in vlcmodel/eval/sac/config.py.
 
     Examples:
 
@@ -98,55 +130,24 @@ def sac(
       vlcmodel eval sac --task reach-v3 --reward dense --device cuda --num-envs 8 --update-mode graph --out evals/reach
     """
     import torch
-    from tqdm import tqdm
 
-    from vlcmodel.eval.envs import caption_for
-    from vlcmodel.eval.sac_loop import REWARDS, train_run
-    from vlcmodel.eval.sac_report import write_report
+    from vlcmodel.eval.sac.report import write_report
 
-    reward, task, critic = settings["reward"], settings["task"], settings["critic"]
-    if reward not in REWARDS:
-        raise UserError(f"--reward {reward!r}: choose one of {', '.join(REWARDS)}")
-    caption_for(task)
+    reward, critic = settings["reward"], settings["critic"]
     dev = _device(device)
-    mode = settings["update_mode"]
-    if mode not in UPDATE_MODES:
-        raise UserError(f"--update-mode {mode!r}: choose one of {', '.join(UPDATE_MODES)}")
-    if mode == "graph" and not dev.startswith("cuda"):
-        raise UserError("--update-mode graph needs a CUDA device (CUDA graphs); on the CPU use eager")
-    if settings["steps"] % settings["num_envs"]:
-        raise UserError(f"--steps {settings['steps']} is not a multiple of --num-envs {settings['num_envs']}")
-    from vlcdata.core.sampling import SHORT_HISTORIES
-
-    if settings["short_history"] not in SHORT_HISTORIES:
-        raise UserError(f"--short-history {settings['short_history']!r}: choose one of {', '.join(SHORT_HISTORIES)}")
+    sac_cfg = from_settings(SACConfig, settings)
+    check_run(from_settings(RunConfig, settings, sac=sac_cfg, resolution=224), dev)
     if threads:
         torch.set_num_threads(threads)
     resolution = settings["resolution"]
     if reward == "vlc":
-        crit = _load_critic(critic, "cpu")
-        resolution = resolution or crit.image_size
+        resolution = resolution or _image_size(critic)
         critic = str(Path(critic).resolve())
-        del crit
     elif critic:
         raise UserError(f"--critic is only used with --reward vlc (got --reward {reward})")
-    sac_cfg = from_settings(SACConfig, settings)
     claim_dir(out, EVAL_MARKER, "vlcmodel", "evaluation directory")
-    for seed in _seeds(seeds):
-        cfg = from_settings(RunConfig, settings, seed=seed, critic=critic, resolution=resolution or 224, sac=sac_cfg)
-        bar = tqdm(total=cfg.steps, desc=f"{reward} seed {seed}", disable=quiet, unit="step", smoothing=0.05)
-
-        def progress(done: int, total: int, info: dict, bar=bar) -> None:
-            bar.n = done
-            if done % 200 == 0 or done == total:
-                bar.refresh()
-
-        evals = train_run(cfg, out, torch.device(dev), progress=progress)
-        bar.close()
-        if not quiet and evals:
-            last = evals[-1]
-            print(f"{reward} seed {seed}: success {100 * last['success_rate']:.0f}% at step {last['step']}")
-    summary = write_report(out, task)
+    _run_seeds(out, _seeds(seeds), settings, sac_cfg, critic, resolution, torch.device(dev), quiet)
+    summary = write_report(out, settings["task"])
     if summary["converged_step"] is not None:
         print(f"dense reaches 98% at step {summary['converged_step']}; success there:")
         for r, v in summary["success_at_converged"].items():
@@ -241,7 +242,7 @@ def offline(
     from tqdm import tqdm
 
     from vlcmodel.eval.offline import encode_episodes, format_table, offline_metrics
-    from vlcmodel.score import iter_shard_episodes
+    from vlcmodel.reward.score import iter_shard_episodes
 
     model = _with_precision(_load_critic(critic, _device(device)), precision)
     bar = tqdm(desc="encode", disable=quiet, unit="episode")

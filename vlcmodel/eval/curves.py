@@ -14,7 +14,7 @@ import numpy as np
 
 from vlcdata.sim import metaworld as mw
 from vlcmodel.eval.rank import WORKSPACE_HIGH, WORKSPACE_LOW, WrongTarget, rollout
-from vlcmodel.reward import EpisodeScorer
+from vlcmodel.reward.online import EpisodeScorer
 
 
 def reward_curves(critic: Any, task: str, *, resolution: int, failures: int = 1, seed: int = 0,

@@ -6,7 +6,7 @@
 - group accuracy (VLMbench-style 1-of-N): within each `group` holding >= 1 success and >= 1 failure,
   does a success score strictly higher than every failure?
 
-Each episode is scored with the caption `vlcmodel.captions.ScoringCaptions` picks from these shards;
+Each episode is scored with the caption `vlcmodel.reward.captions.ScoringCaptions` picks from these shards;
 episodes left without one are left out of every metric (and counted). The motion rule
 (`vlcmodel.eval.baselines`) is evaluated on exactly the same episodes and frames.
 
@@ -26,12 +26,11 @@ from scipy.stats import spearmanr
 
 from vlcdata.core import sampling
 from vlcdata.core.errors import UserError
-from vlcmodel.captions import ScoringCaptions
-from vlcmodel.data import distinct_positions
+from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.eval.baselines import MOTION_NAME, motion_score
-from vlcmodel.losses import final_scores
-from vlcmodel.metrics import auroc
-from vlcmodel.preprocess import pixels_from_uint8, resize_crop_uint8
+from vlcmodel.reward.captions import ScoringCaptions
+from vlcmodel.train.losses import final_scores
+from vlcmodel.train.metrics import auroc
 
 
 @torch.inference_mode()
@@ -43,9 +42,8 @@ def encode_episodes(critic: Any, episodes: Iterable[Any], limit: int | None = No
     for ep in episodes:
         if limit is not None and len(out) >= limit:
             break
-        distinct = distinct_positions(ep.meta, ep.num_frames)
-        idx, mask = sampling.eval_indices(len(distinct), n)
-        frames = resize_crop_uint8(ep.frames(distinct[idx]), critic.image_size)
+        positions, mask = sampling.eval_positions(ep.meta, ep.num_frames, n)
+        frames = resize_crop_uint8(ep.frames(positions), critic.image_size)
         feats = critic.encode_frames(pixels_from_uint8(torch.from_numpy(frames))[None].to(critic.device))[0]
         out.append({"key": ep.key, "task": ep.meta.get("task"), "caption": ep.meta.get("caption"),
                     "success": bool(ep.meta.get("success")), "group": ep.meta.get("group"),

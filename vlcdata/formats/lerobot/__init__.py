@@ -2,8 +2,8 @@
 
 `layout` (paths and names the three agree on), `writer.LeRobotSink` (the `--format lerobot` sink),
 `reader.LeRobotEpisodes` (random access, decodes only the sampled frames), `validate.validate_lerobot`
-(checks a written dataset against its manifest), `video` (MP4 encode/decode), `stats` (meta/stats.json);
-`FORMAT` registers them.
+(checks a written dataset against its manifest), `video` (MP4 encode/decode), `stats` (meta/stats.json),
+`training` (the episodes as the trainer streams them); `FORMAT` registers them.
 """
 
 from __future__ import annotations
@@ -38,5 +38,11 @@ def _validate(directory: Path, manifest: dict[str, Any], quiet: bool) -> list[st
     return validate_lerobot(directory, manifest, quiet=quiet)
 
 
+def _training(source: Any, **options: Any) -> Any:
+    from vlcdata.formats.lerobot.training import training
+
+    return training(source, **options)
+
+
 FORMAT = StorageFormat(name="lerobot", make_sink=_sink, sample_episodes=_sample, validate=_validate,
-                       card_header=card_header, even_sides=True)
+                       card_header=card_header, even_sides=True, training=_training)

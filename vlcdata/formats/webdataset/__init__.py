@@ -1,6 +1,7 @@
 """WebDataset shards: `{split}-{unit:06d}.tar`, one sample per episode (KEY.json + KEY.fNNN.jpg).
 
-`writer` (the sink), `reader` (the project's one tar reader), `validate`; `FORMAT` registers them.
+`writer` (the sink), `reader` (the project's one tar reader; `tarscan` its fast path for local shards),
+`validate`, `training` (the shards as the trainer streams them); `FORMAT` registers them.
 """
 
 from __future__ import annotations
@@ -70,8 +71,15 @@ def _validate(directory: Path, manifest: dict[str, Any], quiet: bool) -> list[st
     return validate_webdataset(directory, manifest, quiet=quiet)
 
 
+def _training(source: Any, **options: Any) -> Any:
+    from vlcdata.formats.webdataset.training import training
+
+    return training(source, **options)
+
+
 FORMAT = StorageFormat(
     name="webdataset", make_sink=_sink, sample_episodes=_sample, validate=_validate, card_header=card_header,
+    training=_training,
     card_note="Each sample of a `{split}-NNNNNN.tar` shard is `KEY.json` (caption, success, task, frame_steps; "
               "where the source has them, `action` and `state`: one row per stored frame, the action taken at "
               "that frame's step) plus `KEY.f000.jpg` ... one JPEG per stored frame.\n",

@@ -1,0 +1,1 @@
+"""Training the critic: the loop, its settings, loss, optimiser, run directory, validation, processes."""
