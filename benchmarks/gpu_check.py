@@ -70,9 +70,8 @@ def cmd_train_bench(args: argparse.Namespace) -> int:
 
     from vlcmodel.data.preprocess import pixels_from_uint8
     from vlcmodel.model.checkpoint import build_critic
-    from vlcmodel.model.device import autocast_for, resolve_precision
+    from vlcmodel.model.device import autocast_for, resolve_device, resolve_precision
     from vlcmodel.train.config import TrainConfig
-    from vlcmodel.train.distributed import resolve_device
     from vlcmodel.train.loop import _make_optimizer
     from vlcmodel.train.objective import Objective
 

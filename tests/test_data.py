@@ -171,7 +171,7 @@ def _jpeg(width: int, height: int) -> bytes:
 
 @pytest.mark.parametrize("decoder", ["simplejpeg", "pil"])
 def test_large_jpegs_decode_at_reduced_dct_scale_never_below_the_training_size(monkeypatch, decoder):
-    from vlcmodel import data
+    from vlcdata.formats.webdataset import training as data
 
     if decoder == "pil":
         monkeypatch.setattr(data, "simplejpeg", None)
@@ -188,7 +188,7 @@ def test_large_jpegs_decode_at_reduced_dct_scale_never_below_the_training_size(m
 
 
 def test_the_fast_and_the_pil_jpeg_decoders_give_the_same_pixels(monkeypatch):
-    from vlcmodel import data
+    from vlcdata.formats.webdataset import training as data
 
     cases = [(_jpeg(w, h), size) for (w, h), size in [((224, 224), 224), ((640, 480), 224), ((640, 480), 64),
                                                       ((601, 449), 224), ((96, 72), 32)]]

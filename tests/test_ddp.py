@@ -20,7 +20,7 @@ from numerics import assert_fp32_close, critic_reductions
 from safetensors.torch import load_file
 
 from vlcdata.core.errors import UserError
-from vlcmodel import distributed
+from vlcmodel.train import distributed
 from vlcmodel.train.loop import TrainConfig, _workers_for, train
 from vlcmodel.train.rundir import checkpoint_dirs
 

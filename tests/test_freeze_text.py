@@ -42,7 +42,7 @@ def test_frozen_minilm_encodes_each_caption_once_and_matches_the_unfrozen_encode
 
 
 def test_a_full_caption_cache_starts_again_with_the_batch_it_was_given(monkeypatch):
-    from vlcmodel import model
+    from vlcmodel.model import critic as model
 
     critic = build_critic("tiny", text_tower="minilm", image_size=32, seed=0)
     critic.freeze_text_encoder()

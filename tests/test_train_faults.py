@@ -30,8 +30,8 @@ from typer.testing import CliRunner
 
 from vlcdata.core import fsutil
 from vlcdata.core.errors import DataError
-from vlcmodel import rundir
 from vlcmodel.cli import app
+from vlcmodel.train import rundir
 from vlcmodel.train.loop import TrainConfig, train
 from vlcmodel.train.rundir import checkpoint_dirs
 

@@ -31,9 +31,8 @@ def score(
       vlcmodel score --critic runs/mw40/best --video episode.mp4 --caption "Open a drawer"
     """
     from vlcmodel.model.checkpoint import load_critic
-    from vlcmodel.model.device import resolve_precision
+    from vlcmodel.model.device import resolve_device, resolve_precision
     from vlcmodel.reward.score import iter_shard_episodes, plot_scores, score_stored, score_video
-    from vlcmodel.train.distributed import resolve_device
 
     if bool(shards) == bool(video):
         raise UserError("give exactly one of --shards and --video")

@@ -18,6 +18,7 @@ from vlcdata.core.errors import DataError, UserError
 from vlcdata.core.fsutil import staged_dir
 from vlcmodel.model.backbones import ARCHITECTURES, architecture, build_vision, vision_config
 from vlcmodel.model.critic import CriticConfig, VideoLanguageCritic
+from vlcmodel.model.device import resolve_device
 from vlcmodel.model.text import (
     auto_tokenizer,
     choose_text,
@@ -27,7 +28,6 @@ from vlcmodel.model.text import (
     text_from_config,
 )
 from vlcmodel.model.towers import is_tower_spec, load_tower
-from vlcmodel.train.distributed import resolve_device
 
 FORMAT = "vlc-critic"
 OLD_POOLER = "text.encoder.pooler."  # BERT pooler weights of checkpoints written before the tower dropped it

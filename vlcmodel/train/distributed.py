@@ -22,6 +22,7 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 from vlcdata.core.errors import UserError
+from vlcmodel.model.device import resolve_device
 
 COLLECTIVE_TIMEOUT = timedelta(minutes=30)
 DEVICES = ("auto", "cpu", "cuda")
@@ -47,23 +48,6 @@ class Dist:
         """End the process group this process started (torchrun's processes then exit cleanly)."""
         if self.owns_group and dist.is_initialized():
             dist.destroy_process_group()
-
-
-def resolve_device(name: str | None) -> torch.device:
-    """--device auto|cpu|cuda|cuda:N for one process -> a torch.device (a clear error where CUDA is missing)."""
-    name = (name or "auto").strip()
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise UserError(f"--device {name}: no CUDA device here (use --device cpu)")
-        dev = torch.device(name)
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise UserError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) visible")
-        return dev
-    if name == "cpu":
-        return torch.device("cpu")
-    raise UserError(f"unknown --device {name!r}; choose auto, cpu, cuda or cuda:N")
 
 
 def setup_distributed(device: str | None = "auto") -> Dist:
