@@ -68,9 +68,9 @@ def synthetic_batch(batch: int, frames: int, size: int) -> dict[str, Any]:
 def cmd_train_bench(args: argparse.Namespace) -> int:
     import torch
 
-    from vlcmodel.data.preprocess import pixels_from_uint8
     from vlcmodel.model.checkpoint import build_critic
     from vlcmodel.model.device import autocast_for, resolve_device, resolve_precision
+    from vlcmodel.model.preprocess import pixels_from_uint8
     from vlcmodel.train.config import TrainConfig
     from vlcmodel.train.loop import _make_optimizer
     from vlcmodel.train.objective import Objective

@@ -141,8 +141,8 @@ class StoredSide:
 @torch.inference_mode()
 def encode_rank(side, cols, per_col) -> list[list]:
     """Per column and init: (stored features [6, n, F], motion scores [6], mask) or None."""
-    from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
     from vlcmodel.eval.baselines import motion_score
+    from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 
     out = []
     for items in per_col:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from vlcmodel.data.augment import IDENTITY, augment_pixels, crop_box, draw_params
-from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD, pixels_from_uint8
+from vlcmodel.model.preprocess import CLIP_MEAN, CLIP_STD, pixels_from_uint8
 
 
 def _gradient_frames(videos: int, size: int = 48) -> torch.Tensor:

@@ -16,8 +16,8 @@ from vlcdata.pipeline.job import DatasetJob, write_dataset
 from vlcdata.pipeline.units import WorkUnit
 from vlcdata.sources.toy import toy_episode, write_toy_dataset
 from vlcmodel.data.augment import device_inputs
-from vlcmodel.data.preprocess import pixels_from_uint8
 from vlcmodel.data.streams import StreamSettings, make_loader, training_stream
+from vlcmodel.model.preprocess import pixels_from_uint8
 
 
 class StaticEpisodes:

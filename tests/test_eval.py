@@ -22,7 +22,7 @@ from conftest import ListedUnits
 from typer.testing import CliRunner
 
 from vlcmodel.cli import app
-from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD
+from vlcmodel.model.preprocess import CLIP_MEAN, CLIP_STD
 
 runner = CliRunner()
 REPO = Path(__file__).resolve().parents[1]

@@ -17,9 +17,9 @@ from vlcmodel.cli import app
 from vlcmodel.data.batching import BatchSettings
 from vlcmodel.data.embed import embed
 from vlcmodel.data.features import load_unit, read_manifest
-from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.data.streams import StreamSettings, training_stream
 from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.train.loop import TrainConfig, train
 
 

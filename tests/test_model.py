@@ -9,8 +9,8 @@ import pytest
 import torch
 from numerics import assert_fp32_close, temporal_reductions
 
-from vlcmodel.data.preprocess import CLIP_MEAN, frames_to_pixels
 from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.model.preprocess import CLIP_MEAN, frames_to_pixels
 from vlcmodel.train.config import TrainConfig
 from vlcmodel.train.optim import param_groups
 

@@ -19,8 +19,8 @@ from vlcdata.core.errors import UserError
 from vlcdata.sources.toy import write_toy_dataset
 from vlcmodel.cli import app
 from vlcmodel.data.features import load_unit, read_manifest
-from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD
 from vlcmodel.model.checkpoint import build_critic, load_critic, save_critic
+from vlcmodel.model.preprocess import CLIP_MEAN, CLIP_STD
 from vlcmodel.train.loop import TrainConfig, train
 
 # float32 on either side of a 2-layer ViT of width 32: the two paths sum in different orders, ~1e-6 apart
@@ -176,7 +176,7 @@ def test_embed_and_train_features_with_a_tower_train_its_projection_only(timm_fi
     encoder = load_critic(tmp_path / "f" / "encoder")
     feats, offsets, _ = load_unit(tmp_path / "f", 0)
     from vlcdata.formats.webdataset.reader import iter_stored
-    from vlcmodel.data.preprocess import pixels_from_uint8
+    from vlcmodel.model.preprocess import pixels_from_uint8
 
     first = next(iter(iter_stored(shards[0])))
     with torch.no_grad():

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD
+from vlcmodel.model.preprocess import CLIP_MEAN, CLIP_STD
 
 NUM_PARAMS = 8  # left, top, width, height (fractions of the frame), gain a, offset b, hue (rad), saturation
 IDENTITY = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0], dtype=np.float32)

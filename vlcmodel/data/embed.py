@@ -34,7 +34,7 @@ from vlcdata.formats.webdataset.tarscan import shard_samples
 from vlcdata.formats.webdataset.training import decode_jpeg_for, expand_shards
 from vlcdata.pipeline.units import WorkUnit
 from vlcmodel.data.features import EMBED_STATE_DIR, ENCODER_DIR, FORMAT, MANIFEST, VERSION, unit_files
-from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
+from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.model.backbones import ProjectedTower, stored_features
 
 RUN_FILE = "run.json"

@@ -32,7 +32,7 @@ from vlcdata.core.sampling import distinct_positions, sample_seed
 from vlcdata.formats import get_format
 from vlcmodel.data.augment import draw_params
 from vlcmodel.data.batching import BatchSettings, Item, make_batches
-from vlcmodel.data.preprocess import resize_crop_uint8
+from vlcmodel.model.preprocess import resize_crop_uint8
 
 KINDS = ("shards", "lerobot", "features")  # the trainer's data options, and the keys of a mixture entry
 STORAGE = {"shards": "webdataset", "lerobot": "lerobot"}  # kinds that are storage formats of `vlcdata.formats`

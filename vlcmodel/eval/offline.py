@@ -26,8 +26,8 @@ from scipy.stats import spearmanr
 
 from vlcdata.core import sampling
 from vlcdata.core.errors import UserError
-from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.eval.baselines import MOTION_NAME, motion_score
+from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.reward.captions import ScoringCaptions
 from vlcmodel.train.losses import final_scores
 from vlcmodel.train.metrics import auroc

@@ -24,8 +24,8 @@ import torch
 
 from vlcdata.core import sampling
 from vlcdata.sim import metaworld as mw
-from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.eval.baselines import MOTION_NAME, motion_score
+from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 
 OBJECT = (slice(4, 7), slice(22, 25))  # current and previous-frame position of the first object
 GOAL = (slice(36, 39),)

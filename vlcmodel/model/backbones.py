@@ -104,7 +104,7 @@ class ProjectedTower(nn.Module):
     def __init__(self, tower: nn.Module, pool: str, out_dim: int, embed_dim: int, image_size: int,
                  mean: list[float], std: list[float]) -> None:
         super().__init__()
-        from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD
+        from vlcmodel.model.preprocess import CLIP_MEAN, CLIP_STD
 
         self.tower = tower
         self.pool = pool

@@ -45,7 +45,7 @@ class CriticConfig:
     pretrained_vision: bool = False  # weights came from a checkpoint (-> the small learning rate)
     pretrained_text: bool = False
     init_logit_scale: float = math.log(1 / 0.07)
-    head_init_std: float = 0.02  # std of the score head's initial weights (0: zeros, which collapses, see above)
+    head_init_std: float = 0.02  # std of the score head's initial weights (0: zeros, which collapses: see __init__)
     frame_conditioning: str = "all"  # "all": the score at t sees frames 1..t; "first_last": frames 1 and t (LOReL)
     # "early": the caption is the first token of the temporal transformer (CLIP4Clip's tight design); "late": the
     # transformer sees the frames alone and the caption meets each frame state at the score (a gated bilinear head)

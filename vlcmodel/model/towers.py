@@ -134,7 +134,7 @@ def _packaged(name: str, image_size: int | None) -> TowerSource:
 def _preprocessor(path: Path) -> tuple[list[float], list[float]]:
     """mean and std from a preprocessor_config.json (CLIP's statistics when there is none); the input size is the
     model config's image_size, which its position embeddings fix."""
-    from vlcmodel.data.preprocess import CLIP_MEAN, CLIP_STD
+    from vlcmodel.model.preprocess import CLIP_MEAN, CLIP_STD
 
     pp = _sidecar_file(path / "preprocessor_config.json")
     mean, std = pp.get("image_mean", list(CLIP_MEAN)), pp.get("image_std", list(CLIP_STD))

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from vlcdata.core.sampling import NUM_FRAMES, history_indices
-from vlcmodel.data.preprocess import pixels_from_uint8, resize_crop_uint8
 from vlcmodel.model.critic import last_valid_index
+from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 
 
 def frames_on_device(frames: np.ndarray, image_size: int, device: torch.device) -> torch.Tensor:
@@ -175,7 +175,7 @@ class EpisodeScorer:
 def score_video_from_scratch(critic: Any, caption: str, frames: np.ndarray, num_frames: int = NUM_FRAMES,
                              short_history: str = "pad") -> float:
     """S(v_1:T, c) the way the reference implementation computes it: encode the 12 sampled frames now."""
-    from vlcmodel.data.preprocess import frames_to_pixels
+    from vlcmodel.model.preprocess import frames_to_pixels
 
     device = next(critic.parameters()).device
     idx, mask = history_indices(len(frames), num_frames, short_history)

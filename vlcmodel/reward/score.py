@@ -12,8 +12,8 @@ import torch
 from vlcdata.core import limits, sampling
 from vlcdata.core.errors import DataError, UserError
 from vlcdata.formats.webdataset.training import expand_shards
-from vlcmodel.data.preprocess import frames_to_pixels, resize_crop_uint8
 from vlcmodel.model.critic import VideoLanguageCritic
+from vlcmodel.model.preprocess import frames_to_pixels, resize_crop_uint8
 from vlcmodel.reward.captions import ScoringCaptions
 
 

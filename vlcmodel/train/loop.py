@@ -1,7 +1,8 @@
 """The critic's training loop: one process or torchrun/DDP, streaming data, resume, validation.
 
-The pieces live beside it: settings (train_config), processes (distributed), loss (objective), optimiser and
-schedule (optim), the run directory and checkpoints (rundir).
+The pieces live beside it: settings (config), processes (distributed), loss (objective), optimiser and
+schedule (optim), the run directory and checkpoints (rundir). The data comes from `vlcmodel.data.streams`, which
+asks each format's registry entry for its training episodes.
 """
 
 from __future__ import annotations

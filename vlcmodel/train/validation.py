@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from vlcmodel.data.preprocess import pixels_from_uint8
 from vlcmodel.model.critic import VideoLanguageCritic
+from vlcmodel.model.preprocess import pixels_from_uint8
 from vlcmodel.train import losses
 from vlcmodel.train.metrics import auroc
 from vlcmodel.train.targets import caption_targets
