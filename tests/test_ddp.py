@@ -21,7 +21,7 @@ from safetensors.torch import load_file
 
 from vlcdata.core.errors import UserError
 from vlcmodel.train import distributed
-from vlcmodel.train.loop import TrainConfig, _workers_for, train
+from vlcmodel.train.loop import TrainConfig, _train_episodes, _workers_for, train
 from vlcmodel.train.rundir import checkpoint_dirs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -198,16 +198,19 @@ def test_bf16_training_keeps_scores_fp32_and_records_its_precision(toy, tmp_path
 
 
 def test_default_workers_follow_the_cores_within_the_shards(toy, tmp_path, monkeypatch):
-    from vlcmodel import train as train_mod
+    from vlcmodel.train import loop as train_mod
+
+    def workers(cfg: TrainConfig, world: int) -> int:
+        return _workers_for(cfg, _train_episodes(cfg, world), world)
 
     cfg = TrainConfig(out=str(tmp_path), shards=f"{toy}/train/train-*.tar")  # 4 shards, workers=None
     monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
     monkeypatch.setattr(train_mod, "available_cores", lambda: 16)
-    assert _workers_for(cfg, 1) == 4  # 15 free cores, but 4 shards
-    assert _workers_for(cfg, 2) == 2  # 2 shards per rank
+    assert workers(cfg, 1) == 4  # 15 free cores, but 4 shards
+    assert workers(cfg, 2) == 2  # 2 shards per rank
     monkeypatch.setattr(train_mod, "available_cores", lambda: 3)
-    assert _workers_for(cfg, 1) == 2
-    assert _workers_for(TrainConfig(out="x", shards=cfg.shards, workers=1), 1) == 1
+    assert workers(cfg, 1) == 2
+    assert workers(TrainConfig(out="x", shards=cfg.shards, workers=1), 1) == 1
 
 
 def test_rng_states_round_trip(tmp_path):
