@@ -7,8 +7,8 @@ import torch
 from numerics import assert_fp32_close
 
 from vlcdata.sources.toy import write_toy_dataset
-from vlcmodel.checkpoint import build_critic, load_critic
-from vlcmodel.train import TrainConfig, train
+from vlcmodel.model.checkpoint import build_critic, load_critic
+from vlcmodel.train.loop import TrainConfig, train
 
 CAPTIONS = ["push the puck left", "open the drawer", "push the puck left"]
 
@@ -42,7 +42,7 @@ def test_frozen_minilm_encodes_each_caption_once_and_matches_the_unfrozen_encode
 
 
 def test_a_full_caption_cache_starts_again_with_the_batch_it_was_given(monkeypatch):
-    from vlcmodel import model
+    from vlcmodel.model import critic as model
 
     critic = build_critic("tiny", text_tower="minilm", image_size=32, seed=0)
     critic.freeze_text_encoder()
