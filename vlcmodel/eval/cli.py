@@ -269,8 +269,9 @@ def curves(
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),
     precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
-    short_history: str = typer.Option("pad", "--short-history",
-                                      help="Histories under 12 frames: pad (as before) or repeat frames to 12."),
+    short_history: str = typer.Option("repeat", "--short-history",
+                                      help="Histories under 12 frames: repeat frames to 12, or pad (the runs made "
+                                           "before: a ramp with t alone, docs/rl.md)."),
 ) -> None:
     """Reward over time of a successful and unsuccessful episode (offset so r_1 = 0, scaled to the success peak).
 

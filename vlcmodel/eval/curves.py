@@ -19,7 +19,7 @@ from vlcmodel.reward.online import EpisodeScorer
 
 def reward_curves(critic: Any, task: str, *, resolution: int, failures: int = 1, seed: int = 0,
                   max_steps: int = 200, max_draws: int = 20, caption: str | None = None,
-                  short_history: str = "pad") -> list[dict[str, Any]]:
+                  short_history: str = "repeat") -> list[dict[str, Any]]:
     env = mw.make_env(task, seed)
     policy = mw.expert_policy(task)
     caption = caption or mw.caption(task)

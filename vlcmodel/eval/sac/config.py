@@ -63,8 +63,9 @@ class RunConfig:
                             min=1)
     precision: str = setting("auto", "The critic's reward in fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU); "
                              "SAC's own networks stay fp32.")
-    short_history: str = setting("pad", "How the critic scores histories shorter than its 12 frames: pad (scored "
-                                 "at position t: the critic's positional ramp) or repeat (frames repeated to 12).")
+    short_history: str = setting("repeat", "How the critic scores histories shorter than its 12 frames: repeat "
+                                 "(frames repeated to 12, scored where every longer history is) or pad (scored at "
+                                 "position t, the runs made before: a ramp with t alone, docs/rl.md).")
     async_envs: bool = setting(False, "Step and render each training env in its own process (gymnasium "
                                "AsyncVectorEnv): pays with a free CPU core per env; same results.")
 
@@ -79,7 +80,7 @@ class RunConfig:
         d.pop("async_envs")
         d.pop("precision")  # how the reward is computed, like the device
         d["sac"].pop("update_mode")
-        if d["short_history"] == "pad":  # the runs made before the setting existed
+        if d["short_history"] == "pad" or d["reward"] != "vlc":  # the runs made before it; no critic, no history
             d.pop("short_history")
         if d["num_envs"] == 1:
             d.pop("num_envs")
