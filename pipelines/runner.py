@@ -34,7 +34,6 @@ class StepFailed(RuntimeError):
     pass
 
 
-
 _PR_SET_PDEATHSIG = 1
 
 

@@ -18,14 +18,14 @@ Any other global is refused with `UnsafePickleError` (a `DataError`: the episode
 What the allowlist may still be asked to do is bounded too (`vlcdata.core.limits`), each breach a DataError:
 
 - size: a file over `pickle_bytes` is refused before it is read;
-- allocation: every allowlisted function is reached through `_Guarded`, which checks its arguments first
+- allocation: every allowlisted function is reached through `Guarded` (`guarded.py`), which checks its arguments first
   (an array or bytearray over `pickle_array_bytes`, such as the 30-byte `bytearray(10**9)`, is refused
   before it exists); arrays are rebuilt as `_PickledArray`, whose `__setstate__` checks the declared shape,
   dtype and data length before numpy sees them (object arrays are refused: a short list segfaults numpy);
 - attribute writes: pickle's BUILD sets attributes on whatever object is on its stack. Guarded functions
   and stand-in classes refuse it, so a pickle cannot rewrite `__defaults__` (or anything else) on an
   allowlisted function or class;
-- dtypes: `numpy.dtype` builds a `_DtypeSpec` that only records its description (type code, byte order,
+- dtypes: `numpy.dtype` builds a `DtypeSpec` that only records its description (type code, byte order,
   fields, subarray); numpy's own dtype `__setstate__` trusts its state, and a forged one (an object field
   with flags 0, a field at offset 2^40) makes the next copy of the array segfault. Each dtype is rebuilt
   from the description through numpy's public constructor, which checks it, with object fields refused;
@@ -39,8 +39,6 @@ What the allowlist may still be asked to do is bounded too (`vlcdata.core.limits
 
 from __future__ import annotations
 
-import codecs
-import collections
 import io
 import pickle
 from pathlib import Path
@@ -50,22 +48,8 @@ import numpy as np
 
 from vlcdata.core import limits
 from vlcdata.core.errors import DataError
-from vlcdata.sources.vlmbench.pickle_numpy import (
-    _NDARRAY_MARKER,
-    _check_bytearray,
-    _check_complex,
-    _check_encode,
-    _check_iterable,
-    _check_ordered_dict,
-    _DtypeSpec,
-    _frombuffer,
-    _Guarded,
-    _make_dtype_spec,
-    _numpy_attr,
-    _reconstruct,
-    _scalar,
-)
-from vlcdata.sources.vlmbench.stand_ins import _STAND_INS, Demo, RenderMode, StandIn, UnsafePickleError
+from vlcdata.sources.vlmbench.guarded import DtypeSpec, Guarded, data_globals
+from vlcdata.sources.vlmbench.stand_ins import STAND_INS, Demo, RenderMode, StandIn, UnsafePickleError
 
 __all__ = ["Demo", "UnsafePickleError", "check_shape", "load_demo", "loads_restricted"]
 
@@ -80,30 +64,12 @@ def _safe_reconstructor(cls: Any, base: Any, state: Any) -> Any:
 def _build_allowlist() -> dict[tuple[str, str], Any]:
     allowed: dict[tuple[str, str], Any] = {}
     for prefix in ("rlbench", "amsolver"):
-        for suffix, cls in _STAND_INS.items():
+        for suffix, cls in STAND_INS.items():
             mod, _, name = suffix.rpartition(".")
             allowed[(f"{prefix}.{mod}", name)] = cls
     allowed[("pyrep.const", "RenderMode")] = RenderMode
-    multiarray = ("numpy._core.multiarray", "numpy.core.multiarray")
-    numeric = ("numpy._core.numeric", "numpy.core.numeric")
-    _numpy_attr(multiarray, "scalar"), _numpy_attr(numeric, "_frombuffer")  # this numpy has both
-    scalar = _Guarded("numpy scalar", _scalar)
-    frombuffer = _Guarded("numpy _frombuffer", _frombuffer)
-    reconstruct = _Guarded("numpy _reconstruct", _reconstruct)
-    for spelling in ("numpy._core", "numpy.core"):
-        allowed[(f"{spelling}.multiarray", "_reconstruct")] = reconstruct
-        allowed[(f"{spelling}.multiarray", "scalar")] = scalar
-        allowed[(f"{spelling}.numeric", "_frombuffer")] = frombuffer
-    allowed[("numpy", "ndarray")] = _NDARRAY_MARKER
-    allowed[("numpy", "dtype")] = _Guarded("numpy.dtype", _make_dtype_spec)
-    allowed[("builtins", "set")] = _Guarded("set", set, _check_iterable)
-    allowed[("builtins", "frozenset")] = _Guarded("frozenset", frozenset, _check_iterable)
-    allowed[("builtins", "bytearray")] = _Guarded("bytearray", bytearray, _check_bytearray)
-    allowed[("builtins", "complex")] = _Guarded("complex", complex, _check_complex)
-    allowed[("builtins", "object")] = object  # only ever a marker argument of _reconstructor
-    allowed[("collections", "OrderedDict")] = _Guarded("OrderedDict", collections.OrderedDict, _check_ordered_dict)
-    allowed[("_codecs", "encode")] = _Guarded("_codecs.encode", codecs.encode, _check_encode)
-    allowed[("copyreg", "_reconstructor")] = _Guarded("copyreg._reconstructor", _safe_reconstructor)
+    allowed.update(data_globals())
+    allowed[("copyreg", "_reconstructor")] = Guarded("copyreg._reconstructor", _safe_reconstructor)
     # protocol 0-2 pickles spell builtins and copyreg the Python 2 way
     for (mod, name), obj in list(allowed.items()):
         py2 = {"builtins": "__builtin__", "copyreg": "copy_reg"}.get(mod)
@@ -114,7 +80,7 @@ def _build_allowlist() -> dict[tuple[str, str], Any]:
 
 _ALLOWED = _build_allowlist()
 _LEAVES = (str, bytes, bytearray, int, float, complex, bool, type(None), np.ndarray, np.generic, np.dtype,
-           _DtypeSpec)
+           DtypeSpec)
 
 
 def check_shape(obj: Any) -> None:

@@ -91,7 +91,7 @@ class RenderMode(StandIn):
     _stand_in_for = "RenderMode"
 
 
-_STAND_INS: dict[str, type[StandIn]] = {
+STAND_INS: dict[str, type[StandIn]] = {
     "demo.Demo": Demo,
     "backend.observation.Observation": Observation,
     "observation_config.ObservationConfig": ObservationConfig,

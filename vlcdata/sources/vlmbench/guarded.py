@@ -1,9 +1,12 @@
-"""Rebuilding numpy arrays, dtypes and scalars from a pickle without trusting it: each allowlisted numpy helper
-is reached through `_Guarded`, which checks the arguments (allocation sizes, object dtypes, forged dtype states)
-before numpy sees them (`vlcdata.sources.vlmbench.safe_pickle`'s docstring has the whole list)."""
+"""The data-only globals a VLMbench pickle may call, each behind a check: numpy's array, dtype and scalar
+rebuilders and a few builtins. Each is reached through `Guarded`, which checks the arguments (allocation sizes,
+object dtypes, forged dtype states) before numpy or the builtin sees them; `data_globals` is their part of the
+allowlist (`vlcdata.sources.vlmbench.safe_pickle`'s docstring has the whole list)."""
 
 from __future__ import annotations
 
+import codecs
+import collections
 import functools
 import importlib
 from typing import Any
@@ -43,7 +46,7 @@ def _check_alloc(nbytes: int, what: str) -> None:
         raise UnsafePickleError(f"refused {what} of {nbytes} bytes (over the limit pickle_array_bytes={cap})")
 
 
-class _DtypeSpec:
+class DtypeSpec:
     """What the pickle's `numpy.dtype(...)` plus BUILD describe; `resolve_dtype` turns it into a real dtype."""
 
     __slots__ = ("code", "state", "resolved")
@@ -65,9 +68,9 @@ class _DtypeSpec:
         raise UnsafePickleError("a pickled dtype description is not picklable")
 
 
-def _make_dtype_spec(obj: Any, *args: Any) -> _DtypeSpec:
+def _make_dtype_spec(obj: Any, *args: Any) -> DtypeSpec:
     _check_dtype(obj, *args)
-    return _DtypeSpec(obj)
+    return DtypeSpec(obj)
 
 
 @functools.lru_cache(maxsize=256)
@@ -94,7 +97,7 @@ def resolve_dtype(spec: Any, depth: int = 0) -> np.dtype:
         return _plain_dtype(spec)
     if depth > 8:
         raise UnsafePickleError("refused a dtype nested deeper than 8 levels")
-    if not isinstance(spec, _DtypeSpec):
+    if not isinstance(spec, DtypeSpec):
         raise UnsafePickleError(f"refused {type(spec).__name__} where a dtype belongs")
     base = _plain_dtype(spec.code)
     if spec.state is None:
@@ -160,7 +163,7 @@ class _PickledArray(np.ndarray):
         super().__setstate__(state)
 
 
-class _Guarded:
+class Guarded:
     """An allowlisted function as a pickle sees it: called through `check(*args)`; BUILD refused."""
 
     __slots__ = ("name", "fn", "check")
@@ -187,7 +190,7 @@ class _Guarded:
         raise UnsafePickleError(f"{self.name} is not picklable")
 
 
-_NDARRAY_MARKER = _Guarded("numpy.ndarray", None)
+_NDARRAY_MARKER = Guarded("numpy.ndarray", None)
 
 
 def _reconstruct(subtype: Any, shape: Any, dtype: Any) -> np.ndarray:
@@ -242,3 +245,29 @@ def _check_complex(*args: Any) -> None:
 def _check_ordered_dict(*args: Any) -> None:
     if args and not isinstance(args[0], (list, tuple)):
         raise UnsafePickleError("refused OrderedDict built from anything but a list of pairs")
+
+
+def data_globals() -> dict[tuple[str, str], Any]:
+    """(module, name) -> guarded callable, for the numpy rebuilders (numpy 2's `numpy._core` and numpy 1's
+    `numpy.core` spellings) and the data-only builtins."""
+    multiarray = ("numpy._core.multiarray", "numpy.core.multiarray")
+    numeric = ("numpy._core.numeric", "numpy.core.numeric")
+    _numpy_attr(multiarray, "scalar"), _numpy_attr(numeric, "_frombuffer")  # this numpy has both
+    scalar = Guarded("numpy scalar", _scalar)
+    frombuffer = Guarded("numpy _frombuffer", _frombuffer)
+    reconstruct = Guarded("numpy _reconstruct", _reconstruct)
+    allowed: dict[tuple[str, str], Any] = {}
+    for spelling in ("numpy._core", "numpy.core"):
+        allowed[(f"{spelling}.multiarray", "_reconstruct")] = reconstruct
+        allowed[(f"{spelling}.multiarray", "scalar")] = scalar
+        allowed[(f"{spelling}.numeric", "_frombuffer")] = frombuffer
+    allowed[("numpy", "ndarray")] = _NDARRAY_MARKER
+    allowed[("numpy", "dtype")] = Guarded("numpy.dtype", _make_dtype_spec)
+    allowed[("builtins", "set")] = Guarded("set", set, _check_iterable)
+    allowed[("builtins", "frozenset")] = Guarded("frozenset", frozenset, _check_iterable)
+    allowed[("builtins", "bytearray")] = Guarded("bytearray", bytearray, _check_bytearray)
+    allowed[("builtins", "complex")] = Guarded("complex", complex, _check_complex)
+    allowed[("builtins", "object")] = object  # only ever a marker argument of _reconstructor
+    allowed[("collections", "OrderedDict")] = Guarded("OrderedDict", collections.OrderedDict, _check_ordered_dict)
+    allowed[("_codecs", "encode")] = Guarded("_codecs.encode", codecs.encode, _check_encode)
+    return allowed
