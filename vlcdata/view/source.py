@@ -15,8 +15,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from vlcdata.core import sampling
 from vlcdata.core.errors import UserError
 from vlcdata.core.splits import key_fraction
@@ -61,16 +59,10 @@ class DatasetView:
 
 
 def strip_positions(meta: dict[str, Any], num_stored: int, n: int = STRIP_FRAMES) -> list[int]:
-    """The stored positions of the critic's `n` evaluation frames: `eval_indices` over the distinct stored
-    steps (short episodes store repeated steps), as the scorer picks them; padding dropped."""
-    steps = meta.get("frame_steps")
-    if steps and len(steps) == num_stored:
-        _, first = np.unique(np.asarray(steps, dtype=np.int64), return_index=True)
-        distinct = np.sort(first)
-    else:
-        distinct = np.arange(num_stored)
-    idx, mask = sampling.eval_indices(len(distinct), n)
-    return [int(p) for p in distinct[idx[mask]]]
+    """The stored positions of the critic's `n` evaluation frames, as the scorer picks them
+    (`sampling.eval_positions`); padding dropped."""
+    positions, mask = sampling.eval_positions(meta, num_stored, n)
+    return [int(p) for p in positions[mask]]
 
 
 def allocate(counts: dict[Any, int], limit: int) -> dict[Any, int]:

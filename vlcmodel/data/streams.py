@@ -63,19 +63,18 @@ class StreamSettings:
 
 
 class SampleMaker:
-    """(metadata, frame fetcher) -> one sample dict; shared by the WebDataset and LeRobot streams."""
+    """(metadata, frame fetcher) -> one sample dict; shared by every dataset's stream and the mixture's."""
 
     def __init__(self, settings: StreamSettings) -> None:
         self.s = settings
         self._augment = None
 
     def choose(self, meta: dict[str, Any], num_stored: int, epoch: int) -> tuple[np.ndarray, np.ndarray]:
+        if not self.s.train:
+            return sampling.eval_positions(meta, num_stored, self.s.num_frames)
         distinct = distinct_positions(meta, num_stored)
-        if self.s.train:
-            rng = np.random.default_rng(sample_seed(self.s.seed, epoch, str(meta.get("key"))))
-            idx, mask = sampling.train_indices(len(distinct), self.s.num_frames, rng)
-        else:
-            idx, mask = sampling.eval_indices(len(distinct), self.s.num_frames)
+        rng = np.random.default_rng(sample_seed(self.s.seed, epoch, str(meta.get("key"))))
+        idx, mask = sampling.train_indices(len(distinct), self.s.num_frames, rng)
         return distinct[idx], mask
 
     def frames(self, frames: np.ndarray) -> torch.Tensor:
