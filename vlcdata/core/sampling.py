@@ -72,9 +72,18 @@ def train_indices(
 
 
 SHORT_HISTORIES = ("pad", "repeat")
+SHORT_HISTORY = "repeat"  # the default of every scorer and command (pad: the runs made before; docs/rl.md)
 
 
-def history_indices(num_seen: int, n: int = NUM_FRAMES, short: str = "pad") -> tuple[np.ndarray, np.ndarray]:
+def check_short_history(value: str) -> None:
+    """One `error:` line for a --short-history outside SHORT_HISTORIES."""
+    from vlcdata.core.errors import UserError
+
+    if value not in SHORT_HISTORIES:
+        raise UserError(f"--short-history {value!r}: choose one of {', '.join(SHORT_HISTORIES)}")
+
+
+def history_indices(num_seen: int, n: int = NUM_FRAMES, short: str = SHORT_HISTORY) -> tuple[np.ndarray, np.ndarray]:
     """Frames the RL reward scores after `num_seen` steps: linspace over the history so far.
 
     A history shorter than n frames is either padded (`pad`: the critic scores it at position num_seen - 1,

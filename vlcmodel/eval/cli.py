@@ -10,6 +10,7 @@ import typer
 from vlcdata.core.errors import UserError, cli_errors
 from vlcdata.core.fsutil import atomic_write_json, atomic_write_text
 from vlcdata.core.owned import SIGNATURE, check_file_target, claim_dir, signed
+from vlcdata.core.sampling import SHORT_HISTORY
 from vlcdata.core.settings import from_settings, settings_command
 from vlcmodel.eval.sac.config import RunConfig, SACConfig, check_run
 
@@ -269,7 +270,7 @@ def curves(
     seed: int = typer.Option(0, "--seed"),
     device: str = typer.Option("auto", "--device"),
     precision: str = typer.Option("auto", "--precision", help="fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU)."),
-    short_history: str = typer.Option("repeat", "--short-history",
+    short_history: str = typer.Option(SHORT_HISTORY, "--short-history",
                                       help="Histories under 12 frames: repeat frames to 12, or pad (the runs made "
                                            "before: a ramp with t alone, docs/rl.md)."),
 ) -> None:
@@ -281,14 +282,13 @@ def curves(
 
       vlcmodel eval curves --critic runs/demo/critic/best --task reach-v3 --failures 2 --out reach.png
     """
-    from vlcdata.core.sampling import SHORT_HISTORIES
+    from vlcdata.core.sampling import check_short_history
     from vlcmodel.eval.curves import reward_curves
     from vlcmodel.eval.envs import caption_for
     from vlcmodel.eval.plots import plot_reward_curves
 
     caption_for(task)
-    if short_history not in SHORT_HISTORIES:
-        raise UserError(f"--short-history {short_history!r}: choose one of {', '.join(SHORT_HISTORIES)}")
+    check_short_history(short_history)
     check_file_target(out)
     check_file_target(out.with_suffix(".json"))
     model = _with_precision(_load_critic(critic, _device(device)), precision)

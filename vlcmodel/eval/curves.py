@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from vlcdata.core.sampling import SHORT_HISTORY
 from vlcdata.sim import metaworld as mw
 from vlcmodel.eval.rank import WORKSPACE_HIGH, WORKSPACE_LOW, WrongTarget, rollout
 from vlcmodel.reward.online import EpisodeScorer
@@ -19,7 +20,7 @@ from vlcmodel.reward.online import EpisodeScorer
 
 def reward_curves(critic: Any, task: str, *, resolution: int, failures: int = 1, seed: int = 0,
                   max_steps: int = 200, max_draws: int = 20, caption: str | None = None,
-                  short_history: str = "repeat") -> list[dict[str, Any]]:
+                  short_history: str = SHORT_HISTORY) -> list[dict[str, Any]]:
     env = mw.make_env(task, seed)
     policy = mw.expert_policy(task)
     caption = caption or mw.caption(task)

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlcdata.core.sampling import NUM_FRAMES, history_indices
+from vlcdata.core.sampling import NUM_FRAMES, SHORT_HISTORY, history_indices
 from vlcmodel.model.critic import last_valid_index
 from vlcmodel.model.preprocess import pixels_from_uint8, resize_crop_uint8
 
@@ -49,7 +49,7 @@ class BatchedEpisodeScorer:
 
     def __init__(self, critic: Any, captions: str | Sequence[str], num_envs: int = 1, *,
                  num_frames: int = NUM_FRAMES, max_steps: int = 1024, device: torch.device | str | None = None,
-                 short_history: str = "repeat") -> None:
+                 short_history: str = SHORT_HISTORY) -> None:
         self.critic = critic
         self.short_history = short_history
         self.num_envs = int(num_envs)
@@ -147,7 +147,7 @@ class EpisodeScorer:
     """One growing video against one caption (a `BatchedEpisodeScorer` of one env); `add_frame` -> S(v_1:t, c)."""
 
     def __init__(self, critic: Any, caption: str, *, num_frames: int = NUM_FRAMES, max_steps: int = 1024,
-                 device: torch.device | str | None = None, short_history: str = "repeat") -> None:
+                 device: torch.device | str | None = None, short_history: str = SHORT_HISTORY) -> None:
         self.batched = BatchedEpisodeScorer(critic, caption, 1, num_frames=num_frames, max_steps=max_steps,
                                             device=device, short_history=short_history)
         self.critic, self.device, self.text = critic, self.batched.device, self.batched.text
@@ -173,7 +173,7 @@ class EpisodeScorer:
 
 @torch.inference_mode()
 def score_video_from_scratch(critic: Any, caption: str, frames: np.ndarray, num_frames: int = NUM_FRAMES,
-                             short_history: str = "repeat") -> float:
+                             short_history: str = SHORT_HISTORY) -> float:
     """S(v_1:T, c) the way the reference implementation computes it: encode the 12 sampled frames now."""
     from vlcmodel.model.preprocess import frames_to_pixels
 
@@ -252,7 +252,7 @@ class BatchedVLCReward:
 
     def __init__(self, critic: Any, captions: str | Sequence[str], num_envs: int = 1, *, w_vlc: float = 1.0,
                  w_sparse: float = 50.0, gamma: float = 0.99, normalize: bool = True, max_steps: int = 1024,
-                 short_history: str = "repeat") -> None:
+                 short_history: str = SHORT_HISTORY) -> None:
         self.scorer = BatchedEpisodeScorer(critic, captions, num_envs, max_steps=max_steps,
                                            short_history=short_history)
         self.w_vlc, self.w_sparse = w_vlc, w_sparse

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from vlcdata.core.sampling import SHORT_HISTORY
 from vlcdata.core.settings import setting
 
 UPDATE_MODES = ("eager", "compile", "graph")
@@ -63,7 +64,7 @@ class RunConfig:
                             min=1)
     precision: str = setting("auto", "The critic's reward in fp32, bf16 or auto (bf16 on CUDA, fp32 on the CPU); "
                              "SAC's own networks stay fp32.")
-    short_history: str = setting("repeat", "How the critic scores histories shorter than its 12 frames: repeat "
+    short_history: str = setting(SHORT_HISTORY, "How the critic scores histories shorter than its 12 frames: repeat "
                                  "(frames repeated to 12, scored where every longer history is) or pad (scored at "
                                  "position t, the runs made before: a ramp with t alone, docs/rl.md).")
     async_envs: bool = setting(False, "Step and render each training env in its own process (gymnasium "
@@ -93,7 +94,7 @@ def check_run(cfg: RunConfig, device: str) -> None:
     """UserError for settings no run can go with, checked once (by `vlcmodel eval sac` before it writes anything,
     and by `train_run`): the reward, the task, the update mode on `device`, the step count, the short history."""
     from vlcdata.core.errors import UserError
-    from vlcdata.core.sampling import SHORT_HISTORIES
+    from vlcdata.core.sampling import check_short_history
     from vlcmodel.eval.envs import caption_for
 
     if cfg.reward not in REWARDS:
@@ -106,5 +107,4 @@ def check_run(cfg: RunConfig, device: str) -> None:
         raise UserError("--update-mode graph needs a CUDA device (CUDA graphs); on the CPU use eager")
     if cfg.steps % cfg.num_envs:
         raise UserError(f"--steps {cfg.steps} is not a multiple of --num-envs {cfg.num_envs}")
-    if cfg.short_history not in SHORT_HISTORIES:
-        raise UserError(f"--short-history {cfg.short_history!r}: choose one of {', '.join(SHORT_HISTORIES)}")
+    check_short_history(cfg.short_history)
