@@ -2,7 +2,7 @@
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
-EXTRAS ?= dev
+EXTRAS ?= dev,towers
 TEST_EXTRAS := dev,openx,ray,towers
 export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE ?= 1

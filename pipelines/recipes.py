@@ -8,12 +8,14 @@
 - openx:    ingest Open X-Embodiment, train on a weighted mixture of its datasets (Octo's magic-soup weights),
             SAC on Meta-World with the Open X critic (cross-domain).
 - vlmbench: ingest VLMbench, train, offline metrics with group (1-of-N) accuracy on its test split.
-- mw40-cpu: MW40 -> MW10 on a 2-core CPU in under an hour: small-resolution data, the from-scratch conv critic
-            (+ the LOReL objective for a second row), offline metrics and 1-of-6 ranking, ROOT/results.md;
-            `--set tower=efficientnet-lite0` adds a frozen pretrained-tower row (off: not measured better).
-- mw40-cpu-rl: SAC from Meta-World state on 3 MW40 training tasks with sparse, vlc (the mw40-cpu critic)
-            and dense rewards, seeds in parallel on both cores; ROOT/rl/results.md + ROOT/rl/curves.png
-            (docs/rl.md: how the tasks and the CPU budget were chosen).
+- mw40-cpu: MW40 -> MW10 on a 2-core CPU in about an hour: small-resolution data; the critic in ROOT/critic is
+            a frozen packaged ImageNet tower (`tower`, encoded once by `vlcmodel embed`) with the temporal and text
+            sides trained on its features; the from-scratch conv critic is a comparison row (ROOT/conv;
+            `--set tower=` makes it the default again), `--set lorel=1` adds the LOReL objective; offline
+            metrics and 1-of-6 ranking of each, ROOT/results.md (docs/critic-learning.md, issue 22).
+- mw40-cpu-rl: SAC from Meta-World state on 3 MW40 training tasks with sparse, vlc (the mw40-cpu recipe's conv
+            critic, the one docs/rl.md measured) and dense rewards, seeds in parallel on both cores;
+            ROOT/rl/results.md + ROOT/rl/curves.png (docs/rl.md: how the tasks and the CPU budget were chosen).
 """
 
 from __future__ import annotations
@@ -47,18 +49,18 @@ DEFAULTS: dict[str, dict[str, Any]] = {
               "clip": "openai/clip-vit-base-patch32", "train_steps": 200000, "batch_size": 64, "seeds": "0,1,2,3,4",
               "sac_steps": 800000, "sac_tasks": "", "dense_root": "runs/mw50", "workers": 8,
               "mixture_weights": "manifests/openx_mixture.yaml"},
-    # measured on 2 shared cores (docs/critic-learning.md): the conv critic, grouped batches, relative ranking at
-    # alpha 1, MiniLM tuned at 1e-4 (text_lr_mult 0.1: better on held-out tasks than 1e-6); 1500 steps took about
-    # 20 min of training; --threads 1 plus one data worker keeps both cores busy
-    # without oversubscribing them
+    # measured on 2 shared cores (docs/critic-learning.md): the conv critic (the `conv` row), grouped batches,
+    # relative ranking at alpha 1, MiniLM tuned at 1e-4 (text_lr_mult 0.1: better on held-out tasks than 1e-6);
+    # 1500 steps took about 20 min of training; --threads 1 plus one data worker keeps both cores busy
+    # without oversubscribing them. The default critic (`tower_*`, issue 22's levers): a frozen packaged tower,
+    # at its 224 px input, late fusion, MiniLM frozen, the paper's absolute ranking at alpha 33, 400 steps.
     "mw40-cpu": {"root": "runs/mw40-cpu", "data": "", "successes": 8, "failures": 6, "test_successes": 4,
                  "test_failures": 4, "resolution": 64, "clip": "conv", "train_steps": 1500, "batch_size": 16,
                  "train_lr": 1e-3, "text_lr_mult": 0.1, "alpha": 1.0, "ranking": "relative", "val_every": 250,
                  "threads": 1, "workers": 1, "data_workers": 2,
-                 "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 1,
-                 # a pretrained tower without the hub, frozen (embed + train --features): an extra row, off by
-                 # default until it measures better than the conv critic (docs/critic-learning.md, issue 22)
-                 "tower": "", "tower_size": 64, "tower_fusion": "early"},
+                 "rank_inits_mw40": 3, "rank_inits_mw10": 10, "rank_seed": 1, "lorel": 0, "conv": 1,
+                 "tower": "efficientnet-lite0", "tower_size": 224, "tower_fusion": "late", "tower_steps": 400,
+                 "tower_warmup": 50, "tower_ranking": "absolute", "tower_alpha": 33.0},
     # SAC at CPU scale (docs/rl.md): the same settings for the three rewards; smaller networks and batch,
     # fewer random steps, half an update per step and 150-step episodes than the paper (all listed in results.md).
     # Probes at 12k steps (seed 0): dense reached 50% on handle-press, 0-10% on door-lock and reach-wall (and 0%
@@ -220,22 +222,44 @@ def _cpu_train(s: dict[str, Any], name: str, data: Path, out: Path, extra: list[
                                   "--resume", "--quiet"] + extra)
 
 
+def _cpu_data(s: dict[str, Any], data: Path) -> Iterator[Step]:
+    common = ["--noise", "0.7", "--resolution", str(s["resolution"]), "--workers", str(s["data_workers"]), "--quiet"]
+    yield Step("data-mw40", VLCDATA + ["generate", "metaworld", "--split", "mw40", "--successes", str(s["successes"]),
+                                       "--failures", str(s["failures"]), "--out", str(data / "mw40")] + common)
+    yield Step("data-mw10", VLCDATA + ["generate", "metaworld", "--split", "mw10", "--split-name", "test",
+                                       "--successes", str(s["test_successes"]), "--failures", str(s["test_failures"]),
+                                       "--out", str(data / "mw10")] + common)
+
+
+def _cpu_conv(s: dict[str, Any], root: Path) -> tuple[str, Path]:
+    """Step-name prefix and directory of the from-scratch conv critic: the default (ROOT) without a tower, else
+    the comparison row (ROOT/conv)."""
+    return ("", root) if not s["tower"] else ("conv-", root / "conv")
+
+
+def _cpu_conv_train(s: dict[str, Any], root: Path, data: Path) -> Step:
+    prefix, base = _cpu_conv(s, root)
+    return _cpu_train(s, f"{prefix}train", data, base / "critic", ["--alpha", str(s["alpha"]),
+                                                                   "--ranking", str(s["ranking"])])
+
+
 def _cpu_tower(s: dict[str, Any], root: Path, data: Path) -> Iterator[Step]:
-    """The frozen-tower row: the tower encodes the MW40 training frames once (`vlcmodel embed`), the temporal and
-    text sides train on those features, and the critic is evaluated on pixels like the conv one (rendered at the
-    data's resolution, resized to the tower's)."""
-    feats, base = root / "tower" / "features", root / "tower"
-    yield Step("tower-embed", VLCMODEL + ["embed", "--shards", str(data / "mw40" / "train-*.tar"), "--clip",
-                                          str(s["tower"]), "--image-size", str(s["tower_size"]), "--out", str(feats),
-                                          "--quiet"])
-    yield Step("tower-train", VLCMODEL + ["train", "--features", str(feats), "--out", str(base / "critic"),
-                                          "--text-tower", "minilm", "--steps", str(s["train_steps"]),
-                                          "--batch-size", str(s["batch_size"]), "--lr", str(s["train_lr"]),
-                                          "--clip-lr-mult", str(s["text_lr_mult"]), "--alpha", str(s["alpha"]),
-                                          "--ranking", str(s["ranking"]), "--fusion", str(s["tower_fusion"]),
-                                          "--threads", str(s["threads"]), "--workers", str(s["workers"]),
-                                          "--save-every", str(s["val_every"]), "--resume", "--quiet"])
-    yield from _cpu_evals(s, "tower-", base, base / "critic" / "best", data, resolution=int(s["resolution"]))
+    """The default critic: the tower encodes the MW40 training frames once (`vlcmodel embed`, frames resized to
+    its input size), the temporal and text sides train on those features (MiniLM frozen, each caption encoded
+    once), and the critic is evaluated on pixels like the conv one (rendered at the data's resolution, resized to
+    the tower's)."""
+    feats = root / "features"
+    yield Step("embed", VLCMODEL + ["embed", "--shards", str(data / "mw40" / "train-*.tar"), "--clip",
+                                    str(s["tower"]), "--image-size", str(s["tower_size"]), "--out", str(feats),
+                                    "--quiet"])
+    yield Step("train", VLCMODEL + ["train", "--features", str(feats), "--out", str(root / "critic"),
+                                    "--text-tower", "minilm", "--freeze-text", "--steps", str(s["tower_steps"]),
+                                    "--warmup", str(s["tower_warmup"]), "--batch-size", str(s["batch_size"]),
+                                    "--lr", str(s["train_lr"]), "--alpha", str(s["tower_alpha"]),
+                                    "--ranking", str(s["tower_ranking"]), "--fusion", str(s["tower_fusion"]),
+                                    "--threads", str(s["threads"]), "--workers", str(s["workers"]),
+                                    "--save-every", str(s["val_every"]), "--resume", "--quiet"])
+    yield from _cpu_evals(s, "", root, root / "critic" / "best", data, resolution=int(s["resolution"]))
 
 
 def _cpu_evals(s: dict[str, Any], prefix: str, base: Path, critic: Path, data: Path,
@@ -263,20 +287,17 @@ def _digest(paths: list[Path]) -> str:
 def mw40_cpu(s: dict[str, Any]) -> Iterator[Step]:
     root = Path(s["root"])
     data = Path(s["data"]) if s["data"] else root / "data"
-    common = ["--noise", "0.7", "--resolution", str(s["resolution"]), "--workers", str(s["data_workers"]), "--quiet"]
-    yield Step("data-mw40", VLCDATA + ["generate", "metaworld", "--split", "mw40", "--successes", str(s["successes"]),
-                                       "--failures", str(s["failures"]), "--out", str(data / "mw40")] + common)
-    yield Step("data-mw10", VLCDATA + ["generate", "metaworld", "--split", "mw10", "--split-name", "test",
-                                       "--successes", str(s["test_successes"]), "--failures", str(s["test_failures"]),
-                                       "--out", str(data / "mw10")] + common)
-    yield _cpu_train(s, "train", data, root / "critic", ["--alpha", str(s["alpha"]), "--ranking", str(s["ranking"])])
-    yield from _cpu_evals(s, "", root, root / "critic" / "best", data)
+    yield from _cpu_data(s, data)
+    if s["tower"]:
+        yield from _cpu_tower(s, root, data)
+    prefix, base = _cpu_conv(s, root)
+    if not s["tower"] or int(s["conv"]):
+        yield _cpu_conv_train(s, root, data)
+        yield from _cpu_evals(s, prefix, base, base / "critic" / "best", data)
     if int(s["lorel"]):
         yield _cpu_train(s, "train-lorel", data, root / "lorel" / "critic", ["--objective", "lorel"])
         yield from _cpu_evals(s, "lorel-", root / "lorel", root / "lorel" / "critic" / "best", data)
-    if s["tower"]:
-        yield from _cpu_tower(s, root, data)
-    inputs = [base / f"{k}.json" for base in (root, root / "lorel", root / "tower")
+    inputs = [base / f"{k}.json" for base in (root, root / "conv", root / "lorel")
               for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")]
     # the digest of its inputs is part of the command: a rerun rewrites the table only when an input changed
     yield Step("table", [sys.executable, "-m", "pipelines.results_table", "--root", str(root),
@@ -301,9 +322,13 @@ def mw40_cpu_rl(s: dict[str, Any]) -> Iterator[Step]:
     root = Path(s["root"])
     if s["critic"]:
         critic = Path(s["critic"])
-    else:  # the mw40-cpu recipe's critic in the same ROOT, trained first (its completed steps are skipped)
-        critic = root / "critic" / "best"
-        yield from mw40_cpu(dict(DEFAULTS["mw40-cpu"], root=str(root), lorel=0))
+    else:  # the mw40-cpu recipe's conv critic in the same ROOT (the one docs/rl.md measured), trained first; the
+        # steps are the mw40-cpu recipe's own, so a ROOT where that recipe ran skips them
+        cpu = dict(DEFAULTS["mw40-cpu"], root=str(root))
+        data = root / "data"
+        yield from _cpu_data(cpu, data)
+        yield _cpu_conv_train(cpu, root, data)
+        critic = _cpu_conv(cpu, root)[1] / "critic" / "best"
     from vlcmodel.eval.envs import resolve_tasks
 
     tasks, rewards, out = resolve_tasks(s["tasks"]), [r for r in str(s["rewards"]).split(",") if r], root / "rl"

@@ -17,7 +17,9 @@ from vlcdata.core.fsutil import atomic_write_text
 
 # the paper's MW10 1-of-6 means (Table "Model-based experiment"), shown when rank.json carries no "paper" rows
 PAPER_MW10 = {"VLC": 0.80, "RoboCLIP": 0.46, "LOReL": 0.36}
-TARGETS = {"mw40_auroc": 0.95, "mw40_rank": 0.90}
+# issue 10's MW40 AUROC, issue 22's 1-of-6 targets (and: MW10 AUROC above the motion rule's)
+TARGETS = {"mw40_auroc": 0.95, "mw40_rank": 0.95, "mw10_rank": 0.60}
+DEFAULT_ROW, CONV_ROW, LOREL_ROW = "VLC (this recipe's critic)", "VLC, conv from scratch", "LOReL objective, conv"
 
 
 def _load(path: Path) -> dict[str, Any] | None:
@@ -53,12 +55,25 @@ def _train_seconds(run: Path) -> float | None:
     return seconds[-1] if seconds else None
 
 
+def _train_config(run: Path) -> dict[str, Any]:
+    """The trainer's settings, from its newest checkpoint (trainer_state.json holds them)."""
+    states = sorted((run / "checkpoints").glob("step-*/trainer_state.json"))
+    return _get(_load(states[-1]), "config") or {} if states else {}
+
+
 def _training(run: Path) -> str:
     best = _load(run / "best" / "config.json") or {}
     critic = best.get("critic", {})
     parts = [f"`--clip {critic['clip']}`"] if critic.get("clip") else []
+    args = _train_config(run)
+    if args.get("features"):  # trained on stored features: the tower itself did not train
+        parts.append("tower frozen (trained on its stored features)")
     if critic.get("text_tower"):
-        parts.append(f"text tower `{critic['text_tower']}`")
+        parts.append(f"text tower `{critic['text_tower']}`" + (" frozen" if args.get("freeze_text") else ""))
+    if critic.get("fusion"):
+        parts.append(f"{critic['fusion']} fusion")
+    if args.get("ranking"):
+        parts.append(f"{args['ranking']} ranking, alpha {args.get('alpha')}")
     if best.get("step") is not None:
         parts.append(f"best at step {best['step']}")
     seconds = _train_seconds(run)
@@ -69,18 +84,15 @@ def _training(run: Path) -> str:
 
 def build_table(root: Path) -> str:
     """The markdown of ROOT/results.md."""
-    runs = {"VLC (this recipe)": root, "LOReL objective (this recipe)": root / "lorel"}
-    tower = _get(_load(root / "tower" / "critic" / "best" / "config.json"), "critic", "clip")
-    if tower:  # the recipe's `tower` row (a frozen pretrained tower, issue 22)
-        runs[f"VLC, frozen {tower} features (this recipe)"] = root / "tower"
+    runs = {DEFAULT_ROW: root, CONV_ROW: root / "conv", LOREL_ROW: root / "lorel"}
     docs = {name: {k: _load(base / f"{k}.json") for k in ("offline-mw40", "offline-mw10", "rank-mw40", "rank-mw10")}
             for name, base in runs.items()}
-    vlc = docs["VLC (this recipe)"]
+    vlc = docs[DEFAULT_ROW]
     # a comparison row whose steps did not run (e.g. `--set lorel=0`) is left out, not shown as "?" and "-"
     for name in list(runs)[1:]:
         if not (runs[name] / "critic").exists() and not any(docs[name].values()):
             del runs[name], docs[name]
-    lines = ["# mw40-cpu: a critic trained from scratch on MW40 on a CPU", ""]
+    lines = ["# mw40-cpu: critics trained on MW40 on a CPU, ranked on MW40 and the held-out MW10", ""]
     lines.append("| critic | training |")
     lines.append("| --- | --- |")
     for name, base in runs.items():
@@ -108,22 +120,29 @@ def build_table(root: Path) -> str:
                      f" | {_pct(_get(d['offline-mw10'], 'retrieval_r1'))} |")
     lines.append(f"| motion rule | {_auc(_get(vlc['offline-mw40'], 'baselines', 'motion', 'auroc'))}"
                  f" | {_auc(_get(vlc['offline-mw10'], 'baselines', 'motion', 'auroc'))} | - | - |")
-    lines += ["", "## Targets (issue 10)", "", "| target | measured | met |", "| --- | ---: | :---: |"]
-    auroc = _get(vlc["offline-mw40"], "auroc")
+    lines += ["", "## Targets (issues 10 and 22), this recipe's critic", "", "| target | measured | met |",
+              "| --- | ---: | :---: |"]
+    auroc, auroc10 = _get(vlc["offline-mw40"], "auroc"), _get(vlc["offline-mw10"], "auroc")
+    motion_auroc10 = _get(vlc["offline-mw10"], "baselines", "motion", "auroc")
     rank40 = _get(vlc["rank-mw40"], "mean")
     rank10 = _get(vlc["rank-mw10"], "mean")
     motion10 = _get(vlc["rank-mw10"], "baselines", "motion", "mean")
 
-    def met(ok: bool | None) -> str:
-        return "-" if ok is None else ("yes" if ok else "no")
+    def met(value: Any, bound: Any) -> str:
+        return "-" if value is None or bound is None else ("yes" if value >= bound else "no")
 
     lines.append(f"| MW40 held-out episodes AUROC >= {TARGETS['mw40_auroc']} | {_auc(auroc)} | "
-                 f"{met(None if auroc is None else auroc >= TARGETS['mw40_auroc'])} |")
+                 f"{met(auroc, TARGETS['mw40_auroc'])} |")
     lines.append(f"| MW40 1-of-6 at new initial states >= {100 * TARGETS['mw40_rank']:.0f}% | {_pct(rank40)} | "
-                 f"{met(None if rank40 is None else rank40 >= TARGETS['mw40_rank'])} |")
-    lines.append(f"| MW10 1-of-6 above the motion rule ({_pct(motion10)}), aiming for the paper's 80% | "
-                 f"{_pct(rank10)} | "
-                 f"{met(None if rank10 is None or motion10 is None else rank10 > motion10)} |")
+                 f"{met(rank40, TARGETS['mw40_rank'])} |")
+    lines.append(f"| MW10 1-of-6 >= {100 * TARGETS['mw10_rank']:.0f}%, aiming for the paper's 80% | {_pct(rank10)} | "
+                 f"{met(rank10, TARGETS['mw10_rank'])} |")
+    beats = None if rank10 is None or motion10 is None else rank10 > motion10
+    lines.append(f"| MW10 1-of-6 above the motion rule ({_pct(motion10)}) | {_pct(rank10)} | "
+                 f"{'-' if beats is None else ('yes' if beats else 'no')} |")
+    beats = None if auroc10 is None or motion_auroc10 is None else auroc10 > motion_auroc10
+    lines.append(f"| MW10 test AUROC above the motion rule ({_auc(motion_auroc10)}) | {_auc(auroc10)} | "
+                 f"{'-' if beats is None else ('yes' if beats else 'no')} |")
     for key, title in (("rank-mw10", "MW10 per task"), ("rank-mw40", "MW40 per task")):
         md = root / f"{key}.md"
         if md.is_file():

@@ -55,6 +55,9 @@ class TrainConfig:
                             "(vlcmodel.train.rewind).",
                             min=0.0, max=1.0)
     objective: str = setting("vlc", "vlc (contrastive + ranking) or lorel.")
+    caption_negatives: int = setting(0, "Each batch caption's K nearest captions seen so far (the critic's text "
+                                     "space) join the video->text softmax as negatives without videos: 'open' "
+                                     "beside 'close' the drawer (vlcmodel.train.caption_negatives).", min=0)
     alpha: float = setting(33.0, "Sequential ranking weight (0: the paper's ablation).")
     alpha_warmup: int = setting(0, "Ramp the ranking weight in linearly from 0 over these first steps.", min=0)
     ranking: str = setting("absolute", "absolute: rank S(v_1:t, c) (the paper); relative: rank a success's lead "

@@ -267,7 +267,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
     if cfg.freeze_text:
         critic.freeze_text_encoder()
     frame_side = FeatureCritic(critic) if cfg.features else critic  # features: the image tower is skipped
-    objective = Objective(frame_side, cfg.objective, cfg.alpha, cfg.ranking).to(d.device)
+    objective = Objective(frame_side, cfg.objective, cfg.alpha, cfg.ranking, cfg.caption_negatives,
+                          state.get("caption_bank")).to(d.device)
     model: nn.Module = objective
     if d.world > 1:
         model = nn.parallel.DistributedDataParallel(objective, device_ids=[d.local_rank] if d.device.type == "cuda"
@@ -366,6 +367,8 @@ def _train(cfg: TrainConfig, d: Dist, out: Path, precision: str) -> dict[str, An
         if step % cfg.save_every == 0 or step == cfg.steps or step == stop:
             rng = _rng_states(d)
             if d.main:
+                if cfg.caption_negatives:
+                    state["caption_bank"] = list(objective.bank.captions)
                 state.update(step=step, config=asdict(cfg), bad_samples=bad.state(),
                              train_seconds=trained_before + time.perf_counter() - t0,
                              data={"batches_per_rank": step, "world": d.world, "workers": workers}, runtime=runtime,

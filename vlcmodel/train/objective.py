@@ -14,6 +14,7 @@ from torch import Tensor, nn
 from vlcdata.core.errors import UserError
 from vlcmodel.model.critic import VideoLanguageCritic
 from vlcmodel.train import losses
+from vlcmodel.train.caption_negatives import CaptionBank, nearest_captions
 from vlcmodel.train.distributed import gather_objects, gather_with_grad
 from vlcmodel.train.targets import batch_targets, caption_targets
 
@@ -21,13 +22,18 @@ from vlcmodel.train.targets import batch_targets, caption_targets
 class Objective(nn.Module):
     """critic + loss in one forward (what DDP wraps, so gradient sync sees every parameter)."""
 
-    def __init__(self, critic: VideoLanguageCritic, objective: str, alpha: float, ranking: str = "absolute") -> None:
+    def __init__(self, critic: VideoLanguageCritic, objective: str, alpha: float, ranking: str = "absolute",
+                 caption_negatives: int = 0, bank: list[str] | None = None) -> None:
         super().__init__()
         if objective not in ("vlc", "lorel"):
             raise UserError(f"unknown --objective {objective!r}; choose vlc or lorel")
         if ranking not in losses.RANKINGS:
             raise UserError(f"unknown --ranking {ranking!r}; choose {' or '.join(losses.RANKINGS)}")
+        if caption_negatives and objective != "vlc":
+            raise UserError("--caption-negatives works with --objective vlc (LOReL has no caption softmax)")
         self.critic, self.objective, self.alpha, self.ranking = critic, objective, alpha, ranking
+        self.caption_negatives = caption_negatives
+        self.bank = CaptionBank(bank)  # vlcmodel.train.caption_negatives (saved in the trainer's state)
 
     def forward(self, pixels: Tensor, mask: Tensor, captions: list[str | None], success: Tensor) -> dict[str, Tensor]:
         """success: a host tensor (its flags are read on the host, with the captions)."""
@@ -38,12 +44,24 @@ class Objective(nn.Module):
         world = dist.get_world_size() if dist.is_initialized() else 1
         rank = dist.get_rank() if world > 1 else 0
         targets = batch_targets(gather_objects((list(captions), success.tolist()), world), rank).to(pixels.device)
-        text = self.critic.encode_text(targets.unique or [""])  # a dummy caption keeps every parameter in the graph
+        captions = targets.unique + self._negatives(targets.unique)  # extra rows: negatives without videos
+        text = self.critic.encode_text(captions or [""])  # a dummy caption keeps every parameter in the graph
         scores = self.critic.score_matrix(text, self.critic.encode_frames(pixels), mask)
         if not targets.unique:
             return _zero_loss(scores.sum() + self.critic.logit_scale)
         return losses.global_vlc_loss(scores, self.critic.logit_scale, mask, targets, self.alpha, self.ranking,
                                       gather_with_grad)
+
+    def _negatives(self, unique: list[str]) -> list[str]:
+        """The batch captions' nearest bank captions (vlcmodel.train.caption_negatives); [] when off."""
+        if not self.caption_negatives or not unique:
+            return []
+        self.bank.add(unique)
+        with torch.no_grad():
+            feats = self.critic.encode_text(self.bank.captions)
+        index = {c: i for i, c in enumerate(self.bank.captions)}
+        return nearest_captions(feats[[index[c] for c in unique]], feats, self.bank.captions, set(unique),
+                                self.caption_negatives)
 
     def _lorel(self, pixels: Tensor, mask: Tensor, text: Tensor, positive: Tensor,
                captioned: bool) -> dict[str, Tensor]:
