@@ -108,6 +108,8 @@ def neighbour_auroc(critic, videos: list[dict], near: dict[str, list[tuple[str, 
     from vlcmodel.train.metrics import auroc
 
     kept = [v for v in videos if v["task"] in near]
+    if not kept:  # episodes of training tasks (e.g. MW40 val shards): no held-out caption to swap
+        return {}
     feats = torch.stack([v["features"] for v in kept])
     masks = torch.stack([v["mask"] for v in kept])
     out = {}
