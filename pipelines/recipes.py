@@ -222,6 +222,11 @@ def _cpu_train(s: dict[str, Any], name: str, data: Path, out: Path, extra: list[
                                   "--resume", "--quiet"] + extra)
 
 
+def _cpu_data_dir(s: dict[str, Any]) -> Path:
+    """Where the mw40-cpu data live: `data` when set, else ROOT/data (mw40-cpu-rl reads the same)."""
+    return Path(s["data"]) if s["data"] else Path(s["root"]) / "data"
+
+
 def _cpu_data(s: dict[str, Any], data: Path) -> Iterator[Step]:
     common = ["--noise", "0.7", "--resolution", str(s["resolution"]), "--workers", str(s["data_workers"]), "--quiet"]
     yield Step("data-mw40", VLCDATA + ["generate", "metaworld", "--split", "mw40", "--successes", str(s["successes"]),
@@ -285,8 +290,7 @@ def _digest(paths: list[Path]) -> str:
 
 
 def mw40_cpu(s: dict[str, Any]) -> Iterator[Step]:
-    root = Path(s["root"])
-    data = Path(s["data"]) if s["data"] else root / "data"
+    root, data = Path(s["root"]), _cpu_data_dir(s)
     yield from _cpu_data(s, data)
     if s["tower"]:
         yield from _cpu_tower(s, root, data)
@@ -325,7 +329,7 @@ def mw40_cpu_rl(s: dict[str, Any]) -> Iterator[Step]:
     else:  # the mw40-cpu recipe's conv critic in the same ROOT (the one docs/rl.md measured), trained first; the
         # steps are the mw40-cpu recipe's own, so a ROOT where that recipe ran skips them
         cpu = dict(DEFAULTS["mw40-cpu"], root=str(root))
-        data = root / "data"
+        data = _cpu_data_dir(cpu)
         yield from _cpu_data(cpu, data)
         yield _cpu_conv_train(cpu, root, data)
         critic = _cpu_conv(cpu, root)[1] / "critic" / "best"

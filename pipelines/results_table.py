@@ -58,7 +58,9 @@ def _train_seconds(run: Path) -> float | None:
 def _train_config(run: Path) -> dict[str, Any]:
     """The trainer's settings, from its newest checkpoint (trainer_state.json holds them)."""
     states = sorted((run / "checkpoints").glob("step-*/trainer_state.json"))
-    return _get(_load(states[-1]), "config") or {} if states else {}
+    if not states:
+        return {}
+    return _get(_load(states[-1]), "config") or {}
 
 
 def _training(run: Path) -> str:
@@ -128,8 +130,11 @@ def build_table(root: Path) -> str:
     rank10 = _get(vlc["rank-mw10"], "mean")
     motion10 = _get(vlc["rank-mw10"], "baselines", "motion", "mean")
 
-    def met(value: Any, bound: Any) -> str:
-        return "-" if value is None or bound is None else ("yes" if value >= bound else "no")
+    def met(value: Any, bound: Any, strictly: bool = False) -> str:
+        """value >= bound (a target), or value > bound (strictly: above a baseline); "-" where one is missing."""
+        if value is None or bound is None:
+            return "-"
+        return "yes" if (value > bound if strictly else value >= bound) else "no"
 
     lines.append(f"| MW40 held-out episodes AUROC >= {TARGETS['mw40_auroc']} | {_auc(auroc)} | "
                  f"{met(auroc, TARGETS['mw40_auroc'])} |")
@@ -137,12 +142,10 @@ def build_table(root: Path) -> str:
                  f"{met(rank40, TARGETS['mw40_rank'])} |")
     lines.append(f"| MW10 1-of-6 >= {100 * TARGETS['mw10_rank']:.0f}%, aiming for the paper's 80% | {_pct(rank10)} | "
                  f"{met(rank10, TARGETS['mw10_rank'])} |")
-    beats = None if rank10 is None or motion10 is None else rank10 > motion10
     lines.append(f"| MW10 1-of-6 above the motion rule ({_pct(motion10)}) | {_pct(rank10)} | "
-                 f"{'-' if beats is None else ('yes' if beats else 'no')} |")
-    beats = None if auroc10 is None or motion_auroc10 is None else auroc10 > motion_auroc10
+                 f"{met(rank10, motion10, strictly=True)} |")
     lines.append(f"| MW10 test AUROC above the motion rule ({_auc(motion_auroc10)}) | {_auc(auroc10)} | "
-                 f"{'-' if beats is None else ('yes' if beats else 'no')} |")
+                 f"{met(auroc10, motion_auroc10, strictly=True)} |")
     for key, title in (("rank-mw10", "MW10 per task"), ("rank-mw40", "MW40 per task")):
         md = root / f"{key}.md"
         if md.is_file():

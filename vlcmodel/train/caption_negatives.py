@@ -25,14 +25,18 @@ class CaptionBank:
 
     def __init__(self, captions: list[str] | None = None) -> None:
         self.captions: list[str] = []
-        self._known: set[str] = set()
+        self._index: dict[str, int] = {}  # caption -> its position in `captions`
         self.add(captions or [])
 
     def add(self, captions: list[str]) -> None:
         for cap in captions:
-            if cap not in self._known and len(self.captions) < MAX_BANK:
-                self._known.add(cap)
+            if cap not in self._index and len(self.captions) < MAX_BANK:
+                self._index[cap] = len(self.captions)
                 self.captions.append(cap)
+
+    def positions(self, captions: list[str]) -> list[int]:
+        """Where each (added) caption sits in the bank."""
+        return [self._index[c] for c in captions]
 
     def __len__(self) -> int:
         return len(self.captions)
@@ -52,9 +56,8 @@ def nearest_captions(batch_feats: Tensor, bank_feats: Tensor, bank: list[str], e
     out: list[str] = []
     chosen = set(exclude)
     for row in sims:
-        order = sorted(range(len(bank)), key=lambda j: (-float(row[j]), j))
         taken = 0
-        for j in order:
+        for j in torch.argsort(row, descending=True, stable=True).tolist():  # stable: ties keep bank order
             if taken == k or row[j] == float("-inf"):
                 break
             if bank[j] not in chosen:

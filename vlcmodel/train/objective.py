@@ -59,8 +59,7 @@ class Objective(nn.Module):
         self.bank.add(unique)
         with torch.no_grad():
             feats = self.critic.encode_text(self.bank.captions)
-        index = {c: i for i, c in enumerate(self.bank.captions)}
-        return nearest_captions(feats[[index[c] for c in unique]], feats, self.bank.captions, set(unique),
+        return nearest_captions(feats[self.bank.positions(unique)], feats, self.bank.captions, set(unique),
                                 self.caption_negatives)
 
     def _lorel(self, pixels: Tensor, mask: Tensor, text: Tensor, positive: Tensor,
